@@ -1,0 +1,215 @@
+"""The high-fidelity backend: Taichi kernels on integer quanta, with slippage, blade walls and particles."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import taichi as ti
+
+from agpnet_taichi.kernels import blade as blade_k
+from agpnet_taichi.kernels import particles as part_k
+from agpnet_taichi.kernels import reductions as red_k
+from agpnet_taichi.kernels import runtime
+from agpnet_taichi.kernels import slippage as slip_k
+
+from ..config import SimConfig
+from ..legs import LegPlan, front_length
+from ..piles import Stamp
+
+SETTLE_CHUNK = 32
+"""Sweeps between two looks at the per-sweep transfer counts in ``settle``."""
+PARTICLE_CHECK_STEPS = 25
+"""Particle steps between two looks at how many parcels still move."""
+PARTICLE_MAX_TIME = 60.0
+"""Simulated seconds after which parcels still moving are deposited where they are."""
+
+
+def _extent(window: np.ndarray) -> tuple[int, int]:
+    """The common loop extent of per-env windows (B, 4)."""
+    return int((window[:, 1] - window[:, 0]).max()), int((window[:, 3] - window[:, 2]).max())
+
+
+class TaichiBackend:
+    name = "taichi"
+
+    def __init__(self, config: SimConfig, num_envs: int, arch: str = "auto", cpu_threads: int | None = None):
+        self.arch = runtime.init(arch, cpu_threads)
+        self.config = config
+        b, (nrow, ncol), n = num_envs, config.shape, config.particle_capacity
+        self.num_envs = b
+        self.h = ti.ndarray(ti.i32, (b, nrow, ncol))
+        self.scratch = ti.ndarray(ti.i32, (b, nrow, ncol))
+        self.target = ti.ndarray(ti.i32, (b, nrow, ncol))
+        self.before = ti.ndarray(ti.i32, (b, nrow, ncol))
+        self.rate = ti.ndarray(ti.f32, (b, nrow, ncol))
+        self.wall = ti.ndarray(ti.u8, (b, nrow, ncol))
+        self.parts = ti.ndarray(ti.f32, (b, n, 6))
+        self.quanta = ti.ndarray(ti.i32, (b, n))
+        self.state = ti.ndarray(ti.i32, (b, n))
+        self.cursor = ti.ndarray(ti.i32, (b,))
+        self._per_env_i = {k: ti.ndarray(ti.i32, (b,)) for k in ("floor", "moving")}
+        self._per_env_f = {k: ti.ndarray(ti.f32, (b,)) for k in ("dt", "elapsed")}
+        self._totals = {k: ti.ndarray(ti.i64, (b,)) for k in ("moved", "spilled", "a", "c")}
+        self._counts = ti.ndarray(ti.i64, (b, SETTLE_CHUNK))
+        self._slope = ti.ndarray(ti.f32, (b, 1))
+        self.full_window = np.tile(np.array([0, nrow, 0, ncol], np.int32), (b, 1))
+        for arr in (self.h, self.scratch, self.target, self.wall, self.parts, self.quanta, self.state, self.cursor):
+            arr.fill(0)
+        self.thresholds = config.repose_thresholds()
+
+    # ---- state -------------------------------------------------------------------------------------------
+    def set_quanta(self, q: np.ndarray) -> None:
+        self.h.from_numpy(np.ascontiguousarray(q, dtype=np.int32))
+
+    def get_quanta(self) -> np.ndarray:
+        return self.h.to_numpy()
+
+    def set_target(self, q: np.ndarray) -> None:
+        self.target.from_numpy(np.ascontiguousarray(q, dtype=np.int32))
+
+    def get_target(self) -> np.ndarray:
+        return self.target.to_numpy()
+
+    def particle_state(self) -> dict:
+        return {"particles": self.parts.to_numpy(), "particle_quanta": self.quanta.to_numpy(),
+                "particle_state": self.state.to_numpy(), "particle_cursor": self.cursor.to_numpy()}
+
+    def load_particle_state(self, s: dict) -> None:
+        self.parts.from_numpy(s["particles"].astype(np.float32))
+        self.quanta.from_numpy(s["particle_quanta"].astype(np.int32))
+        self.state.from_numpy(s["particle_state"].astype(np.int32))
+        self.cursor.from_numpy(s["particle_cursor"].astype(np.int32))
+
+    def add_stamps(self, stamps: list[Stamp], envs: np.ndarray) -> None:
+        if not stamps:
+            return
+        sh = max(s.quanta.shape[0] for s in stamps)
+        sw = max(s.quanta.shape[1] for s in stamps)
+        block = np.zeros((len(stamps), sh, sw), np.int32)
+        place = np.zeros((len(stamps), 5), np.int32)
+        for k, (s, b) in enumerate(zip(stamps, envs)):
+            block[k, : s.quanta.shape[0], : s.quanta.shape[1]] = s.quanta
+            place[k] = (b, s.row, s.col, *s.quanta.shape)
+        red_k.add_stamps(self.h, block, place)
+
+    # ---- reductions --------------------------------------------------------------------------------------
+    def _total(self, key: str) -> ti.Ndarray:
+        arr = self._totals[key]
+        arr.fill(0)
+        return arr
+
+    def sum_quanta(self) -> np.ndarray:
+        out = self._total("a")
+        red_k.sum_quanta(self.h, out)
+        return out.to_numpy()
+
+    def particle_quanta(self) -> np.ndarray:
+        out = self._total("a")
+        part_k.carried(self.quanta, out)
+        return out.to_numpy()
+
+    def sum_above(self, target_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        total, cells = self._total("a"), self._total("c")
+        red_k.sum_above(self.h, np.ascontiguousarray(target_q, np.int32), total, cells)
+        return total.to_numpy(), cells.to_numpy()
+
+    def max_slope(self) -> np.ndarray:
+        self._slope.fill(0)
+        red_k.max_slope(self.h, self._slope)
+        return self._slope.to_numpy()[:, 0]
+
+    # ---- slippage ----------------------------------------------------------------------------------------
+    def _sweeps(self, n: int, window: np.ndarray, extent: tuple[int, int], counts: ti.Ndarray, first: int = 0):
+        """n Jacobi sweeps in ``window``, ping-ponging between the heights and the scratch buffer."""
+        ta, td = self.thresholds
+        src, dst = self.h, self.scratch
+        for s in range(n):
+            slip_k.slip_rates(src, self.wall, window, extent[0], extent[1], ta, td, self.rate)
+            slip_k.slip_apply(src, dst, self.wall, self.rate, window, extent[0], extent[1], ta, td, counts,
+                              min(first + s, counts.shape[1] - 1))
+            src, dst = dst, src
+        if n % 2:
+            slip_k.copy_window(self.scratch, self.h, window, *extent)
+
+    def settle(self, max_sweeps: int, window: np.ndarray | None = None) -> int:
+        window = self.full_window if window is None else window
+        extent = _extent(window)
+        done = 0
+        while done < max_sweeps:
+            chunk = min(SETTLE_CHUNK, max_sweeps - done)
+            self._counts.fill(0)
+            self._sweeps(chunk, window, extent, self._counts)
+            moved = self._counts.to_numpy()[:, :chunk].any(axis=0)
+            if not moved.all():
+                return done + int(np.argmin(moved))
+            done += chunk
+        return done
+
+    # ---- particles ---------------------------------------------------------------------------------------
+    def spawn(self, parcels: np.ndarray, envs: np.ndarray, quanta: np.ndarray) -> np.ndarray:
+        taken = self._total("a")
+        part_k.spawn(self.parts, self.quanta, self.state, self.cursor, np.ascontiguousarray(parcels, np.float32),
+                     np.ascontiguousarray(envs[None], np.int32), np.ascontiguousarray(quanta[None], np.int32),
+                     taken)
+        return taken.to_numpy()
+
+    def _particle_step(self, dt: ti.Ndarray, everything: bool = False) -> int:
+        c = self.config
+        part_k.advance(self.h, self.wall, self.parts, self.quanta, self.state, dt, c.particle_dt, c.cell_size,
+                       c.quantum, c.gravity, c.friction)
+        moving = self._per_env_i["moving"]
+        moving.fill(0)
+        part_k.deposit(self.h, self.parts, self.quanta, self.state, c.cell_size, int(everything), moving)
+        return moving
+
+    def particles_to_rest(self) -> None:
+        """Advance parcels until all have deposited; parcels still moving after PARTICLE_MAX_TIME deposit
+        where they are."""
+        dt = self._per_env_f["dt"]
+        dt.fill(PARTICLE_CHECK_STEPS * self.config.particle_dt)
+        steps = math.ceil(PARTICLE_MAX_TIME / (PARTICLE_CHECK_STEPS * self.config.particle_dt))
+        for _ in range(steps):
+            if not self._particle_step(dt).to_numpy().any():
+                return
+        self._particle_step(dt, everything=True)
+
+    # ---- the blade ---------------------------------------------------------------------------------------
+    def drive(self, plan: LegPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Run the leg's sub-steps; returns the graded time, the quanta that changed place and the quanta
+        spilled per env."""
+        c, m = self.config, self.config.machine
+        elapsed, cut, spilled = self._per_env_f["elapsed"], self._total("moved"), self._total("spilled")
+        elapsed.fill(0)
+        dt, floor = self._per_env_f["dt"], self._per_env_i["floor"]
+        wh, ww = plan.extent
+        blade_q = int(round(m.blade.height / c.quantum))
+        max_cut_q = int(round(m.max_cut_depth / c.quantum))
+        capacity = m.blade.j1265_capacity
+        half = m.blade.width / 2
+        load_half = half + c.load_flank * m.blade.height / math.tan(c.repose_angle)
+        sweeps = c.slip_sweeps_per_substep
+        counts = self._counts
+        if plan.substeps.shape[0]:
+            slip_k.copy_window(self.h, self.before, plan.leg_window, *_extent(plan.leg_window))
+        for k in range(plan.substeps.shape[0]):
+            blade, win = plan.substeps[k], plan.windows[k]
+            blade_k.edge_floor(self.h, blade, c.cell_size, max_cut_q, floor)
+            blade_k.cut(self.h, self.target, self.wall, blade, win, wh, ww, c.cell_size, half, load_half, front_length(c), floor,
+                        cut)
+            blade_k.carry_forward(self.h, self.wall, blade, c.cell_size, load_half, front_length(c), *self.thresholds,
+                                  c.carry_passes)
+            self._sweeps(sweeps, win, (wh, ww), counts)
+            blade_k.load_and_spill(self.h, self.target, blade, win, wh, ww, c.cell_size, c.quantum, half, load_half,
+                                   blade_q,
+                                   front_length(c), floor, c.quantum_volume, capacity, m.forward_speed,
+                                   m.loaded_speed, c.spill_speed, self.thresholds[0], self.parts, self.quanta, self.state, self.cursor,
+                                   dt, elapsed, spilled)
+            self._particle_step(dt)
+            slip_k.fill_mask(self.wall, win, wh, ww, 0)
+        changed = self._total("c")
+        if plan.substeps.shape[0]:
+            self.particles_to_rest()
+            self.settle(c.settle_sweeps_after_leg, plan.leg_window)
+            slip_k.abs_change(self.h, self.before, plan.leg_window, *_extent(plan.leg_window), changed)
+        return elapsed.to_numpy().astype(np.float64), changed.to_numpy() // 2, spilled.to_numpy()

@@ -1,0 +1,229 @@
+"""``SoilSim``: the simulator facade. Physical units in and out (m, s, m^3), numpy arrays, B environments.
+
+Every public method validates its input before it touches the state: a bad call raises a ``ValueError`` that
+names the parameter and the accepted range, and leaves the simulation as it was.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import SimConfig
+from .kernels.runtime import ARCHS
+from .legs import plan_leg
+from .piles import pile_stamps
+
+BACKENDS = ("taichi", "light")
+_MAX_QUANTA = 2**30
+"""Largest |height| in quanta a caller may set: half of int32, leaving room for the loads pushed onto it."""
+
+
+@dataclass(frozen=True)
+class LegResult:
+    """What one leg did, per environment."""
+
+    duration: np.ndarray
+    """(B,) time (s) the leg took, from the machine spec (load-dependent forward speed in the Taichi backend)."""
+    moved_volume: np.ndarray
+    """(B,) volume (m^3) that changed place: half the sum of |height change| over the leg's area."""
+    spilled_volume: np.ndarray
+    """(B,) volume (m^3) that left the blade as particles (always 0 in the light backend)."""
+
+
+class SoilSim:
+    """Height-field soil with blade push and particle spillage, batched over ``num_envs`` environments.
+
+    ``backend="taichi"`` runs the high-fidelity kernels on ``arch`` ("auto" picks cuda, vulkan or metal when
+    present, else cpu); ``backend="light"`` is the paper's lightweight numpy model.
+    """
+
+    def __init__(self, config: SimConfig | None = None, num_envs: int = 1, backend: str = "taichi",
+                 arch: str = "auto", cpu_threads: int | None = None):
+        config = SimConfig() if config is None else config
+        if not isinstance(config, SimConfig):
+            raise ValueError(f"config must be a SimConfig, got {type(config).__name__}")
+        if not (isinstance(num_envs, int) and 1 <= num_envs <= 4096):
+            raise ValueError(f"num_envs must be an integer in [1, 4096], got {num_envs!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if arch not in ARCHS:
+            raise ValueError(f"arch must be one of {ARCHS}, got {arch!r}")
+        self.config = config
+        self.num_envs = num_envs
+        if backend == "taichi":
+            from .backends.taichi_backend import TaichiBackend
+
+            self._impl = TaichiBackend(config, num_envs, arch, cpu_threads)
+        else:
+            from .backends.light import LightBackend
+
+            self._impl = LightBackend(config, num_envs)
+
+    @property
+    def backend(self) -> str:
+        return self._impl.name
+
+    @property
+    def arch(self) -> str:
+        """Where the kernels run: "cpu", "cuda", "vulkan", "metal", or "numpy" for the light backend."""
+        return self._impl.arch
+
+    # ---- conversion and validation ----------------------------------------------------------------------
+    def _to_quanta(self, h, name: str) -> np.ndarray:
+        a = np.asarray(h, dtype=np.float64)
+        shape = self.config.shape
+        if a.shape == shape:
+            a = np.broadcast_to(a, (self.num_envs, *shape))
+        if a.shape != (self.num_envs, *shape):
+            raise ValueError(f"{name} must have shape {shape} or {(self.num_envs, *shape)}, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} must be finite (no NaN or infinity)")
+        q = np.rint(a / self.config.quantum)
+        limit = _MAX_QUANTA * self.config.quantum
+        if np.any(np.abs(q) > _MAX_QUANTA):
+            raise ValueError(f"{name} must lie within +-{limit:.6g} m (2^30 quanta of {self.config.quantum} m)")
+        return q.astype(np.int32)
+
+    def _poses(self, pose, name: str) -> np.ndarray:
+        p = np.asarray(pose, dtype=np.float64)
+        if p.shape == (3,):
+            p = np.broadcast_to(p, (self.num_envs, 3))
+        if p.shape != (self.num_envs, 3) or not np.all(np.isfinite(p)):
+            raise ValueError(f"{name} must be finite (x, y, yaw) of shape (3,) or ({self.num_envs}, 3)")
+        width, height = self.config.extent
+        if np.any(p[:, 0] < 0) or np.any(p[:, 0] > width) or np.any(p[:, 1] < 0) or np.any(p[:, 1] > height):
+            raise ValueError(f"{name} must lie in the site: x in [0, {width:g}] m and y in [0, {height:g}] m")
+        return np.ascontiguousarray(p)
+
+    def _envs(self, envs, n: int) -> np.ndarray:
+        e = np.broadcast_to(np.asarray(envs), (n,)).astype(np.int64)
+        if np.any(e < 0) or np.any(e >= self.num_envs):
+            raise ValueError(f"envs must be environment indices in [0, {self.num_envs - 1}], got {envs!r}")
+        return e
+
+    # ---- heights ----------------------------------------------------------------------------------------
+    def set_heights(self, h) -> None:
+        """Set the soil heights (m): shape (H, W) for every environment or (B, H, W)."""
+        self._impl.set_quanta(self._to_quanta(h, "heights"))
+
+    def heights(self) -> np.ndarray:
+        """Soil heights (m), shape (B, H, W), exact multiples of the quantum."""
+        return self._impl.get_quanta().astype(np.float64) * self.config.quantum
+
+    def set_target(self, h) -> None:
+        """Set the target grade H_des (m): the blade never cuts below it. Default 0."""
+        self._impl.set_target(self._to_quanta(h, "target"))
+
+    def target(self) -> np.ndarray:
+        return self._impl.get_target().astype(np.float64) * self.config.quantum
+
+    def get_state(self) -> dict:
+        """A copy of the whole soil state (heights, target, particles in flight), for ``set_state``."""
+        return {"heights": self._impl.get_quanta(), "target": self._impl.get_target(), **self._impl.particle_state()}
+
+    def set_state(self, state: dict) -> None:
+        expected = (self.num_envs, *self.config.shape)
+        if not isinstance(state, dict) or state.get("heights") is None or state["heights"].shape != expected:
+            raise ValueError(f"state must come from get_state() of a simulator with heights {expected}")
+        self._impl.set_quanta(state["heights"])
+        self._impl.set_target(state["target"])
+        self._impl.load_particle_state(state)
+
+    # ---- soil in ----------------------------------------------------------------------------------------
+    def deposit_piles(self, centers, covariances, volumes, envs=None) -> np.ndarray:
+        """Deposit Gaussian piles: centres (N, 2) m, covariances (N, 2, 2) or (2, 2) m^2, volumes (N,) m^3,
+        in environments ``envs`` (N,) or every environment when None. Returns the volume added per env (m^3),
+        exactly the requested volumes rounded to whole quanta."""
+        stamps = pile_stamps(self.config, centers, covariances, volumes)
+        if envs is None:  # every pile in every env
+            e = np.repeat(np.arange(self.num_envs), len(stamps))
+            stamps = stamps * self.num_envs
+        else:
+            e = self._envs(envs, len(stamps))
+        before = self._impl.sum_quanta()
+        self._impl.add_stamps(stamps, e)
+        return (self._impl.sum_quanta() - before) * self.config.quantum_volume
+
+    def drop(self, x: float, y: float, volume: float, height: float = 1.0, radius: float | None = None,
+             envs=None, parcels: int = 64, seed: int = 0) -> np.ndarray:
+        """The dumper: release ``volume`` m^3 from ``height`` m above the ground at (x, y), spread over a disc of
+        ``radius`` m (default two cells), as ``parcels`` particles that land and settle. The light backend,
+        which has no particles, deposits a Gaussian pile of sigma radius / 2 instead. Returns the volume added
+        per env (m^3)."""
+        c = self.config
+        radius = 2 * c.cell_size if radius is None else radius
+        for name, value in (("volume", volume), ("height", height), ("radius", radius)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        if not (isinstance(parcels, int) and 1 <= parcels <= c.particle_capacity):
+            raise ValueError(f"parcels must be an integer in [1, {c.particle_capacity}], got {parcels!r}")
+        self._poses([x, y, 0.0], "drop point (x, y)")
+        e = np.arange(self.num_envs) if envs is None else np.unique(self._envs(envs, np.size(envs)))
+        if self.backend == "light":
+            sigma2 = (radius / 2) ** 2
+            return self.deposit_piles(np.tile([x, y], (len(e), 1)), np.eye(2) * sigma2, np.full(len(e), volume), e)
+        total_q = int(round(volume / c.quantum_volume))
+        share = np.full(parcels, total_q // parcels, np.int64)
+        share[: total_q % parcels] += 1
+        rng = np.random.default_rng(seed)
+        r = radius * np.sqrt(rng.random(parcels))
+        a = 2 * np.pi * rng.random(parcels)
+        px, py = np.clip(x + r * np.cos(a), 0, c.extent[0]), np.clip(y + r * np.sin(a), 0, c.extent[1])
+        ground = self.heights()[:, np.clip((py / c.cell_size).astype(int), 0, c.shape[0] - 1),
+                                np.clip((px / c.cell_size).astype(int), 0, c.shape[1] - 1)]
+        new, env_ids, quanta = [], [], []
+        for b in e:
+            new.append(np.stack([px, py, ground[b] + height, np.zeros(parcels), np.zeros(parcels),
+                                 np.zeros(parcels)], axis=-1))
+            env_ids.append(np.full(parcels, b))
+            quanta.append(share)
+        taken = self._impl.spawn(np.concatenate(new), np.concatenate(env_ids), np.concatenate(quanta))
+        self._impl.particles_to_rest()
+        return taken * c.quantum_volume
+
+    # ---- dynamics ---------------------------------------------------------------------------------------
+    def settle(self, max_sweeps: int = 10_000) -> int:
+        """Relax slopes steeper than the repose angle until no soil moves or ``max_sweeps`` sweeps; returns the
+        number of sweeps that moved soil (0 when already stable; always 0 in the light backend)."""
+        if not (isinstance(max_sweeps, int) and 0 <= max_sweeps <= 10_000_000):
+            raise ValueError(f"max_sweeps must be an integer in [0, 10000000], got {max_sweeps!r}")
+        return self._impl.settle(max_sweeps)
+
+    def drive(self, start, end, blade_down: bool = True) -> LegResult:
+        """Drive one leg per environment from pose ``start`` to pose ``end`` ((x, y, yaw), shape (3,) or (B, 3),
+        m and rad). The blade grades when it is down and the leg goes forward."""
+        s, e = self._poses(start, "start"), self._poses(end, "end")
+        plan = plan_leg(self.config, s, e, bool(blade_down))
+        graded_time, moved, spilled = self._impl.drive(plan)
+        qv = self.config.quantum_volume
+        return LegResult(plan.fixed_time + graded_time, moved * qv, spilled * qv)
+
+    # ---- measurements -----------------------------------------------------------------------------------
+    def total_quanta(self) -> np.ndarray:
+        """Exact soil content per env in quanta: the height field plus the particles in flight."""
+        return self._impl.sum_quanta() + self._impl.particle_quanta()
+
+    def total_volume(self) -> np.ndarray:
+        """Soil volume per env (m^3) above the datum 0, particles in flight included."""
+        return self.total_quanta() * self.config.quantum_volume
+
+    def _target_quanta(self, target) -> np.ndarray:
+        return self._impl.get_target() if target is None else self._to_quanta(target, "target")
+
+    def volume_above(self, target=None) -> np.ndarray:
+        """Volume (m^3) per env above ``target`` (m, default the simulator's target grade)."""
+        total, _ = self._impl.sum_above(self._target_quanta(target))
+        return total * self.config.quantum_volume
+
+    def mean_height_above(self, target=None) -> np.ndarray:
+        """Mean height (m) above ``target`` over the cells that are above it (0 where none is)."""
+        total, cells = self._impl.sum_above(self._target_quanta(target))
+        return np.where(cells > 0, total / np.maximum(cells, 1), 0.0) * self.config.quantum
+
+    def max_slope(self) -> np.ndarray:
+        """Steepest slope (deg) per env between 8-neighbours."""
+        ratio = self._impl.max_slope().astype(np.float64) * self.config.quantum / self.config.cell_size
+        return np.degrees(np.arctan(ratio))

@@ -1,0 +1,173 @@
+"""The blade sub-step: the blade advances by at most one cell; soil above its cutting edge in the swept cells
+is cut and carried one cell ahead; over-capacity soil in front of it spills as particles.
+
+Blade table rows, one per env (f32): [cx, cy, fx, fy, advance, ref_x, ref_y, active]: the cutting edge's centre,
+the unit heading, the distance advanced in this sub-step, the machine's reference point (over the tracks) and
+whether the blade grades in this sub-step. Lateral unit vector l = (-fy, fx).
+"""
+
+import taichi as ti
+
+from .particles import alloc_slot, emit
+from .types import BLADE, LOAD, Heights, Mask, ParticleInts, Particles, PerEnvF, PerEnvI, Table, Totals, Windows
+
+WALL_DEPTH = 1.5
+"""Thickness of the blade wall behind the edge, in cells: enough to block 8-neighbour flow at any angle."""
+FRONT_DEPTH = 1.5
+"""Depth of the strip in front of the blade whose soil can spill over its top, in cells."""
+
+
+
+@ti.func
+def blade_frame(blade: ti.template(), b, i, j, dx):
+    """(v, u): the cell centre's distance ahead of the cutting edge and to the side of its centre."""
+    px = (j + 0.5) * dx - blade[b, 0]
+    py = (i + 0.5) * dx - blade[b, 1]
+    fx, fy = blade[b, 2], blade[b, 3]
+    return px * fx + py * fy, -px * fy + py * fx
+
+
+@ti.kernel
+def edge_floor(h: Heights, blade: Table, dx: ti.f32, max_cut_q: ti.i32, floor_q: PerEnvI):
+    """The lowest cutting-edge height the tracks allow: the ground under the reference point less the
+    machine's cut depth."""
+    nrow, ncol = h.shape[1], h.shape[2]
+    for b in range(h.shape[0]):
+        i = ti.math.clamp(ti.cast(ti.floor(blade[b, 6] / dx), ti.i32), 0, nrow - 1)
+        j = ti.math.clamp(ti.cast(ti.floor(blade[b, 5] / dx), ti.i32), 0, ncol - 1)
+        floor_q[b] = h[b, i, j] - max_cut_q
+
+
+@ti.kernel
+def cut(h: Heights, target: Heights, wall: Mask, blade: Table, win: Windows, wh: ti.i32, ww: ti.i32,
+        dx: ti.f32, half_width: ti.f32, load_half_width: ti.f32, front_length: ti.f32, floor_q: PerEnvI,
+        moved: Totals):
+    """Mark the blade (BLADE) and the load it carries (LOAD), and move the soil above the edge in the swept
+    band (-advance, 0] one cell ahead."""
+    nrow, ncol = h.shape[1], h.shape[2]
+    for b, ii, jj in ti.ndrange(h.shape[0], wh, ww):
+        i, j = win[b, 0] + ii, win[b, 2] + jj
+        if blade[b, 7] > 0 and i < win[b, 1] and j < win[b, 3]:
+            v, u = blade_frame(blade, b, i, j, dx)
+            d = blade[b, 4]
+            on_blade = ti.abs(u) <= half_width
+            mark = 0
+            if on_blade and -WALL_DEPTH * dx < v <= 0:
+                mark = BLADE
+            elif ti.abs(u) <= load_half_width and 0 < v <= front_length:
+                mark = LOAD
+            wall[b, i, j] = ti.cast(mark, ti.u8)
+            if on_blade and -d < v <= 0:
+                edge = ti.max(target[b, i, j], floor_q[b])
+                here = h[b, i, j]
+                if here > edge:
+                    fx, fy = blade[b, 2], blade[b, 3]
+                    tx = blade[b, 0] - u * fy + dx * fx
+                    ty = blade[b, 1] + u * fx + dx * fy
+                    ti_ = ti.math.clamp(ti.cast(ti.floor(ty / dx), ti.i32), 0, nrow - 1)
+                    tj = ti.math.clamp(ti.cast(ti.floor(tx / dx), ti.i32), 0, ncol - 1)
+                    tv, tu = blade_frame(blade, b, ti_, tj, dx)
+                    # At the site's border the cell ahead may be clamped into the band: the soil stays.
+                    if not (ti.abs(tu) <= half_width and -d < tv <= 0):
+                        h[b, i, j] = edge
+                        ti.atomic_add(h[b, ti_, tj], here - edge)
+                        ti.atomic_add(moved[b], ti.cast(here - edge, ti.i64))
+
+
+@ti.kernel
+def load_and_spill(h: Heights, target: Heights, blade: Table, win: Windows, wh: ti.i32, ww: ti.i32,
+                   dx: ti.f32, q: ti.f32, half_width: ti.f32, load_half_width: ti.f32, blade_q: ti.i32,
+                   front_length: ti.f32,
+                   floor_q: PerEnvI, cell_volume: ti.f32, capacity: ti.f32, empty_speed: ti.f32,
+                   loaded_speed: ti.f32, spill_speed: ti.f32, thr_axis: ti.i32,
+                   parts: Particles, quanta: ParticleInts, state: ParticleInts, cursor: PerEnvI,
+                   dt: PerEnvF, elapsed: PerEnvF, spilled: Totals):
+    """Per env, serially: the load ahead of the blade sets the forward speed and the sub-step's duration;
+    soil leaves the load as particles: sideways past the blade's ends, and over the top where the front strip
+    stands above the blade."""
+    for b in range(h.shape[0]):
+        dt[b] = 0.0
+        if blade[b, 7] > 0:
+            load = ti.i64(0)
+            for ii, jj in ti.ndrange(wh, ww):
+                i, j = win[b, 0] + ii, win[b, 2] + jj
+                if i < win[b, 1] and j < win[b, 3]:
+                    v, u = blade_frame(blade, b, i, j, dx)
+                    if 0 < v <= front_length and ti.abs(u) <= half_width:
+                        load += ti.max(h[b, i, j] - ti.max(target[b, i, j], floor_q[b]), 0)
+            share = ti.min(1.0, load * cell_volume / capacity)
+            speed = empty_speed - (empty_speed - loaded_speed) * share
+            dt[b] = blade[b, 4] / speed
+            elapsed[b] += dt[b]
+            f = ti.math.vec3(blade[b, 2], blade[b, 3], 0.0)
+            lat = ti.math.vec3(-blade[b, 3], blade[b, 2], 0.0)
+            for ii, jj in ti.ndrange(wh, ww):
+                i, j = win[b, 0] + ii, win[b, 2] + jj
+                if i < win[b, 1] and j < win[b, 3]:
+                    v, u = blade_frame(blade, b, i, j, dx)
+                    if 0 < v <= front_length and load_half_width - dx < ti.abs(u) <= load_half_width:
+                        # The load's outer cells shed what stands above the ground past the blade's end.
+                        side = ti.math.sign(u)
+                        ox = (j + 0.5) * dx - side * dx * blade[b, 3]
+                        oy = (i + 0.5) * dx + side * dx * blade[b, 2]
+                        oi = ti.math.clamp(ti.cast(ti.floor(oy / dx), ti.i32), 0, h.shape[1] - 1)
+                        oj = ti.math.clamp(ti.cast(ti.floor(ox / dx), ti.i32), 0, h.shape[2] - 1)
+                        shed = (h[b, i, j] - h[b, oi, oj] - thr_axis) // 2
+                        if shed > 0 and (oi != i or oj != j):
+                            slot = alloc_slot(state, cursor, b)
+                            if slot >= 0:
+                                pos = ti.math.vec3((j + 0.5) * dx, (i + 0.5) * dx, h[b, i, j] * q)
+                                vel = speed * f + side * spill_speed * lat
+                                emit(parts, quanta, state, b, slot, pos, vel, shed)
+                                h[b, i, j] -= shed
+                                spilled[b] += shed
+                    if 0 < v <= FRONT_DEPTH * dx and ti.abs(u) <= half_width + 0.5 * dx:
+                        top = ti.max(target[b, i, j], floor_q[b]) + blade_q
+                        extra = h[b, i, j] - top
+                        if extra > 0:
+                            slot = alloc_slot(state, cursor, b)
+                            if slot >= 0:
+                                centre = ti.math.vec3((j + 0.5) * dx, (i + 0.5) * dx, top * q)
+                                # Over the top, falling behind the blade.
+                                pos = centre - (v + 0.5 * dx) * f
+                                vel = (speed - spill_speed) * f
+                                emit(parts, quanta, state, b, slot, pos, vel, extra)
+                                h[b, i, j] = top
+                                spilled[b] += extra
+
+
+@ti.kernel
+def carry_forward(h: Heights, wall: Mask, blade: Table, dx: ti.f32, half_width: ti.f32, length: ti.f32,
+                  thr_axis: ti.i32, thr_diag: ti.i32, max_passes: ti.i32):
+    """The blade shoves its load forward: along lines parallel to the heading, one per cell of blade width,
+    from the blade out to ``length`` ahead, every step steeper than the repose angle passes half its excess
+    to the next cell, in ordered (Gauss-Seidel) passes until the line is at repose or ``max_passes``. Ordered
+    passes carry an over-steep face down to the toe of the load, which local Jacobi sweeps would need as many
+    sweeps as the load has cells to do. Serial per env: lines cross the same cells when the blade is turned,
+    so a fixed order keeps the result deterministic."""
+    nrow, ncol = h.shape[1], h.shape[2]
+    for b in range(h.shape[0]):
+        if blade[b, 7] > 0:
+            cx, cy, fx, fy = blade[b, 0], blade[b, 1], blade[b, 2], blade[b, 3]
+            lines = ti.cast(ti.ceil(2 * half_width / dx), ti.i32)
+            steps = ti.cast(ti.ceil(length / dx), ti.i32)
+            for k in range(lines):
+                u = -half_width + (k + 0.5) * 2 * half_width / lines
+                for _ in range(max_passes):
+                    changed = False
+                    pi, pj = -1, -1
+                    for s in range(steps):
+                        a = s + 0.5
+                        x, y = cx - u * fy + a * dx * fx, cy + u * fx + a * dx * fy
+                        i, j = ti.cast(ti.floor(y / dx), ti.i32), ti.cast(ti.floor(x / dx), ti.i32)
+                        if 0 <= i < nrow and 0 <= j < ncol and wall[b, i, j] != BLADE:
+                            if pi >= 0 and (i != pi or j != pj):
+                                thr = thr_axis if (i == pi or j == pj) else thr_diag
+                                e = h[b, pi, pj] - h[b, i, j] - thr
+                                if e > 1:
+                                    h[b, pi, pj] -= e // 2
+                                    h[b, i, j] += e // 2
+                                    changed = True
+                            pi, pj = i, j
+                    if not changed:
+                        break

@@ -1,0 +1,136 @@
+"""Spillage particles: parcels of whole quanta with a position and a velocity.
+
+A parcel flies under gravity, then slides on the height field, pushed down the local slope and slowed by
+Coulomb friction; once it stops on ground that can hold it (slope under the friction coefficient) and outside
+the blade, it deposits its quanta into the cell below. Motion reads the height field only; deposits are a
+second kernel of integer atomics, so the result is independent of thread order and mass is exact.
+Slots are allocated by a serial scan per environment, so which parcel takes which slot is deterministic too.
+"""
+
+import taichi as ti
+
+from .types import FREE, MOVING, RESTING, Heights, Mask, ParticleInts, Particles, PerEnvF, PerEnvI, Table, Totals
+
+
+@ti.func
+def alloc_slot(state: ti.template(), cursor: ti.template(), b: ti.i32) -> ti.i32:
+    """The first free slot of env b at or after its cursor (circularly), or -1 when all are taken."""
+    n = state.shape[1]
+    found = -1
+    start = cursor[b]
+    for k in range(n):
+        if found < 0:
+            slot = (start + k) % n
+            if state[b, slot] == FREE:
+                found = slot
+    if found >= 0:
+        cursor[b] = (found + 1) % n
+    return found
+
+
+@ti.func
+def emit(parts: ti.template(), quanta: ti.template(), state: ti.template(), b: ti.i32, slot: ti.i32,
+         pos: ti.math.vec3, vel: ti.math.vec3, amount: ti.i32):
+    for c in ti.static(range(3)):
+        parts[b, slot, c] = pos[c]
+        parts[b, slot, 3 + c] = vel[c]
+    quanta[b, slot] = amount
+    state[b, slot] = MOVING
+
+
+@ti.kernel
+def spawn(parts: Particles, quanta: ParticleInts, state: ParticleInts, cursor: PerEnvI,
+          new: Table, new_env: ParticleInts, new_quanta: ParticleInts, taken: Totals):
+    """Add parcels ``new[k] = (x, y, z, vx, vy, vz)`` carrying ``new_quanta[0, k]`` quanta to env
+    ``new_env[0, k]``; ``taken[b]`` receives the quanta that found a slot (a full env refuses the rest)."""
+    for b in range(parts.shape[0]):
+        for k in range(new.shape[0]):
+            if new_env[0, k] == b:
+                slot = alloc_slot(state, cursor, b)
+                if slot >= 0:
+                    emit(parts, quanta, state, b, slot,
+                         ti.math.vec3(new[k, 0], new[k, 1], new[k, 2]),
+                         ti.math.vec3(new[k, 3], new[k, 4], new[k, 5]), new_quanta[0, k])
+                    taken[b] += new_quanta[0, k]
+
+
+@ti.func
+def _cell(x, y, dx, nrow, ncol):
+    return ti.math.clamp(ti.cast(ti.floor(y / dx), ti.i32), 0, nrow - 1), \
+        ti.math.clamp(ti.cast(ti.floor(x / dx), ti.i32), 0, ncol - 1)
+
+
+@ti.kernel
+def advance(h: Heights, wall: Mask, parts: Particles, quanta: ParticleInts, state: ParticleInts,
+            dt: PerEnvF, dt_max: ti.f32, dx: ti.f32, q: ti.f32, g: ti.f32, mu: ti.f32):
+    """Move every parcel of env b by dt[b] seconds (in steps of at most dt_max); mark those at rest RESTING."""
+    nrow, ncol = h.shape[1], h.shape[2]
+    xmax, ymax = ncol * dx * (1 - 1e-6), nrow * dx * (1 - 1e-6)
+    for b, k in ti.ndrange(parts.shape[0], parts.shape[1]):
+        if state[b, k] == MOVING and dt[b] > 0:
+            n = ti.cast(ti.ceil(dt[b] / dt_max), ti.i32)
+            step = dt[b] / n
+            p = ti.math.vec3(parts[b, k, 0], parts[b, k, 1], parts[b, k, 2])
+            v = ti.math.vec3(parts[b, k, 3], parts[b, k, 4], parts[b, k, 5])
+            resting = False
+            for _ in range(n):
+                if not resting:
+                    i, j = _cell(p.x, p.y, dx, nrow, ncol)
+                    ground = h[b, i, j] * q
+                    if p.z > ground + 1e-6:  # flying
+                        v.z -= g * step
+                        p += v * step
+                    else:  # sliding: down the slope, against friction
+                        gx = (h[b, i, ti.min(j + 1, ncol - 1)] - h[b, i, ti.max(j - 1, 0)]) * q / (2 * dx)
+                        gy = (h[b, ti.min(i + 1, nrow - 1), j] - h[b, ti.max(i - 1, 0), j]) * q / (2 * dx)
+                        # On a slope of gradient G the pull is g G / (1 + |G|^2) and the friction mu g / (1 + |G|^2)
+                        # (an inclined plane's sin cos and cos^2), so a cliff between two cells never flings a parcel.
+                        cos2 = 1.0 / (1.0 + gx * gx + gy * gy)
+                        vh = ti.math.vec2(v.x - g * gx * cos2 * step, v.y - g * gy * cos2 * step)
+                        speed = vh.norm()
+                        brake = mu * g * cos2 * step
+                        vh = vh * (speed - brake) / speed if speed > brake else ti.math.vec2(0.0, 0.0)
+                        v = ti.math.vec3(vh.x, vh.y, 0.0)
+                        p.x += v.x * step
+                        p.y += v.y * step
+                        if speed <= brake and gx * gx + gy * gy <= mu * mu and wall[b, i, j] == 0:
+                            resting = True
+                    # The site's border stops a parcel.
+                    if p.x < 0 or p.x > xmax:
+                        p.x = ti.math.clamp(p.x, 0.0, xmax)
+                        v.x = 0.0
+                    if p.y < 0 or p.y > ymax:
+                        p.y = ti.math.clamp(p.y, 0.0, ymax)
+                        v.y = 0.0
+                    i2, j2 = _cell(p.x, p.y, dx, nrow, ncol)
+                    ground2 = h[b, i2, j2] * q
+                    if p.z <= ground2:
+                        p.z = ground2
+                        v.z = 0.0
+            for c in ti.static(range(3)):
+                parts[b, k, c] = p[c]
+                parts[b, k, 3 + c] = v[c]
+            if resting:
+                state[b, k] = RESTING
+
+
+@ti.kernel
+def deposit(h: Heights, parts: Particles, quanta: ParticleInts, state: ParticleInts, dx: ti.f32,
+            everything: ti.i32, moving: PerEnvI):
+    """Deposit RESTING parcels (all parcels if ``everything``) into the cell below; count those still moving."""
+    nrow, ncol = h.shape[1], h.shape[2]
+    for b, k in ti.ndrange(parts.shape[0], parts.shape[1]):
+        s = state[b, k]
+        if s == RESTING or (s == MOVING and everything != 0):
+            i, j = _cell(parts[b, k, 0], parts[b, k, 1], dx, nrow, ncol)
+            ti.atomic_add(h[b, i, j], quanta[b, k])
+            quanta[b, k] = 0
+            state[b, k] = FREE
+        elif s == MOVING:
+            ti.atomic_add(moving[b], 1)
+
+
+@ti.kernel
+def carried(quanta: ParticleInts, out: Totals):
+    for b, k in ti.ndrange(quanta.shape[0], quanta.shape[1]):
+        ti.atomic_add(out[b], ti.cast(quanta[b, k], ti.i64))

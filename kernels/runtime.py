@@ -1,0 +1,72 @@
+"""Taichi initialization: once per process, lazily, on an explicitly chosen architecture.
+
+``ti.init(arch=ti.gpu)`` segfaults on machines without a GPU, so the GPU backends are probed one by one with
+``is_arch_supported`` and the CPU is the fallback.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+import taichi as ti
+from taichi.lang.misc import is_arch_supported
+
+ARCHS = ("auto", "cpu", "cuda", "vulkan", "metal")
+_GPU_ORDER = ("cuda", "vulkan", "metal")
+_TI_ARCH = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan, "metal": ti.metal}
+_state: dict = {"arch": None, "threads": None}
+
+
+def _supported(name: str) -> bool:
+    try:
+        return bool(is_arch_supported(_TI_ARCH[name]))
+    except Exception:  # a broken driver counts as absent
+        return False
+
+
+def resolve_arch(arch: str = "auto") -> str:
+    """The architecture ``arch`` runs on here: the first supported GPU for "auto", cpu as the fallback."""
+    if arch not in ARCHS:
+        raise ValueError(f"arch must be one of {ARCHS}, got {arch!r}")
+    if arch == "cpu":
+        return "cpu"
+    candidates = _GPU_ORDER if arch == "auto" else (arch,)
+    for name in candidates:
+        if _supported(name):
+            return name
+    if arch != "auto":
+        warnings.warn(f"arch={arch!r} is not available on this machine; falling back to cpu", RuntimeWarning,
+                      stacklevel=3)
+    return "cpu"
+
+
+def init(arch: str = "auto", cpu_threads: int | None = None) -> str:
+    """Initialize Taichi once and return the architecture in use ("cpu", "cuda", "vulkan" or "metal").
+
+    Taichi is process-global: the first call decides. A later call asking for another architecture keeps the
+    first one and warns. ``cpu_threads`` (or the environment variable AGPNET_CPU_THREADS) bounds the CPU
+    threads; results are bit-identical for any thread count.
+    """
+    chosen = resolve_arch(arch)
+    if cpu_threads is None and os.environ.get("AGPNET_CPU_THREADS"):
+        cpu_threads = int(os.environ["AGPNET_CPU_THREADS"])
+    if cpu_threads is not None and not (isinstance(cpu_threads, int) and cpu_threads >= 1):
+        raise ValueError(f"cpu_threads must be an integer >= 1, got {cpu_threads!r}")
+    if _state["arch"] is not None:
+        if arch != "auto" and chosen != _state["arch"]:
+            warnings.warn(f"Taichi already runs on {_state['arch']}; arch={arch!r} ignored", RuntimeWarning,
+                          stacklevel=2)
+        return _state["arch"]
+    options = {"arch": _TI_ARCH[chosen], "default_ip": ti.i32, "default_fp": ti.f32, "log_level": ti.WARN,
+               "offline_cache": True}
+    if cpu_threads is not None:
+        options["cpu_max_num_threads"] = cpu_threads
+    ti.init(**options)
+    _state["arch"], _state["threads"] = chosen, cpu_threads
+    return chosen
+
+
+def current_arch() -> str | None:
+    """The architecture Taichi was initialized on, or None before the first simulator exists."""
+    return _state["arch"]

@@ -1,0 +1,127 @@
+"""8-neighbour angle-of-repose slippage, Jacobi style, in two passes over a snapshot.
+
+The excess of cell a over neighbour n is ``e_an = h_a - h_n - thr`` (thr the stable height difference at the
+neighbour's distance: dx along axes, sqrt(2) dx along diagonals). Pass 1 gives each cell its rate
+``r_a = (max_n e_an / 2) / sum_n e_an`` over its neighbours with e_an > 0: the cell sheds half of its largest
+excess, shared in proportion to the excesses (thermal-erosion relaxation), so a tall column falls in a few
+sweeps yet never overshoots. Pass 2 moves ``floor(e_an * r_a)`` whole quanta along every pair; each cell
+gathers its inflows and outflows from the same expression, so no atomics are needed, mass is exact, and the
+result does not depend on the order of cells or threads.
+
+Neighbours are clamped to the active window: no flow crosses its border, which keeps a local step exact when
+only the cells near the blade are swept. The blade's cells take part in no flow, and none crosses the border
+of the load it carries (which loses soil past the blade's ends as particles instead).
+"""
+
+import taichi as ti
+
+from .types import BLADE, Counts, Heights, Mask, Rates, Windows
+
+
+@ti.func
+def _window_rows_cols(win: ti.template(), b, i, j):
+    """Neighbour rows and columns, clamped into the window, and whether each is inside it."""
+    i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
+    rows = ti.Vector([ti.max(i - 1, i0), i, ti.min(i + 1, i1 - 1)])
+    cols = ti.Vector([ti.max(j - 1, j0), j, ti.min(j + 1, j1 - 1)])
+    row_in = ti.Vector([i - 1 >= i0, True, i + 1 < i1])
+    col_in = ti.Vector([j - 1 >= j0, True, j + 1 < j1])
+    return rows, cols, row_in, col_in
+
+
+@ti.func
+def _excess(src: ti.template(), wall: ti.template(), b, i, j, ni, nj, thr, inside):
+    """e_an for a = (i, j), n = (ni, nj); 0 where n is outside the window, either is the blade, only one is
+    in the blade's load, or the slope is stable."""
+    e = src[b, i, j] - src[b, ni, nj] - thr
+    open_pair = inside and wall[b, i, j] == wall[b, ni, nj] and wall[b, i, j] != BLADE
+    return ti.max(e, 0) if open_pair else 0
+
+
+@ti.kernel
+def slip_rates(src: Heights, wall: Mask, win: Windows, wh: ti.i32, ww: ti.i32, thr_axis: ti.i32,
+               thr_diag: ti.i32, rate: Rates):
+    """Pass 1: the shedding rate r_a of every cell in each env's window."""
+    for b, ii in ti.ndrange(src.shape[0], wh):
+        i = win[b, 0] + ii
+        if i < win[b, 1]:
+            for jj in range(ww):
+                j = win[b, 2] + jj
+                if j < win[b, 3]:
+                    rows, cols, row_in, col_in = _window_rows_cols(win, b, i, j)
+                    largest = 0
+                    total = 0
+                    for di, dj in ti.static(ti.ndrange(3, 3)):
+                        if ti.static(di != 1 or dj != 1):
+                            thr = thr_diag if ti.static(di != 1 and dj != 1) else thr_axis
+                            e = _excess(src, wall, b, i, j, rows[di], cols[dj], thr, row_in[di] and col_in[dj])
+                            largest = ti.max(largest, e)
+                            total += e
+                    rate[b, i, j] = 0.5 * largest / total if total > 0 else 0.0
+
+
+@ti.kernel
+def slip_apply(src: Heights, dst: Heights, wall: Mask, rate: Rates, win: Windows, wh: ti.i32, ww: ti.i32,
+               thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, sweep: ti.i32):
+    """Pass 2: dst = src + inflows - outflows over each env's window; adds the quanta moved to moved[b, sweep]."""
+    for b, ii in ti.ndrange(src.shape[0], wh):
+        i = win[b, 0] + ii
+        if i < win[b, 1]:
+            out_row = ti.i64(0)
+            for jj in range(ww):
+                j = win[b, 2] + jj
+                if j < win[b, 3]:
+                    rows, cols, row_in, col_in = _window_rows_cols(win, b, i, j)
+                    r_c = rate[b, i, j]
+                    delta = 0
+                    out_c = 0
+                    for di, dj in ti.static(ti.ndrange(3, 3)):
+                        if ti.static(di != 1 or dj != 1):
+                            thr = thr_diag if ti.static(di != 1 and dj != 1) else thr_axis
+                            ni, nj, inside = rows[di], cols[dj], row_in[di] and col_in[dj]
+                            o = ti.cast(ti.floor(_excess(src, wall, b, i, j, ni, nj, thr, inside) * r_c), ti.i32)
+                            inflow = ti.cast(
+                                ti.floor(_excess(src, wall, b, ni, nj, i, j, thr, inside) * rate[b, ni, nj]), ti.i32)
+                            delta += inflow - o
+                            out_c += o
+                    dst[b, i, j] = src[b, i, j] + delta
+                    out_row += out_c
+            if out_row != 0:
+                ti.atomic_add(moved[b, sweep], out_row)
+
+
+@ti.kernel
+def copy_window(src: Heights, dst: Heights, win: Windows, wh: ti.i32, ww: ti.i32):
+    for b, ii in ti.ndrange(src.shape[0], wh):
+        i = win[b, 0] + ii
+        if i < win[b, 1]:
+            for jj in range(ww):
+                j = win[b, 2] + jj
+                if j < win[b, 3]:
+                    dst[b, i, j] = src[b, i, j]
+
+
+@ti.kernel
+def fill_mask(mask: Mask, win: Windows, wh: ti.i32, ww: ti.i32, value: ti.u8):
+    for b, ii in ti.ndrange(mask.shape[0], wh):
+        i = win[b, 0] + ii
+        if i < win[b, 1]:
+            for jj in range(ww):
+                j = win[b, 2] + jj
+                if j < win[b, 3]:
+                    mask[b, i, j] = value
+
+
+@ti.kernel
+def abs_change(a: Heights, b_: Heights, win: Windows, wh: ti.i32, ww: ti.i32, out: ti.types.ndarray(dtype=ti.i64,
+                                                                                                     ndim=1)):
+    """Sum of |a - b| over each env's window (twice the volume that changed place)."""
+    for b, ii in ti.ndrange(a.shape[0], wh):
+        i = win[b, 0] + ii
+        if i < win[b, 1]:
+            row = ti.i64(0)
+            for jj in range(ww):
+                j = win[b, 2] + jj
+                if j < win[b, 3]:
+                    row += ti.abs(a[b, i, j] - b_[b, i, j])
+            ti.atomic_add(out[b], row)

@@ -1,0 +1,30 @@
+"""Array types shared by the kernels. Heights are int32 quanta laid out (B, H, W): env, row (y), column (x)."""
+
+import taichi as ti
+
+Heights = ti.types.ndarray(dtype=ti.i32, ndim=3)
+Mask = ti.types.ndarray(dtype=ti.u8, ndim=3)
+Rates = ti.types.ndarray(dtype=ti.f32, ndim=3)
+Windows = ti.types.ndarray(dtype=ti.i32, ndim=2)
+"""(B, 4) per-env cell windows [i0, i1, j0, j1), half-open; kernels loop over a common (wh, ww) extent."""
+Counts = ti.types.ndarray(dtype=ti.i64, ndim=2)
+Totals = ti.types.ndarray(dtype=ti.i64, ndim=1)
+PerEnvF = ti.types.ndarray(dtype=ti.f32, ndim=1)
+PerEnvI = ti.types.ndarray(dtype=ti.i32, ndim=1)
+Table = ti.types.ndarray(dtype=ti.f32, ndim=2)
+Particles = ti.types.ndarray(dtype=ti.f32, ndim=3)
+"""(B, N, 6) particle position (x, y, z) and velocity (vx, vy, vz), SI units."""
+ParticleInts = ti.types.ndarray(dtype=ti.i32, ndim=2)
+"""(B, N) per-particle integers: quanta carried, or state."""
+
+# Particle states.
+FREE = 0
+MOVING = 1
+RESTING = 2
+
+# Mask values of the blade's footprint.
+BLADE = 1
+"""The blade's cells: no slippage, no resting particles, no carrying."""
+LOAD = 2
+"""The load's cells ahead of the blade, within its width: it moves with the blade (``blade.carry_forward``),
+slips within itself but not across its border, and loses soil past the blade's ends as particles."""
