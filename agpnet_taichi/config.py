@@ -108,8 +108,9 @@ class SimConfig:
     """Site size in cells (rows along y, columns along x)."""
     cell_size: float = 0.05
     """Cell edge dx (m)."""
-    repose_angle_deg: float = 34.0
-    """Angle of repose of the soil (deg): dry sand is 30-35, Evesque measured 34 +- 2."""
+    repose_angle_deg: float = 32.0
+    """Angle of repose of the soil (deg): dry sand is 30-35, Evesque measured 34 +- 2; 32 is the wedge angle
+    that SAE J1265's 0.8 W H_b^2 blade capacity implies."""
     quantum: float = 1e-5
     """One height quantum (m); every transfer moves whole quanta, so mass is conserved exactly."""
     machine: MachineSpec = field(default_factory=MachineSpec.small_dozer)
