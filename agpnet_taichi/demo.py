@@ -1,0 +1,113 @@
+"""The grading demo: seeded Gaussian piles pushed by a few blade legs in both backends, with figures."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .config import SimConfig
+from .sim import SoilSim
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    backend: str
+    arch: str
+    wall_seconds: float
+    sim_seconds: float
+    zone_volume_before: float
+    zone_volume_after: float
+    moved_volume: float
+    mass_error_quanta: int
+    before: np.ndarray
+    after: np.ndarray
+
+
+def demo_scenario(config: SimConfig, piles: int, seed: int):
+    """Piles in a row across the site's middle, the dozer facing them from the left (+x)."""
+    rng = np.random.default_rng(seed)
+    width, height = config.extent
+    ys = (np.arange(piles) + 0.5) * height / piles
+    xs = width * (0.45 + 0.1 * rng.random(piles))
+    sigma = config.machine.blade.width * (0.25 + 0.1 * rng.random(piles))
+    volumes = 0.5 * config.machine.blade.j1265_capacity * (0.5 + rng.random(piles))
+    covs = np.stack([np.diag([s**2, s**2]) for s in sigma])
+    # One push through every pile, from the left edge to three quarters of the site.
+    reach = 0.75 * width - config.machine.blade_offset
+    legs = [(np.array([0.02 * width, y, 0.0]), np.array([reach, y, 0.0])) for y in ys]
+    return np.stack([xs, ys], axis=1), covs, volumes, legs
+
+
+def run_backend(config: SimConfig, backend: str, arch: str, piles: int, seed: int) -> DemoResult:
+    centers, covs, volumes, legs = demo_scenario(config, piles, seed)
+    sim = SoilSim(config, num_envs=1, backend=backend, arch=arch)
+    sim.deposit_piles(centers, covs, volumes)
+    sim.settle(max_sweeps=2000)
+    before, quanta = sim.heights()[0], sim.total_quanta()[0]
+    t0, sim_time, moved = time.perf_counter(), 0.0, 0.0
+    for start, end in legs:
+        leg = sim.drive(start, end, blade_down=True)
+        back = sim.drive(end, start, blade_down=False)
+        sim_time += float(leg.duration[0] + back.duration[0])
+        moved += float(leg.moved_volume[0])
+    wall = time.perf_counter() - t0
+    after = sim.heights()[0]
+    return DemoResult(backend, sim.arch, wall, sim_time, zone_volume(config, before), zone_volume(config, after),
+                      moved, int(sim.total_quanta()[0] - quanta), before, after)
+
+
+def zone_volume(config: SimConfig, h: np.ndarray) -> float:
+    """Soil volume (m^3) above the target grade 0 in the grading zone, the left 70 % of the site."""
+    zone = h[:, : int(0.7 * config.shape[1])]
+    return float(np.clip(zone, 0, None).sum() * config.cell_size**2)
+
+
+def write_figure(results: list[DemoResult], config: SimConfig, path: Path) -> None:
+    """Height maps before and after, one row per backend, written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    width, height = config.extent
+    top = 1.5 * max(float(r.before.max()) for r in results) or 1.0  # the light model's ridge saturates
+    fig, axes = plt.subplots(len(results), 2, figsize=(9, 4.2 * len(results)), squeeze=False)
+    for row, r in zip(axes, results):
+        for ax, h, stage in zip(row, (r.before, r.after), ("before", "after")):
+            im = ax.imshow(h, origin="lower", extent=(0, width, 0, height), vmin=0, vmax=top, cmap="terrain")
+            ax.set_title(f"{r.backend} ({r.arch}): {stage}")
+            ax.set_xlabel("x (m)")
+            ax.set_ylabel("y (m)")
+        fig.colorbar(im, ax=row.tolist(), label="height (m)", shrink=0.8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=90)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def format_table(results: list[DemoResult]) -> str:
+    lines = ["| backend | arch | wall (s) | machine time (s) | volume in grading zone before -> after (m^3) | "
+             "moved (m^3) | mass error (quanta) |", "|---|---|---|---|---|---|---|"]
+    for r in results:
+        lines.append(f"| {r.backend} | {r.arch} | {r.wall_seconds:.2f} | {r.sim_seconds:.1f} | "
+                     f"{r.zone_volume_before:.3f} -> {r.zone_volume_after:.3f} | {r.moved_volume:.3f} | "
+                     f"{r.mass_error_quanta} |")
+    return "\n".join(lines)
+
+
+def run_demo(out: Path, size: int = 128, piles: int = 3, seed: int = 0, arch: str = "auto") -> list[DemoResult]:
+    config = SimConfig.small_dozer(shape=(size, size))
+    results = [run_backend(config, backend, arch, piles, seed) for backend in ("taichi", "light")]
+    write_figure(results, config, out)
+    return results
