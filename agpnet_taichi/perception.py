@@ -159,7 +159,8 @@ def _check_plane(plane) -> Plane:
         offset = float(offset)
     except (TypeError, ValueError):
         raise ValueError(f"plane must be a Plane or a (normal (3,), offset) pair, got {plane!r}") from None
-    if n.shape != (3,) or not np.all(np.isfinite(n)) or abs(np.linalg.norm(n) - 1.0) > 1e-6 or not math.isfinite(offset):
+    unit = n.shape == (3,) and bool(np.all(np.isfinite(n))) and abs(np.linalg.norm(n) - 1.0) <= 1e-6
+    if not (unit and math.isfinite(offset)):
         raise ValueError(f"plane must have a finite unit normal (3,) and a finite offset, got {plane!r}")
     return Plane(n, offset)
 
@@ -233,8 +234,8 @@ class HeightMap(NamedTuple):
 
 
 def _fill_from_nearest(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Fill the invalid cells ring by ring: each takes the mean of its valid 8-neighbours, so every hole gets
-    the values of its nearest valid cells (in chessboard distance)."""
+    """Fill the invalid cells ring by ring inwards from the valid ones: each takes the mean of its already
+    filled 8-neighbours, so a hole gets (a blend of) the values of its nearest valid cells."""
     values = np.where(valid, values, 0.0)
     valid = valid.copy()
     rows, cols = values.shape

@@ -8,14 +8,14 @@ whether the blade grades in this sub-step. Lateral unit vector l = (-fy, fx).
 
 import taichi as ti
 
-from .particles import alloc_slot, emit
+from .particles import advance_pass, alloc_slot, deposit_pass, emit
+from .slippage import fill_pass
 from .types import BLADE, LOAD, Heights, Mask, ParticleInts, Particles, PerEnvF, PerEnvI, Table, Totals, Windows
 
 WALL_DEPTH = 1.5
 """Thickness of the blade wall behind the edge, in cells: enough to block 8-neighbour flow at any angle."""
 FRONT_DEPTH = 1.5
 """Depth of the strip in front of the blade whose soil can spill over its top, in cells."""
-
 
 
 @ti.func
@@ -27,8 +27,8 @@ def blade_frame(blade: ti.template(), b, i, j, dx):
     return px * fx + py * fy, -px * fy + py * fx
 
 
-@ti.kernel
-def edge_floor(h: Heights, blade: Table, dx: ti.f32, max_cut_q: ti.i32, floor_q: PerEnvI):
+@ti.func
+def edge_floor_pass(h: ti.template(), blade: ti.template(), dx, max_cut_q, floor_q: ti.template()):
     """The lowest cutting-edge height the tracks allow: the ground under the reference point less the
     machine's cut depth."""
     nrow, ncol = h.shape[1], h.shape[2]
@@ -38,10 +38,9 @@ def edge_floor(h: Heights, blade: Table, dx: ti.f32, max_cut_q: ti.i32, floor_q:
         floor_q[b] = h[b, i, j] - max_cut_q
 
 
-@ti.kernel
-def cut(h: Heights, target: Heights, wall: Mask, blade: Table, win: Windows, wh: ti.i32, ww: ti.i32,
-        dx: ti.f32, half_width: ti.f32, load_half_width: ti.f32, front_length: ti.f32, floor_q: PerEnvI,
-        moved: Totals):
+@ti.func
+def cut_pass(h: ti.template(), target: ti.template(), wall: ti.template(), blade: ti.template(),
+             win: ti.template(), wh, ww, dx, half_width, load_half_width, front_length, floor_q: ti.template()):
     """Mark the blade (BLADE) and the load it carries (LOAD), and move the soil above the edge in the swept
     band (-advance, 0] one cell ahead."""
     nrow, ncol = h.shape[1], h.shape[2]
@@ -71,17 +70,14 @@ def cut(h: Heights, target: Heights, wall: Mask, blade: Table, win: Windows, wh:
                     if not (ti.abs(tu) <= half_width and -d < tv <= 0):
                         h[b, i, j] = edge
                         ti.atomic_add(h[b, ti_, tj], here - edge)
-                        ti.atomic_add(moved[b], ti.cast(here - edge, ti.i64))
 
 
-@ti.kernel
-def load_and_spill(h: Heights, target: Heights, blade: Table, win: Windows, wh: ti.i32, ww: ti.i32,
-                   dx: ti.f32, q: ti.f32, half_width: ti.f32, load_half_width: ti.f32, blade_q: ti.i32,
-                   front_length: ti.f32,
-                   floor_q: PerEnvI, cell_volume: ti.f32, capacity: ti.f32, empty_speed: ti.f32,
-                   loaded_speed: ti.f32, spill_speed: ti.f32, thr_axis: ti.i32,
-                   parts: Particles, quanta: ParticleInts, state: ParticleInts, cursor: PerEnvI,
-                   dt: PerEnvF, elapsed: PerEnvF, spilled: Totals):
+@ti.func
+def load_and_spill_pass(h: ti.template(), target: ti.template(), blade: ti.template(), win: ti.template(), wh, ww,
+                        dx, q, half_width, load_half_width, blade_q, front_length, floor_q: ti.template(),
+                        cell_volume, capacity, empty_speed, loaded_speed, spill_speed, thr_axis,
+                        parts: ti.template(), quanta: ti.template(), state: ti.template(), cursor: ti.template(),
+                        dt: ti.template(), elapsed: ti.template(), spilled: ti.template()):
     """Per env, serially: the load ahead of the blade sets the forward speed and the sub-step's duration;
     soil leaves the load as particles: sideways past the blade's ends, and over the top where the front strip
     stands above the blade."""
@@ -136,9 +132,9 @@ def load_and_spill(h: Heights, target: Heights, blade: Table, win: Windows, wh: 
                                 spilled[b] += extra
 
 
-@ti.kernel
-def carry_forward(h: Heights, wall: Mask, blade: Table, dx: ti.f32, half_width: ti.f32, length: ti.f32,
-                  thr_axis: ti.i32, thr_diag: ti.i32, max_passes: ti.i32):
+@ti.func
+def carry_forward_pass(h: ti.template(), wall: ti.template(), blade: ti.template(), dx, half_width, length,
+                       thr_axis, thr_diag, max_passes):
     """The blade shoves its load forward: along lines parallel to the heading, one per cell of blade width,
     from the blade out to ``length`` ahead, every step steeper than the repose angle passes half its excess
     to the next cell, in ordered (Gauss-Seidel) passes until the line is at repose or ``max_passes``. Ordered
@@ -171,3 +167,32 @@ def carry_forward(h: Heights, wall: Mask, blade: Table, dx: ti.f32, half_width: 
                             pi, pj = i, j
                     if not changed:
                         break
+
+
+@ti.kernel
+def push(h: Heights, target: Heights, wall: Mask, blade: Table, win: Windows, wh: ti.i32, ww: ti.i32, dx: ti.f32,
+         half_width: ti.f32, load_half_width: ti.f32, front_length: ti.f32, max_cut_q: ti.i32, thr_axis: ti.i32,
+         thr_diag: ti.i32, carry_passes: ti.i32, floor_q: PerEnvI):
+    """A sub-step's first half: the edge height, the cut, and the load carried forward."""
+    edge_floor_pass(h, blade, dx, max_cut_q, floor_q)
+    cut_pass(h, target, wall, blade, win, wh, ww, dx, half_width, load_half_width, front_length, floor_q)
+    carry_forward_pass(h, wall, blade, dx, load_half_width, front_length, thr_axis, thr_diag, carry_passes)
+
+
+@ti.kernel
+def spill(h: Heights, target: Heights, wall: Mask, blade: Table, win: Windows, wh: ti.i32, ww: ti.i32, dx: ti.f32,
+          q: ti.f32, half_width: ti.f32, load_half_width: ti.f32, front_length: ti.f32, blade_q: ti.i32,
+          thr_axis: ti.i32, cell_volume: ti.f32, capacity: ti.f32, empty_speed: ti.f32, loaded_speed: ti.f32,
+          spill_speed: ti.f32, particle_dt: ti.f32, gravity: ti.f32, friction: ti.f32, parts: Particles,
+          quanta: ParticleInts, state: ParticleInts, cursor: PerEnvI, floor_q: PerEnvI, dt: PerEnvF,
+          elapsed: PerEnvF, spilled: Totals, moving: PerEnvI):
+    """A sub-step's second half, after the slippage sweeps: load, speed and spill; the particles move and
+    land; the blade's mask is cleared."""
+    for b in range(moving.shape[0]):
+        moving[b] = 0
+    load_and_spill_pass(h, target, blade, win, wh, ww, dx, q, half_width, load_half_width, blade_q, front_length,
+                        floor_q, cell_volume, capacity, empty_speed, loaded_speed, spill_speed, thr_axis, parts,
+                        quanta, state, cursor, dt, elapsed, spilled)
+    advance_pass(h, wall, parts, quanta, state, dt, particle_dt, dx, q, gravity, friction)
+    deposit_pass(h, parts, quanta, state, dx, 0, moving)
+    fill_pass(wall, win, wh, ww, 0)

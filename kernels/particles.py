@@ -60,9 +60,9 @@ def _cell(x, y, dx, nrow, ncol):
         ti.math.clamp(ti.cast(ti.floor(x / dx), ti.i32), 0, ncol - 1)
 
 
-@ti.kernel
-def advance(h: Heights, wall: Mask, parts: Particles, quanta: ParticleInts, state: ParticleInts,
-            dt: PerEnvF, dt_max: ti.f32, dx: ti.f32, q: ti.f32, g: ti.f32, mu: ti.f32):
+@ti.func
+def advance_pass(h: ti.template(), wall: ti.template(), parts: ti.template(), quanta: ti.template(),
+                 state: ti.template(), dt: ti.template(), dt_max, dx, q, g, mu):
     """Move every parcel of env b by dt[b] seconds (in steps of at most dt_max); mark those at rest RESTING."""
     nrow, ncol = h.shape[1], h.shape[2]
     xmax, ymax = ncol * dx * (1 - 1e-6), nrow * dx * (1 - 1e-6)
@@ -114,9 +114,9 @@ def advance(h: Heights, wall: Mask, parts: Particles, quanta: ParticleInts, stat
                 state[b, k] = RESTING
 
 
-@ti.kernel
-def deposit(h: Heights, parts: Particles, quanta: ParticleInts, state: ParticleInts, dx: ti.f32,
-            everything: ti.i32, moving: PerEnvI):
+@ti.func
+def deposit_pass(h: ti.template(), parts: ti.template(), quanta: ti.template(), state: ti.template(), dx,
+                 everything, moving: ti.template()):
     """Deposit RESTING parcels (all parcels if ``everything``) into the cell below; count those still moving."""
     nrow, ncol = h.shape[1], h.shape[2]
     for b, k in ti.ndrange(parts.shape[0], parts.shape[1]):
@@ -128,6 +128,17 @@ def deposit(h: Heights, parts: Particles, quanta: ParticleInts, state: ParticleI
             state[b, k] = FREE
         elif s == MOVING:
             ti.atomic_add(moving[b], 1)
+
+
+@ti.kernel
+def steps(h: Heights, wall: Mask, parts: Particles, quanta: ParticleInts, state: ParticleInts, dt: PerEnvF,
+          dt_max: ti.f32, dx: ti.f32, q: ti.f32, g: ti.f32, mu: ti.f32, everything: ti.i32, moving: PerEnvI):
+    """Advance every parcel by dt[b], deposit those at rest (all of them if ``everything``) and count in
+    ``moving`` (zeroed here) those still moving."""
+    for b in range(moving.shape[0]):
+        moving[b] = 0
+    advance_pass(h, wall, parts, quanta, state, dt, dt_max, dx, q, g, mu)
+    deposit_pass(h, parts, quanta, state, dx, everything, moving)
 
 
 @ti.kernel

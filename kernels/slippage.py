@@ -38,9 +38,9 @@ def _excess(src: ti.template(), wall: ti.template(), b, i, j, ni, nj, thr, insid
     return ti.max(e, 0) if open_pair else 0
 
 
-@ti.kernel
-def slip_rates(src: Heights, wall: Mask, win: Windows, wh: ti.i32, ww: ti.i32, thr_axis: ti.i32,
-               thr_diag: ti.i32, rate: Rates):
+@ti.func
+def rates_pass(src: ti.template(), wall: ti.template(), win: ti.template(), wh, ww, thr_axis, thr_diag,
+               rate: ti.template()):
     """Pass 1: the shedding rate r_a of every cell in each env's window."""
     for b, ii in ti.ndrange(src.shape[0], wh):
         i = win[b, 0] + ii
@@ -60,9 +60,9 @@ def slip_rates(src: Heights, wall: Mask, win: Windows, wh: ti.i32, ww: ti.i32, t
                     rate[b, i, j] = 0.5 * largest / total if total > 0 else 0.0
 
 
-@ti.kernel
-def slip_apply(src: Heights, dst: Heights, wall: Mask, rate: Rates, win: Windows, wh: ti.i32, ww: ti.i32,
-               thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, sweep: ti.i32):
+@ti.func
+def apply_pass(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(), win: ti.template(),
+               wh, ww, thr_axis, thr_diag, moved: ti.template(), sweep):
     """Pass 2: dst = src + inflows - outflows over each env's window; adds the quanta moved to moved[b, sweep]."""
     for b, ii in ti.ndrange(src.shape[0], wh):
         i = win[b, 0] + ii
@@ -91,6 +91,29 @@ def slip_apply(src: Heights, dst: Heights, wall: Mask, rate: Rates, win: Windows
 
 
 @ti.kernel
+def slip_rates(src: Heights, wall: Mask, win: Windows, wh: ti.i32, ww: ti.i32, thr_axis: ti.i32,
+               thr_diag: ti.i32, rate: Rates):
+    rates_pass(src, wall, win, wh, ww, thr_axis, thr_diag, rate)
+
+
+@ti.kernel
+def slip_apply(src: Heights, dst: Heights, wall: Mask, rate: Rates, win: Windows, wh: ti.i32, ww: ti.i32,
+               thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, sweep: ti.i32):
+    apply_pass(src, dst, wall, rate, win, wh, ww, thr_axis, thr_diag, moved, sweep)
+
+
+@ti.kernel
+def slip_pair(h: Heights, scratch: Heights, wall: Mask, rate: Rates, win: Windows, wh: ti.i32, ww: ti.i32,
+              thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, first: ti.i32):
+    """Two sweeps in one launch, h -> scratch -> h; their transfers are counted in moved[b, first (+ 1)].
+    (More sweeps per kernel would save launches but Taichi's compile time grows steeply with kernel size.)"""
+    rates_pass(h, wall, win, wh, ww, thr_axis, thr_diag, rate)
+    apply_pass(h, scratch, wall, rate, win, wh, ww, thr_axis, thr_diag, moved, first)
+    rates_pass(scratch, wall, win, wh, ww, thr_axis, thr_diag, rate)
+    apply_pass(scratch, h, wall, rate, win, wh, ww, thr_axis, thr_diag, moved, first + 1)
+
+
+@ti.kernel
 def copy_window(src: Heights, dst: Heights, win: Windows, wh: ti.i32, ww: ti.i32):
     for b, ii in ti.ndrange(src.shape[0], wh):
         i = win[b, 0] + ii
@@ -101,15 +124,20 @@ def copy_window(src: Heights, dst: Heights, win: Windows, wh: ti.i32, ww: ti.i32
                     dst[b, i, j] = src[b, i, j]
 
 
-@ti.kernel
-def fill_mask(mask: Mask, win: Windows, wh: ti.i32, ww: ti.i32, value: ti.u8):
+@ti.func
+def fill_pass(mask: ti.template(), win: ti.template(), wh, ww, value):
     for b, ii in ti.ndrange(mask.shape[0], wh):
         i = win[b, 0] + ii
         if i < win[b, 1]:
             for jj in range(ww):
                 j = win[b, 2] + jj
                 if j < win[b, 3]:
-                    mask[b, i, j] = value
+                    mask[b, i, j] = ti.cast(value, ti.u8)
+
+
+@ti.kernel
+def fill_mask(mask: Mask, win: Windows, wh: ti.i32, ww: ti.i32, value: ti.i32):
+    fill_pass(mask, win, wh, ww, value)
 
 
 @ti.kernel

@@ -230,14 +230,16 @@ if numba is not None:
                 acc += o0 + o1 + o2 + o3 + o4 + o5 + o6 + o7
             row_out[t] = acc
 
-    # ---- numba-clamped: a literal transcription of kernels/slippage.py ---------------------------------
+    # ---- numba-clamped: a literal transcription of kernels/slippage.py (after ti.static unrolling) -------
     @njit(inline="always")
-    def _rows_cols(i, j, nrow, ncol):
-        rows = (max(i - 1, 0), i, min(i + 1, nrow - 1))
-        cols = (max(j - 1, 0), j, min(j + 1, ncol - 1))
-        row_in = (i - 1 >= 0, True, i + 1 < nrow)
-        col_in = (j - 1 >= 0, True, j + 1 < ncol)
-        return rows, cols, row_in, col_in
+    def _ec(src, b, i, j, ni, nj, thr, inside):
+        return _ex(src[b, i, j], src[b, ni, nj], thr) if inside else 0
+
+    @njit(inline="always")
+    def _oc(src, rate, b, i, j, ni, nj, thr, inside, r):
+        """(inflow - outflow, outflow) of cell (i, j) with its clamped neighbour (ni, nj)."""
+        o = _flow(_ec(src, b, i, j, ni, nj, thr, inside), r)
+        return _flow(_ec(src, b, ni, nj, i, j, thr, inside), rate[b, ni, nj]) - o, o
 
     @njit(parallel=True)
     def numba_clamped_rates(src, ta, td, rate):
@@ -245,17 +247,18 @@ if numba is not None:
         for t in prange(nb * nrow):
             b, i = t // nrow, t % nrow
             for j in range(ncol):
-                rows, cols, row_in, col_in = _rows_cols(i, j, nrow, ncol)
-                largest = 0
-                total = 0
-                for di in range(3):
-                    for dj in range(3):
-                        if di != 1 or dj != 1:
-                            thr = td if (di != 1 and dj != 1) else ta
-                            e = _ex(src[b, i, j], src[b, rows[di], cols[dj]], thr) if (row_in[di] and col_in[dj]) \
-                                else 0
-                            largest = max(largest, e)
-                            total += e
+                im, ip, jm, jp = max(i - 1, 0), min(i + 1, nrow - 1), max(j - 1, 0), min(j + 1, ncol - 1)
+                iu, id_, jl, jr = i - 1 >= 0, i + 1 < nrow, j - 1 >= 0, j + 1 < ncol
+                e0 = _ec(src, b, i, j, im, jm, td, iu and jl)
+                e1 = _ec(src, b, i, j, im, j, ta, iu)
+                e2 = _ec(src, b, i, j, im, jp, td, iu and jr)
+                e3 = _ec(src, b, i, j, i, jm, ta, jl)
+                e4 = _ec(src, b, i, j, i, jp, ta, jr)
+                e5 = _ec(src, b, i, j, ip, jm, td, id_ and jl)
+                e6 = _ec(src, b, i, j, ip, j, ta, id_)
+                e7 = _ec(src, b, i, j, ip, jp, td, id_ and jr)
+                largest = max(max(max(e0, e1), max(e2, e3)), max(max(e4, e5), max(e6, e7)))
+                total = e0 + e1 + e2 + e3 + e4 + e5 + e6 + e7
                 rate[b, i, j] = _rate_of(largest, total)
 
     @njit(parallel=True)
@@ -265,22 +268,19 @@ if numba is not None:
             b, i = t // nrow, t % nrow
             acc = 0
             for j in range(ncol):
-                rows, cols, row_in, col_in = _rows_cols(i, j, nrow, ncol)
+                im, ip, jm, jp = max(i - 1, 0), min(i + 1, nrow - 1), max(j - 1, 0), min(j + 1, ncol - 1)
+                iu, id_, jl, jr = i - 1 >= 0, i + 1 < nrow, j - 1 >= 0, j + 1 < ncol
                 r = rate[b, i, j]
-                delta = 0
-                out = 0
-                for di in range(3):
-                    for dj in range(3):
-                        if di != 1 or dj != 1:
-                            thr = td if (di != 1 and dj != 1) else ta
-                            inside = row_in[di] and col_in[dj]
-                            ni, nj = rows[di], cols[dj]
-                            o = _flow(_ex(src[b, i, j], src[b, ni, nj], thr) if inside else 0, r)
-                            inflow = _flow(_ex(src[b, ni, nj], src[b, i, j], thr) if inside else 0, rate[b, ni, nj])
-                            delta += inflow - o
-                            out += o
-                dst[b, i, j] = src[b, i, j] + delta
-                acc += out
+                d0, o0 = _oc(src, rate, b, i, j, im, jm, td, iu and jl, r)
+                d1, o1 = _oc(src, rate, b, i, j, im, j, ta, iu, r)
+                d2, o2 = _oc(src, rate, b, i, j, im, jp, td, iu and jr, r)
+                d3, o3 = _oc(src, rate, b, i, j, i, jm, ta, jl, r)
+                d4, o4 = _oc(src, rate, b, i, j, i, jp, ta, jr, r)
+                d5, o5 = _oc(src, rate, b, i, j, ip, jm, td, id_ and jl, r)
+                d6, o6 = _oc(src, rate, b, i, j, ip, j, ta, id_, r)
+                d7, o7 = _oc(src, rate, b, i, j, ip, jp, td, id_ and jr, r)
+                dst[b, i, j] = src[b, i, j] + d0 + d1 + d2 + d3 + d4 + d5 + d6 + d7
+                acc += o0 + o1 + o2 + o3 + o4 + o5 + o6 + o7
             row_out[t] = acc
 
 
@@ -329,14 +329,17 @@ class NumpySlip:
 # Taichi
 # ---------------------------------------------------------------------------------------------------------
 class TaichiSlip:
-    """The shipped kernels, called as ``TaichiBackend._sweeps`` calls them (counts over a 32-sweep chunk)."""
+    """The shipped kernels on ti.ndarray buffers, called as ``TaichiBackend._sweeps`` calls them.
 
-    def __init__(self, h0: np.ndarray, ta: int, td: int):
-        import taichi as ti
+    ``pair=False``: ``slip_rates`` then ``slip_apply`` per sweep, ping-ponging the buffers (the brief's
+    two-pass call). ``pair=True``: ``slip_pair`` (two sweeps in one launch, h -> scratch -> h) where the
+    kernels module has it, and one rates/apply/copy for an odd last sweep, as the current ``_sweeps`` does.
+    """
 
+    def __init__(self, h0: np.ndarray, ta: int, td: int, pair: bool = False):
         from agpnet_taichi.kernels import slippage as slip_k
 
-        self.ti, self.k = ti, slip_k
+        self.k, self.pair = slip_k, pair
         nb, nrow, ncol = h0.shape
         self.h0, self.ta, self.td = h0, ta, td
         self.h = ti.ndarray(ti.i32, h0.shape)
@@ -354,19 +357,32 @@ class TaichiSlip:
         self.counts.fill(0)
 
     def sweeps(self, n: int):
-        k, (wh, ww) = self.k, self.extent
-        src, dst = self.h, self.scratch
-        for s in range(n):
-            k.slip_rates(src, self.wall, self.window, wh, ww, self.ta, self.td, self.rate)
-            k.slip_apply(src, dst, self.wall, self.rate, self.window, wh, ww, self.ta, self.td, self.counts,
-                         min(s, 31))
-            src, dst = dst, src
-        if n % 2:  # as _sweeps does: the result always ends in self.h
-            k.copy_window(self.scratch, self.h, self.window, wh, ww)
-        self.ti.sync()
+        k, (wh, ww), ta, td = self.k, self.extent, self.ta, self.td
+        if self.pair:
+            for s in range(0, n - 1, 2):
+                k.slip_pair(self.h, self.scratch, self.wall, self.rate, self.window, wh, ww, ta, td, self.counts,
+                            s % 32)
+            if n % 2:
+                k.slip_rates(self.h, self.wall, self.window, wh, ww, ta, td, self.rate)
+                k.slip_apply(self.h, self.scratch, self.wall, self.rate, self.window, wh, ww, ta, td, self.counts,
+                             (n - 1) % 32)
+                k.copy_window(self.scratch, self.h, self.window, wh, ww)
+        else:
+            src, dst = self.h, self.scratch
+            for s in range(n):
+                k.slip_rates(src, self.wall, self.window, wh, ww, ta, td, self.rate)
+                k.slip_apply(src, dst, self.wall, self.rate, self.window, wh, ww, ta, td, self.counts, s % 32)
+                src, dst = dst, src
+            if n % 2:  # as _sweeps does: the result always ends in self.h
+                k.copy_window(self.scratch, self.h, self.window, wh, ww)
+        ti.sync()
 
     def heights(self):
         return self.h.to_numpy()
+
+    @property
+    def moved(self):
+        return self.counts.to_numpy()
 
 
 def rough_field(shape: tuple[int, int, int], ta: int, seed: int = 0) -> np.ndarray:

@@ -120,16 +120,17 @@ class TaichiBackend:
         return self._slope.to_numpy()[:, 0]
 
     # ---- slippage ----------------------------------------------------------------------------------------
-    def _sweeps(self, n: int, window: np.ndarray, extent: tuple[int, int], counts: ti.Ndarray, first: int = 0):
-        """n Jacobi sweeps in ``window``, ping-ponging between the heights and the scratch buffer."""
+    def _sweeps(self, n: int, window: np.ndarray, extent: tuple[int, int], counts: ti.Ndarray) -> None:
+        """n Jacobi sweeps in ``window``, in pairs (one launch each) and a last single sweep; sweep k's
+        transfers are counted in counts[:, k % SETTLE_CHUNK]."""
         ta, td = self.thresholds
-        src, dst = self.h, self.scratch
-        for s in range(n):
-            slip_k.slip_rates(src, self.wall, window, extent[0], extent[1], ta, td, self.rate)
-            slip_k.slip_apply(src, dst, self.wall, self.rate, window, extent[0], extent[1], ta, td, counts,
-                              min(first + s, counts.shape[1] - 1))
-            src, dst = dst, src
+        for k in range(0, n - 1, 2):
+            slip_k.slip_pair(self.h, self.scratch, self.wall, self.rate, window, *extent, ta, td, counts,
+                             k % SETTLE_CHUNK)
         if n % 2:
+            slip_k.slip_rates(self.h, self.wall, window, *extent, ta, td, self.rate)
+            slip_k.slip_apply(self.h, self.scratch, self.wall, self.rate, window, *extent, ta, td, counts,
+                              (n - 1) % SETTLE_CHUNK)
             slip_k.copy_window(self.scratch, self.h, window, *extent)
 
     def settle(self, max_sweeps: int, window: np.ndarray | None = None) -> int:
@@ -154,62 +155,46 @@ class TaichiBackend:
                      taken)
         return taken.to_numpy()
 
-    def _particle_step(self, dt: ti.Ndarray, everything: bool = False) -> int:
-        c = self.config
-        part_k.advance(self.h, self.wall, self.parts, self.quanta, self.state, dt, c.particle_dt, c.cell_size,
-                       c.quantum, c.gravity, c.friction)
-        moving = self._per_env_i["moving"]
-        moving.fill(0)
-        part_k.deposit(self.h, self.parts, self.quanta, self.state, c.cell_size, int(everything), moving)
-        return moving
-
     def particles_to_rest(self) -> None:
         """Advance parcels until all have deposited; parcels still moving after PARTICLE_MAX_TIME deposit
         where they are."""
-        dt = self._per_env_f["dt"]
-        dt.fill(PARTICLE_CHECK_STEPS * self.config.particle_dt)
-        steps = math.ceil(PARTICLE_MAX_TIME / (PARTICLE_CHECK_STEPS * self.config.particle_dt))
-        for _ in range(steps):
-            if not self._particle_step(dt).to_numpy().any():
+        c = self.config
+        dt, moving = self._per_env_f["dt"], self._per_env_i["moving"]
+        dt.fill(PARTICLE_CHECK_STEPS * c.particle_dt)
+        args = (self.h, self.wall, self.parts, self.quanta, self.state, dt, c.particle_dt, c.cell_size, c.quantum,
+                c.gravity, c.friction)
+        for _ in range(math.ceil(PARTICLE_MAX_TIME / (PARTICLE_CHECK_STEPS * c.particle_dt))):
+            part_k.steps(*args, 0, moving)
+            if not moving.to_numpy().any():
                 return
-        self._particle_step(dt, everything=True)
+        part_k.steps(*args, 1, moving)
 
     # ---- the blade ---------------------------------------------------------------------------------------
     def drive(self, plan: LegPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Run the leg's sub-steps; returns the graded time, the quanta that changed place and the quanta
         spilled per env."""
         c, m = self.config, self.config.machine
-        elapsed, cut, spilled = self._per_env_f["elapsed"], self._total("moved"), self._total("spilled")
+        elapsed, spilled, changed = self._per_env_f["elapsed"], self._total("spilled"), self._total("c")
         elapsed.fill(0)
-        dt, floor = self._per_env_f["dt"], self._per_env_i["floor"]
-        wh, ww = plan.extent
-        blade_q = int(round(m.blade.height / c.quantum))
-        max_cut_q = int(round(m.max_cut_depth / c.quantum))
-        capacity = m.blade.j1265_capacity
+        if plan.substeps.shape[0] == 0:
+            return np.zeros(self.num_envs), np.zeros(self.num_envs, np.int64), np.zeros(self.num_envs, np.int64)
         half = m.blade.width / 2
         load_half = half + c.load_flank * m.blade.height / math.tan(c.repose_angle)
-        sweeps = c.slip_sweeps_per_substep
-        counts = self._counts
-        if plan.substeps.shape[0]:
-            slip_k.copy_window(self.h, self.before, plan.leg_window, *_extent(plan.leg_window))
+        ta, td = self.thresholds
+        floor = self._per_env_i["floor"]
+        geometry = (c.cell_size, half, load_half, front_length(c))
+        slip_k.copy_window(self.h, self.before, plan.leg_window, *_extent(plan.leg_window))
         for k in range(plan.substeps.shape[0]):
             blade, win = plan.substeps[k], plan.windows[k]
-            blade_k.edge_floor(self.h, blade, c.cell_size, max_cut_q, floor)
-            blade_k.cut(self.h, self.target, self.wall, blade, win, wh, ww, c.cell_size, half, load_half, front_length(c), floor,
-                        cut)
-            blade_k.carry_forward(self.h, self.wall, blade, c.cell_size, load_half, front_length(c), *self.thresholds,
-                                  c.carry_passes)
-            self._sweeps(sweeps, win, (wh, ww), counts)
-            blade_k.load_and_spill(self.h, self.target, blade, win, wh, ww, c.cell_size, c.quantum, half, load_half,
-                                   blade_q,
-                                   front_length(c), floor, c.quantum_volume, capacity, m.forward_speed,
-                                   m.loaded_speed, c.spill_speed, self.thresholds[0], self.parts, self.quanta, self.state, self.cursor,
-                                   dt, elapsed, spilled)
-            self._particle_step(dt)
-            slip_k.fill_mask(self.wall, win, wh, ww, 0)
-        changed = self._total("c")
-        if plan.substeps.shape[0]:
-            self.particles_to_rest()
-            self.settle(c.settle_sweeps_after_leg, plan.leg_window)
-            slip_k.abs_change(self.h, self.before, plan.leg_window, *_extent(plan.leg_window), changed)
+            blade_k.push(self.h, self.target, self.wall, blade, win, *plan.extent, *geometry,
+                         int(round(m.max_cut_depth / c.quantum)), ta, td, c.carry_passes, floor)
+            self._sweeps(c.slip_sweeps_per_substep, win, plan.extent, self._counts)
+            blade_k.spill(self.h, self.target, self.wall, blade, win, *plan.extent, c.cell_size, c.quantum, half,
+                          load_half, front_length(c), int(round(m.blade.height / c.quantum)), ta, c.quantum_volume,
+                          m.blade.j1265_capacity, m.forward_speed, m.loaded_speed, c.spill_speed, c.particle_dt,
+                          c.gravity, c.friction, self.parts, self.quanta, self.state, self.cursor, floor,
+                          self._per_env_f["dt"], elapsed, spilled, self._per_env_i["moving"])
+        self.particles_to_rest()
+        self.settle(c.settle_sweeps_after_leg, plan.leg_window)
+        slip_k.abs_change(self.h, self.before, plan.leg_window, *_extent(plan.leg_window), changed)
         return elapsed.to_numpy().astype(np.float64), changed.to_numpy() // 2, spilled.to_numpy()
