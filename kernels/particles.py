@@ -9,7 +9,7 @@ Slots are allocated by a serial scan per environment, so which parcel takes whic
 
 import taichi as ti
 
-from .types import FREE, MOVING, RESTING, Heights, Mask, ParticleInts, Particles, PerEnvF, PerEnvI, Table, Totals
+from .types import BLADE, FREE, MOVING, RESTING, Heights, Mask, ParticleInts, Particles, PerEnvF, PerEnvI, Table, Totals
 
 
 @ti.func
@@ -93,7 +93,7 @@ def advance_pass(h: ti.template(), wall: ti.template(), parts: ti.template(), qu
                         v = ti.math.vec3(vh.x, vh.y, 0.0)
                         p.x += v.x * step
                         p.y += v.y * step
-                        if speed <= brake and gx * gx + gy * gy <= mu * mu and wall[b, i, j] == 0:
+                        if speed <= brake and gx * gx + gy * gy <= mu * mu and wall[b, i, j] != BLADE:
                             resting = True
                     # The site's border stops a parcel.
                     if p.x < 0 or p.x > xmax:

@@ -19,9 +19,8 @@ from .types import BLADE, Counts, Heights, Mask, Rates, Windows
 
 
 @ti.func
-def _window_rows_cols(win: ti.template(), b, i, j):
-    """Neighbour rows and columns, clamped into the window, and whether each is inside it."""
-    i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
+def _clamped(i, j, i0, i1, j0, j1):
+    """Neighbour rows and columns clamped into the window [i0, i1) x [j0, j1), and whether each is inside."""
     rows = ti.Vector([ti.max(i - 1, i0), i, ti.min(i + 1, i1 - 1)])
     cols = ti.Vector([ti.max(j - 1, j0), j, ti.min(j + 1, j1 - 1)])
     row_in = ti.Vector([i - 1 >= i0, True, i + 1 < i1])
@@ -30,34 +29,79 @@ def _window_rows_cols(win: ti.template(), b, i, j):
 
 
 @ti.func
-def _excess(src: ti.template(), wall: ti.template(), b, i, j, ni, nj, thr, inside):
-    """e_an for a = (i, j), n = (ni, nj); 0 where n is outside the window, either is the blade, only one is
-    in the blade's load, or the slope is stable."""
-    e = src[b, i, j] - src[b, ni, nj] - thr
-    open_pair = inside and wall[b, i, j] == wall[b, ni, nj] and wall[b, i, j] != BLADE
-    return ti.max(e, 0) if open_pair else 0
+def _interior(i, j):
+    """The same for a cell whose 8 neighbours all lie in the window: no clamps and no flags, so that LLVM can
+    fold them away and the loop over a row's interior is straight-line code."""
+    return ti.Vector([i - 1, i, i + 1]), ti.Vector([j - 1, j, j + 1]), ti.Vector([True, True, True]), \
+        ti.Vector([True, True, True])
+
+
+@ti.func
+def _excess(src: ti.template(), wall: ti.template(), b, hc, wc, ni, nj, thr, inside):
+    """e_an of the centre (height hc, mask wc) over neighbour (ni, nj); 0 where the neighbour is outside the
+    window, either cell is the blade, only one is in the blade's load, or the slope is stable."""
+    open_pair = inside & (wc == wall[b, ni, nj]) & (wc != BLADE)
+    return ti.select(open_pair, ti.max(hc - src[b, ni, nj] - thr, 0), 0)
+
+
+@ti.func
+def _rate(src: ti.template(), wall: ti.template(), b, i, j, nb: ti.template(), thr_axis, thr_diag):
+    """r_a of cell (i, j) with neighbours ``nb`` = (rows, cols, row_in, col_in)."""
+    rows, cols, row_in, col_in = nb
+    hc, wc = src[b, i, j], wall[b, i, j]
+    largest = 0
+    total = 0
+    for di, dj in ti.static(ti.ndrange(3, 3)):
+        if ti.static(di != 1 or dj != 1):
+            thr = thr_diag if ti.static(di != 1 and dj != 1) else thr_axis
+            e = _excess(src, wall, b, hc, wc, rows[di], cols[dj], thr, row_in[di] & col_in[dj])
+            largest = ti.max(largest, e)
+            total += e
+    return ti.select(total > 0, 0.5 * largest / ti.max(total, 1), 0.0)
+
+
+@ti.func
+def _apply(src: ti.template(), wall: ti.template(), rate: ti.template(), b, i, j, nb: ti.template(), thr_axis,
+           thr_diag):
+    """(new height, quanta out) of cell (i, j) with neighbours ``nb``: both sides of every pair evaluate
+    floor(e * r) of the giving cell, so each transfer is counted once on each side."""
+    rows, cols, row_in, col_in = nb
+    hc, wc, r_c = src[b, i, j], wall[b, i, j], rate[b, i, j]
+    delta = 0
+    out_c = 0
+    for di, dj in ti.static(ti.ndrange(3, 3)):
+        if ti.static(di != 1 or dj != 1):
+            thr = thr_diag if ti.static(di != 1 and dj != 1) else thr_axis
+            ni, nj, inside = rows[di], cols[dj], row_in[di] & col_in[dj]
+            hn, wn = src[b, ni, nj], wall[b, ni, nj]
+            open_pair = inside & (wc == wn) & (wc != BLADE)
+            o = ti.cast(ti.floor(ti.select(open_pair, ti.max(hc - hn - thr, 0), 0) * r_c), ti.i32)
+            inflow = ti.cast(ti.floor(ti.select(open_pair, ti.max(hn - hc - thr, 0), 0) * rate[b, ni, nj]), ti.i32)
+            delta += inflow - o
+            out_c += o
+    return hc + delta, out_c
 
 
 @ti.func
 def rates_pass(src: ti.template(), wall: ti.template(), win: ti.template(), wh, ww, thr_axis, thr_diag,
                rate: ti.template()):
-    """Pass 1: the shedding rate r_a of every cell in each env's window."""
+    """Pass 1: the shedding rate r_a of every cell in each env's window. The window's first and last rows and
+    each row's first and last cells take the clamped path; the interior of a row is a loop of its own, free of
+    clamps and flags."""
     for b, ii in ti.ndrange(src.shape[0], wh):
-        i = win[b, 0] + ii
-        if i < win[b, 1]:
-            for jj in range(ww):
-                j = win[b, 2] + jj
-                if j < win[b, 3]:
-                    rows, cols, row_in, col_in = _window_rows_cols(win, b, i, j)
-                    largest = 0
-                    total = 0
-                    for di, dj in ti.static(ti.ndrange(3, 3)):
-                        if ti.static(di != 1 or dj != 1):
-                            thr = thr_diag if ti.static(di != 1 and dj != 1) else thr_axis
-                            e = _excess(src, wall, b, i, j, rows[di], cols[dj], thr, row_in[di] and col_in[dj])
-                            largest = ti.max(largest, e)
-                            total += e
-                    rate[b, i, j] = 0.5 * largest / total if total > 0 else 0.0
+        i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
+        i = i0 + ii
+        if i < i1:
+            jend = ti.min(j0 + ww, j1)
+            if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
+                rate[b, i, j0] = _rate(src, wall, b, i, j0, _clamped(i, j0, i0, i1, j0, j1), thr_axis, thr_diag)
+                for j in range(j0 + 1, jend - 1):
+                    rate[b, i, j] = _rate(src, wall, b, i, j, _interior(i, j), thr_axis, thr_diag)
+                last = jend - 1
+                rate[b, i, last] = _rate(src, wall, b, i, last, _clamped(i, last, i0, i1, j0, j1), thr_axis, thr_diag)
+            else:
+                for j in range(j0, jend):
+                    rate[b, i, j] = _rate(src, wall, b, i, j, _clamped(i, j, i0, i1, j0, j1), thr_axis, thr_diag)
 
 
 @ti.func
@@ -65,27 +109,28 @@ def apply_pass(src: ti.template(), dst: ti.template(), wall: ti.template(), rate
                wh, ww, thr_axis, thr_diag, moved: ti.template(), sweep):
     """Pass 2: dst = src + inflows - outflows over each env's window; adds the quanta moved to moved[b, sweep]."""
     for b, ii in ti.ndrange(src.shape[0], wh):
-        i = win[b, 0] + ii
-        if i < win[b, 1]:
+        i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
+        i = i0 + ii
+        if i < i1:
+            jend = ti.min(j0 + ww, j1)
             out_row = ti.i64(0)
-            for jj in range(ww):
-                j = win[b, 2] + jj
-                if j < win[b, 3]:
-                    rows, cols, row_in, col_in = _window_rows_cols(win, b, i, j)
-                    r_c = rate[b, i, j]
-                    delta = 0
-                    out_c = 0
-                    for di, dj in ti.static(ti.ndrange(3, 3)):
-                        if ti.static(di != 1 or dj != 1):
-                            thr = thr_diag if ti.static(di != 1 and dj != 1) else thr_axis
-                            ni, nj, inside = rows[di], cols[dj], row_in[di] and col_in[dj]
-                            o = ti.cast(ti.floor(_excess(src, wall, b, i, j, ni, nj, thr, inside) * r_c), ti.i32)
-                            inflow = ti.cast(
-                                ti.floor(_excess(src, wall, b, ni, nj, i, j, thr, inside) * rate[b, ni, nj]), ti.i32)
-                            delta += inflow - o
-                            out_c += o
-                    dst[b, i, j] = src[b, i, j] + delta
-                    out_row += out_c
+            if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
+                first, o = _apply(src, wall, rate, b, i, j0, _clamped(i, j0, i0, i1, j0, j1), thr_axis, thr_diag)
+                dst[b, i, j0] = first
+                out_row += o
+                for j in range(j0 + 1, jend - 1):
+                    mid, o2 = _apply(src, wall, rate, b, i, j, _interior(i, j), thr_axis, thr_diag)
+                    dst[b, i, j] = mid
+                    out_row += o2
+                last = jend - 1
+                end, o3 = _apply(src, wall, rate, b, i, last, _clamped(i, last, i0, i1, j0, j1), thr_axis, thr_diag)
+                dst[b, i, last] = end
+                out_row += o3
+            else:
+                for j in range(j0, jend):
+                    edge, o4 = _apply(src, wall, rate, b, i, j, _clamped(i, j, i0, i1, j0, j1), thr_axis, thr_diag)
+                    dst[b, i, j] = edge
+                    out_row += o4
             if out_row != 0:
                 ti.atomic_add(moved[b, sweep], out_row)
 
@@ -133,11 +178,6 @@ def fill_pass(mask: ti.template(), win: ti.template(), wh, ww, value):
                 j = win[b, 2] + jj
                 if j < win[b, 3]:
                     mask[b, i, j] = ti.cast(value, ti.u8)
-
-
-@ti.kernel
-def fill_mask(mask: Mask, win: Windows, wh: ti.i32, ww: ti.i32, value: ti.i32):
-    fill_pass(mask, win, wh, ww, value)
 
 
 @ti.kernel
