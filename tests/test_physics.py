@@ -97,3 +97,20 @@ def test_push_leaves_windrows_beyond_blade_ends(long_push):
         assert outside.max(axis=0).mean() > layer + 0.05  # a ridge above the layer all along
     graded = h[centre_row - end + 2: centre_row + end - 1, int(3.0 / dx): int(4.0 / dx)]
     assert np.median(graded) < 0.5 * layer  # before capacity the blade cut down to grade
+
+
+def test_dumper_drop_lands_as_a_cone_at_repose():
+    cfg = SimConfig(shape=(81, 81), cell_size=0.01, repose_angle_deg=32.0)
+    sim = SoilSim(cfg, arch="cpu")
+    volume = 2e-3  # a cone of 0.145 m radius at 32 deg
+    added = sim.drop(0.4, 0.4, volume, height=0.3, radius=0.02, parcels=64, seed=3)
+    assert added[0] == pytest.approx(volume, abs=cfg.quantum_volume)
+    assert sim.get_state()["particle_quanta"].sum() == 0  # every parcel has landed
+    sim.settle(max_sweeps=20_000)
+    h = sim.heights()[0]
+    ys, xs = np.mgrid[: cfg.shape[0], : cfg.shape[1]]
+    centre = ((xs + 0.5) * h).sum() / h.sum() * cfg.cell_size, ((ys + 0.5) * h).sum() / h.sum() * cfg.cell_size
+    assert centre == pytest.approx((0.4, 0.4), abs=cfg.cell_size)
+    peak = np.unravel_index(np.argmax(h), h.shape)
+    assert flank_slope_deg(h[peak[0], peak[1]:], cfg.cell_size) == pytest.approx(32.0, abs=1.5)
+    assert flank_slope_deg(h[peak[0]:, peak[1]], cfg.cell_size) == pytest.approx(32.0, abs=1.5)
