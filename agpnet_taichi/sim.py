@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import SimConfig
+from .kernels import STORAGES
 from .kernels.runtime import ARCHS
 from .legs import plan_leg
 from .piles import pile_stamps
@@ -37,11 +38,14 @@ class SoilSim:
     """Height-field soil with blade push and particle spillage, batched over ``num_envs`` environments.
 
     ``backend="taichi"`` runs the high-fidelity kernels on ``arch`` ("auto" picks cuda, vulkan or metal when
-    present, else cpu); ``backend="light"`` is the paper's lightweight numpy model.
+    present, else cpu); ``backend="light"`` is the paper's lightweight numpy model. ``storage`` (Taichi only)
+    holds the height grids as "ndarray" (kernels compiled once per process, and cached across processes) or
+    "fields" (faster slippage, but every new simulator compiles its kernels anew, about 5 s on two cores: for
+    long runs). Both give bit-identical results.
     """
 
     def __init__(self, config: SimConfig | None = None, num_envs: int = 1, backend: str = "taichi",
-                 arch: str = "auto", cpu_threads: int | None = None):
+                 arch: str = "auto", cpu_threads: int | None = None, storage: str = "ndarray"):
         config = SimConfig() if config is None else config
         if not isinstance(config, SimConfig):
             raise ValueError(f"config must be a SimConfig, got {type(config).__name__}")
@@ -51,12 +55,14 @@ class SoilSim:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if arch not in ARCHS:
             raise ValueError(f"arch must be one of {ARCHS}, got {arch!r}")
+        if storage not in STORAGES:
+            raise ValueError(f"storage must be one of {STORAGES}, got {storage!r}")
         self.config = config
         self.num_envs = num_envs
         if backend == "taichi":
             from .backends.taichi_backend import TaichiBackend
 
-            self._impl = TaichiBackend(config, num_envs, arch, cpu_threads)
+            self._impl = TaichiBackend(config, num_envs, arch, cpu_threads, storage)
         else:
             from .backends.light import LightBackend
 

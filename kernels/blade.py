@@ -6,11 +6,14 @@ the unit heading, the distance advanced in this sub-step, the machine's referenc
 whether the blade grades in this sub-step. Lateral unit vector l = (-fy, fx).
 """
 
+import functools
+from types import SimpleNamespace
+
 import taichi as ti
 
 from .particles import advance_pass, alloc_slot, deposit_pass, emit
 from .slippage import fill_pass
-from .types import BLADE, LOAD, Heights, Mask, ParticleInts, Particles, PerEnvF, PerEnvI, Table, Totals, Windows
+from .types import BLADE, GRIDS, LOAD, ParticleInts, Particles, PerEnvF, PerEnvI, Table, Totals, Windows
 
 WALL_DEPTH = 1.5
 """Thickness of the blade wall behind the edge, in cells: enough to block 8-neighbour flow at any angle."""
@@ -169,30 +172,41 @@ def carry_forward_pass(h: ti.template(), wall: ti.template(), blade: ti.template
                         break
 
 
-@ti.kernel
-def push(h: Heights, target: Heights, wall: Mask, blade: Table, win: Windows, wh: ti.i32, ww: ti.i32, dx: ti.f32,
-         half_width: ti.f32, load_half_width: ti.f32, front_length: ti.f32, max_cut_q: ti.i32, thr_axis: ti.i32,
-         thr_diag: ti.i32, carry_passes: ti.i32, floor_q: PerEnvI):
-    """A sub-step's first half: the edge height, the cut, and the load carried forward."""
-    edge_floor_pass(h, blade, dx, max_cut_q, floor_q)
-    cut_pass(h, target, wall, blade, win, wh, ww, dx, half_width, load_half_width, front_length, floor_q)
-    carry_forward_pass(h, wall, blade, dx, load_half_width, front_length, thr_axis, thr_diag, carry_passes)
+@functools.cache
+def build(storage: str) -> SimpleNamespace:
+    """This module's kernels for the state arrays of ``storage`` ("ndarray" or "fields", see types.GRIDS)."""
+    g = GRIDS[storage]
+
+    @ti.kernel
+    def push(h: g.i32, target: g.i32, wall: g.u8, blade: Table, win: Windows, wh: ti.i32, ww: ti.i32, dx: ti.f32,
+             half_width: ti.f32, load_half_width: ti.f32, front_length: ti.f32, max_cut_q: ti.i32, thr_axis: ti.i32,
+             thr_diag: ti.i32, carry_passes: ti.i32, floor_q: PerEnvI):
+        """A sub-step's first half: the edge height, the cut, and the load carried forward."""
+        edge_floor_pass(h, blade, dx, max_cut_q, floor_q)
+        cut_pass(h, target, wall, blade, win, wh, ww, dx, half_width, load_half_width, front_length, floor_q)
+        carry_forward_pass(h, wall, blade, dx, load_half_width, front_length, thr_axis, thr_diag, carry_passes)
+
+    @ti.kernel
+    def spill(h: g.i32, target: g.i32, wall: g.u8, blade: Table, win: Windows, wh: ti.i32, ww: ti.i32, dx: ti.f32,
+              q: ti.f32, half_width: ti.f32, load_half_width: ti.f32, front_length: ti.f32, blade_q: ti.i32,
+              thr_axis: ti.i32, cell_volume: ti.f32, capacity: ti.f32, empty_speed: ti.f32, loaded_speed: ti.f32,
+              spill_speed: ti.f32, particle_dt: ti.f32, gravity: ti.f32, friction: ti.f32, parts: Particles,
+              quanta: ParticleInts, state: ParticleInts, cursor: PerEnvI, floor_q: PerEnvI, dt: PerEnvF,
+              elapsed: PerEnvF, spilled: Totals, moving: PerEnvI):
+        """A sub-step's second half, after the slippage sweeps: load, speed and spill; the particles move and
+        land; the blade's mask is cleared."""
+        for b in range(moving.shape[0]):
+            moving[b] = 0
+        load_and_spill_pass(h, target, blade, win, wh, ww, dx, q, half_width, load_half_width, blade_q, front_length,
+                            floor_q, cell_volume, capacity, empty_speed, loaded_speed, spill_speed, thr_axis, parts,
+                            quanta, state, cursor, dt, elapsed, spilled)
+        advance_pass(h, wall, parts, quanta, state, dt, particle_dt, dx, q, gravity, friction)
+        deposit_pass(h, parts, quanta, state, dx, 0, moving)
+        fill_pass(wall, win, wh, ww, 0)
+
+    return SimpleNamespace(push=push, spill=spill)
 
 
-@ti.kernel
-def spill(h: Heights, target: Heights, wall: Mask, blade: Table, win: Windows, wh: ti.i32, ww: ti.i32, dx: ti.f32,
-          q: ti.f32, half_width: ti.f32, load_half_width: ti.f32, front_length: ti.f32, blade_q: ti.i32,
-          thr_axis: ti.i32, cell_volume: ti.f32, capacity: ti.f32, empty_speed: ti.f32, loaded_speed: ti.f32,
-          spill_speed: ti.f32, particle_dt: ti.f32, gravity: ti.f32, friction: ti.f32, parts: Particles,
-          quanta: ParticleInts, state: ParticleInts, cursor: PerEnvI, floor_q: PerEnvI, dt: PerEnvF,
-          elapsed: PerEnvF, spilled: Totals, moving: PerEnvI):
-    """A sub-step's second half, after the slippage sweeps: load, speed and spill; the particles move and
-    land; the blade's mask is cleared."""
-    for b in range(moving.shape[0]):
-        moving[b] = 0
-    load_and_spill_pass(h, target, blade, win, wh, ww, dx, q, half_width, load_half_width, blade_q, front_length,
-                        floor_q, cell_volume, capacity, empty_speed, loaded_speed, spill_speed, thr_axis, parts,
-                        quanta, state, cursor, dt, elapsed, spilled)
-    advance_pass(h, wall, parts, quanta, state, dt, particle_dt, dx, q, gravity, friction)
-    deposit_pass(h, parts, quanta, state, dx, 0, moving)
-    fill_pass(wall, win, wh, ww, 0)
+_ND = build("ndarray")
+push = _ND.push
+spill = _ND.spill

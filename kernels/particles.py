@@ -7,9 +7,12 @@ second kernel of integer atomics, so the result is independent of thread order a
 Slots are allocated by a serial scan per environment, so which parcel takes which slot is deterministic too.
 """
 
+import functools
+from types import SimpleNamespace
+
 import taichi as ti
 
-from .types import BLADE, FREE, MOVING, RESTING, Heights, Mask, ParticleInts, Particles, PerEnvF, PerEnvI, Table, Totals
+from .types import BLADE, FREE, GRIDS, MOVING, RESTING, ParticleInts, Particles, PerEnvF, PerEnvI, Table, Totals
 
 
 @ti.func
@@ -36,22 +39,6 @@ def emit(parts: ti.template(), quanta: ti.template(), state: ti.template(), b: t
         parts[b, slot, 3 + c] = vel[c]
     quanta[b, slot] = amount
     state[b, slot] = MOVING
-
-
-@ti.kernel
-def spawn(parts: Particles, quanta: ParticleInts, state: ParticleInts, cursor: PerEnvI,
-          new: Table, new_env: ParticleInts, new_quanta: ParticleInts, taken: Totals):
-    """Add parcels ``new[k] = (x, y, z, vx, vy, vz)`` carrying ``new_quanta[0, k]`` quanta to env
-    ``new_env[0, k]``; ``taken[b]`` receives the quanta that found a slot (a full env refuses the rest)."""
-    for b in range(parts.shape[0]):
-        for k in range(new.shape[0]):
-            if new_env[0, k] == b:
-                slot = alloc_slot(state, cursor, b)
-                if slot >= 0:
-                    emit(parts, quanta, state, b, slot,
-                         ti.math.vec3(new[k, 0], new[k, 1], new[k, 2]),
-                         ti.math.vec3(new[k, 3], new[k, 4], new[k, 5]), new_quanta[0, k])
-                    taken[b] += new_quanta[0, k]
 
 
 @ti.func
@@ -130,18 +117,44 @@ def deposit_pass(h: ti.template(), parts: ti.template(), quanta: ti.template(), 
             ti.atomic_add(moving[b], 1)
 
 
-@ti.kernel
-def steps(h: Heights, wall: Mask, parts: Particles, quanta: ParticleInts, state: ParticleInts, dt: PerEnvF,
-          dt_max: ti.f32, dx: ti.f32, q: ti.f32, g: ti.f32, mu: ti.f32, everything: ti.i32, moving: PerEnvI):
-    """Advance every parcel by dt[b], deposit those at rest (all of them if ``everything``) and count in
-    ``moving`` (zeroed here) those still moving."""
-    for b in range(moving.shape[0]):
-        moving[b] = 0
-    advance_pass(h, wall, parts, quanta, state, dt, dt_max, dx, q, g, mu)
-    deposit_pass(h, parts, quanta, state, dx, everything, moving)
+@functools.cache
+def build(storage: str) -> SimpleNamespace:
+    """This module's kernels for the state arrays of ``storage`` ("ndarray" or "fields", see types.GRIDS)."""
+    g = GRIDS[storage]
+
+    @ti.kernel
+    def steps(h: g.i32, wall: g.u8, parts: Particles, quanta: ParticleInts, state: ParticleInts, dt: PerEnvF,
+              dt_max: ti.f32, dx: ti.f32, q: ti.f32, g: ti.f32, mu: ti.f32, everything: ti.i32, moving: PerEnvI):
+        """Advance every parcel by dt[b], deposit those at rest (all of them if ``everything``) and count in
+        ``moving`` (zeroed here) those still moving."""
+        for b in range(moving.shape[0]):
+            moving[b] = 0
+        advance_pass(h, wall, parts, quanta, state, dt, dt_max, dx, q, g, mu)
+        deposit_pass(h, parts, quanta, state, dx, everything, moving)
+
+    return SimpleNamespace(steps=steps)
+
+
+steps = build("ndarray").steps
 
 
 @ti.kernel
 def carried(quanta: ParticleInts, out: Totals):
     for b, k in ti.ndrange(quanta.shape[0], quanta.shape[1]):
         ti.atomic_add(out[b], ti.cast(quanta[b, k], ti.i64))
+
+
+@ti.kernel
+def spawn(parts: Particles, quanta: ParticleInts, state: ParticleInts, cursor: PerEnvI,
+          new: Table, new_env: ParticleInts, new_quanta: ParticleInts, taken: Totals):
+    """Add parcels ``new[k] = (x, y, z, vx, vy, vz)`` carrying ``new_quanta[0, k]`` quanta to env
+    ``new_env[0, k]``; ``taken[b]`` receives the quanta that found a slot (a full env refuses the rest)."""
+    for b in range(parts.shape[0]):
+        for k in range(new.shape[0]):
+            if new_env[0, k] == b:
+                slot = alloc_slot(state, cursor, b)
+                if slot >= 0:
+                    emit(parts, quanta, state, b, slot,
+                         ti.math.vec3(new[k, 0], new[k, 1], new[k, 2]),
+                         ti.math.vec3(new[k, 3], new[k, 4], new[k, 5]), new_quanta[0, k])
+                    taken[b] += new_quanta[0, k]

@@ -13,9 +13,12 @@ only the cells near the blade are swept. The blade's cells take part in no flow,
 of the load it carries (which loses soil past the blade's ends as particles instead).
 """
 
+import functools
+from types import SimpleNamespace
+
 import taichi as ti
 
-from .types import BLADE, Counts, Heights, Mask, Rates, Windows
+from .types import BLADE, GRIDS, Counts, Totals, Windows
 
 
 @ti.func
@@ -135,40 +138,6 @@ def apply_pass(src: ti.template(), dst: ti.template(), wall: ti.template(), rate
                 ti.atomic_add(moved[b, sweep], out_row)
 
 
-@ti.kernel
-def slip_rates(src: Heights, wall: Mask, win: Windows, wh: ti.i32, ww: ti.i32, thr_axis: ti.i32,
-               thr_diag: ti.i32, rate: Rates):
-    rates_pass(src, wall, win, wh, ww, thr_axis, thr_diag, rate)
-
-
-@ti.kernel
-def slip_apply(src: Heights, dst: Heights, wall: Mask, rate: Rates, win: Windows, wh: ti.i32, ww: ti.i32,
-               thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, sweep: ti.i32):
-    apply_pass(src, dst, wall, rate, win, wh, ww, thr_axis, thr_diag, moved, sweep)
-
-
-@ti.kernel
-def slip_pair(h: Heights, scratch: Heights, wall: Mask, rate: Rates, win: Windows, wh: ti.i32, ww: ti.i32,
-              thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, first: ti.i32):
-    """Two sweeps in one launch, h -> scratch -> h; their transfers are counted in moved[b, first (+ 1)].
-    (More sweeps per kernel would save launches but Taichi's compile time grows steeply with kernel size.)"""
-    rates_pass(h, wall, win, wh, ww, thr_axis, thr_diag, rate)
-    apply_pass(h, scratch, wall, rate, win, wh, ww, thr_axis, thr_diag, moved, first)
-    rates_pass(scratch, wall, win, wh, ww, thr_axis, thr_diag, rate)
-    apply_pass(scratch, h, wall, rate, win, wh, ww, thr_axis, thr_diag, moved, first + 1)
-
-
-@ti.kernel
-def copy_window(src: Heights, dst: Heights, win: Windows, wh: ti.i32, ww: ti.i32):
-    for b, ii in ti.ndrange(src.shape[0], wh):
-        i = win[b, 0] + ii
-        if i < win[b, 1]:
-            for jj in range(ww):
-                j = win[b, 2] + jj
-                if j < win[b, 3]:
-                    dst[b, i, j] = src[b, i, j]
-
-
 @ti.func
 def fill_pass(mask: ti.template(), win: ti.template(), wh, ww, value):
     for b, ii in ti.ndrange(mask.shape[0], wh):
@@ -180,16 +149,60 @@ def fill_pass(mask: ti.template(), win: ti.template(), wh, ww, value):
                     mask[b, i, j] = ti.cast(value, ti.u8)
 
 
-@ti.kernel
-def abs_change(a: Heights, b_: Heights, win: Windows, wh: ti.i32, ww: ti.i32, out: ti.types.ndarray(dtype=ti.i64,
-                                                                                                     ndim=1)):
-    """Sum of |a - b| over each env's window (twice the volume that changed place)."""
-    for b, ii in ti.ndrange(a.shape[0], wh):
-        i = win[b, 0] + ii
-        if i < win[b, 1]:
-            row = ti.i64(0)
-            for jj in range(ww):
-                j = win[b, 2] + jj
-                if j < win[b, 3]:
-                    row += ti.abs(a[b, i, j] - b_[b, i, j])
-            ti.atomic_add(out[b], row)
+@functools.cache
+def build(storage: str) -> SimpleNamespace:
+    """This module's kernels for the state arrays of ``storage`` ("ndarray" or "fields", see types.GRIDS)."""
+    g = GRIDS[storage]
+
+    @ti.kernel
+    def slip_rates(src: g.i32, wall: g.u8, win: Windows, wh: ti.i32, ww: ti.i32, thr_axis: ti.i32,
+                   thr_diag: ti.i32, rate: g.f32):
+        rates_pass(src, wall, win, wh, ww, thr_axis, thr_diag, rate)
+
+    @ti.kernel
+    def slip_apply(src: g.i32, dst: g.i32, wall: g.u8, rate: g.f32, win: Windows, wh: ti.i32, ww: ti.i32,
+                   thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, sweep: ti.i32):
+        apply_pass(src, dst, wall, rate, win, wh, ww, thr_axis, thr_diag, moved, sweep)
+
+    @ti.kernel
+    def slip_pair(h: g.i32, scratch: g.i32, wall: g.u8, rate: g.f32, win: Windows, wh: ti.i32, ww: ti.i32,
+                  thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, first: ti.i32):
+        """Two sweeps in one launch, h -> scratch -> h; their transfers are counted in moved[b, first (+ 1)].
+        (More sweeps per kernel would save launches but Taichi's compile time grows steeply with kernel size.)"""
+        rates_pass(h, wall, win, wh, ww, thr_axis, thr_diag, rate)
+        apply_pass(h, scratch, wall, rate, win, wh, ww, thr_axis, thr_diag, moved, first)
+        rates_pass(scratch, wall, win, wh, ww, thr_axis, thr_diag, rate)
+        apply_pass(scratch, h, wall, rate, win, wh, ww, thr_axis, thr_diag, moved, first + 1)
+
+    @ti.kernel
+    def copy_window(src: g.i32, dst: g.i32, win: Windows, wh: ti.i32, ww: ti.i32):
+        for b, ii in ti.ndrange(src.shape[0], wh):
+            i = win[b, 0] + ii
+            if i < win[b, 1]:
+                for jj in range(ww):
+                    j = win[b, 2] + jj
+                    if j < win[b, 3]:
+                        dst[b, i, j] = src[b, i, j]
+
+    @ti.kernel
+    def abs_change(a: g.i32, b_: g.i32, win: Windows, wh: ti.i32, ww: ti.i32, out: Totals):
+        """Sum of |a - b| over each env's window (twice the volume that changed place)."""
+        for b, ii in ti.ndrange(a.shape[0], wh):
+            i = win[b, 0] + ii
+            if i < win[b, 1]:
+                row = ti.i64(0)
+                for jj in range(ww):
+                    j = win[b, 2] + jj
+                    if j < win[b, 3]:
+                        row += ti.abs(a[b, i, j] - b_[b, i, j])
+                ti.atomic_add(out[b], row)
+
+    return SimpleNamespace(slip_rates=slip_rates, slip_apply=slip_apply, slip_pair=slip_pair, copy_window=copy_window, abs_change=abs_change)
+
+
+_ND = build("ndarray")
+slip_rates = _ND.slip_rates
+slip_apply = _ND.slip_apply
+slip_pair = _ND.slip_pair
+copy_window = _ND.copy_window
+abs_change = _ND.abs_change

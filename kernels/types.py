@@ -2,9 +2,18 @@
 
 import taichi as ti
 
+from types import SimpleNamespace
+
 Heights = ti.types.ndarray(dtype=ti.i32, ndim=3)
-Mask = ti.types.ndarray(dtype=ti.u8, ndim=3)
-Rates = ti.types.ndarray(dtype=ti.f32, ndim=3)
+"""An int32 (B, H, W) array passed per call (a numpy array)."""
+GRIDS = {
+    "ndarray": SimpleNamespace(i32=Heights, u8=ti.types.ndarray(dtype=ti.u8, ndim=3),
+                               f32=ti.types.ndarray(dtype=ti.f32, ndim=3)),
+    "fields": SimpleNamespace(i32=ti.template(), u8=ti.template(), f32=ti.template()),
+}
+"""Annotations of the simulator's (B, H, W) state arrays per storage. ndarrays are generic: one compiled kernel
+serves every simulator. Fields give shapes known at compile time, so LLVM vectorizes the slippage's interior
+loop, but every simulator's fields compile the kernels anew (template arguments)."""
 Windows = ti.types.ndarray(dtype=ti.i32, ndim=2)
 """(B, 4) per-env cell windows [i0, i1, j0, j1), half-open; kernels loop over a common (wh, ww) extent."""
 Counts = ti.types.ndarray(dtype=ti.i64, ndim=2)

@@ -106,3 +106,19 @@ def test_same_sequence_same_heights_in_process():
         sim.drive([0.05, 0.3, 0.0], [0.45, 0.3, 0.0])
         results.append(hashlib.sha256(sim.heights().tobytes()).hexdigest())
     assert results[0] == results[1]
+
+
+def test_fields_storage_is_bit_identical_to_ndarrays():
+    """The two storages run the same kernels on differently held grids: the same sequence, the same bits."""
+    digests = []
+    for storage in ("ndarray", "fields"):
+        sim = SoilSim(CFG, num_envs=2, arch="cpu", storage=storage)
+        sim.set_heights(np.full(CFG.shape, 0.01))
+        sim.deposit_piles([[0.3, 0.3], [0.2, 0.4]], np.eye(2) * 0.003, [2e-3, 1e-3], envs=[0, 1])
+        sim.drop(0.2, 0.2, 5e-4, height=0.1)
+        leg = sim.drive([[0.05, 0.3, 0.0], [0.1, 0.1, 0.6]], [[0.45, 0.3, 0.0], [0.4, 0.3, 0.6]])
+        sim.settle(200)
+        figures = np.concatenate([leg.duration, leg.moved_volume, leg.spilled_volume, sim.volume_above(),
+                                  sim.mean_height_above(), sim.max_slope()])
+        digests.append(hashlib.sha256(sim.heights().tobytes() + figures.tobytes()).hexdigest())
+    assert digests[0] == digests[1]

@@ -7,11 +7,9 @@ import math
 import numpy as np
 import taichi as ti
 
-from agpnet_taichi.kernels import blade as blade_k
-from agpnet_taichi.kernels import particles as part_k
-from agpnet_taichi.kernels import reductions as red_k
-from agpnet_taichi.kernels import runtime
-from agpnet_taichi.kernels import slippage as slip_k
+import weakref
+
+from agpnet_taichi.kernels import kernel_set, runtime
 
 from ..config import SimConfig
 from ..legs import LegPlan, front_length
@@ -33,30 +31,45 @@ def _extent(window: np.ndarray) -> tuple[int, int]:
 class TaichiBackend:
     name = "taichi"
 
-    def __init__(self, config: SimConfig, num_envs: int, arch: str = "auto", cpu_threads: int | None = None):
+    def __init__(self, config: SimConfig, num_envs: int, arch: str = "auto", cpu_threads: int | None = None,
+                 storage: str = "ndarray"):
         self.arch = runtime.init(arch, cpu_threads)
+        self.k = kernel_set(storage)
+        self.storage = storage
         self.config = config
         b, (nrow, ncol), n = num_envs, config.shape, config.particle_capacity
         self.num_envs = b
-        self.h = ti.ndarray(ti.i32, (b, nrow, ncol))
-        self.scratch = ti.ndarray(ti.i32, (b, nrow, ncol))
-        self.target = ti.ndarray(ti.i32, (b, nrow, ncol))
-        self.before = ti.ndarray(ti.i32, (b, nrow, ncol))
-        self.rate = ti.ndarray(ti.f32, (b, nrow, ncol))
-        self.wall = ti.ndarray(ti.u8, (b, nrow, ncol))
+        grids = self._grids(storage, (b, nrow, ncol), {"h": ti.i32, "scratch": ti.i32, "target": ti.i32,
+                                                       "before": ti.i32, "aux": ti.i32, "rate": ti.f32,
+                                                       "wall": ti.u8})
+        self.h, self.scratch, self.target, self.before, self.aux = (grids[k] for k in
+                                                                    ("h", "scratch", "target", "before", "aux"))
+        self.rate, self.wall = grids["rate"], grids["wall"]
         self.parts = ti.ndarray(ti.f32, (b, n, 6))
         self.quanta = ti.ndarray(ti.i32, (b, n))
         self.state = ti.ndarray(ti.i32, (b, n))
         self.cursor = ti.ndarray(ti.i32, (b,))
         self._per_env_i = {k: ti.ndarray(ti.i32, (b,)) for k in ("floor", "moving")}
         self._per_env_f = {k: ti.ndarray(ti.f32, (b,)) for k in ("dt", "elapsed")}
-        self._totals = {k: ti.ndarray(ti.i64, (b,)) for k in ("moved", "spilled", "a", "c")}
+        self._totals = {k: ti.ndarray(ti.i64, (b,)) for k in ("spilled", "a", "c")}
         self._counts = ti.ndarray(ti.i64, (b, SETTLE_CHUNK))
         self._slope = ti.ndarray(ti.f32, (b, 1))
         self.full_window = np.tile(np.array([0, nrow, 0, ncol], np.int32), (b, 1))
-        for arr in (self.h, self.scratch, self.target, self.wall, self.parts, self.quanta, self.state, self.cursor):
+        for arr in (*grids.values(), self.parts, self.quanta, self.state, self.cursor):
             arr.fill(0)
         self.thresholds = config.repose_thresholds()
+
+    def _grids(self, storage: str, shape: tuple[int, int, int], dtypes: dict) -> dict:
+        """The (B, H, W) state arrays: ndarrays, or fields in an SNode tree of their own that is freed with
+        this backend."""
+        if storage == "ndarray":
+            return {name: ti.ndarray(dtype, shape) for name, dtype in dtypes.items()}
+        builder = ti.FieldsBuilder()
+        fields = {name: ti.field(dtype) for name, dtype in dtypes.items()}
+        for f in fields.values():
+            builder.dense(ti.ijk, shape).place(f)
+        weakref.finalize(self, builder.finalize().destroy)
+        return fields
 
     # ---- state -------------------------------------------------------------------------------------------
     def set_quanta(self, q: np.ndarray) -> None:
@@ -91,7 +104,7 @@ class TaichiBackend:
         for k, (s, b) in enumerate(zip(stamps, envs)):
             block[k, : s.quanta.shape[0], : s.quanta.shape[1]] = s.quanta
             place[k] = (b, s.row, s.col, *s.quanta.shape)
-        red_k.add_stamps(self.h, block, place)
+        self.k.add_stamps(self.h, block, place)
 
     # ---- reductions --------------------------------------------------------------------------------------
     def _total(self, key: str) -> ti.Ndarray:
@@ -101,22 +114,23 @@ class TaichiBackend:
 
     def sum_quanta(self) -> np.ndarray:
         out = self._total("a")
-        red_k.sum_quanta(self.h, out)
+        self.k.sum_quanta(self.h, out)
         return out.to_numpy()
 
     def particle_quanta(self) -> np.ndarray:
         out = self._total("a")
-        part_k.carried(self.quanta, out)
+        self.k.carried(self.quanta, out)
         return out.to_numpy()
 
     def sum_above(self, target_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         total, cells = self._total("a"), self._total("c")
-        red_k.sum_above(self.h, np.ascontiguousarray(target_q, np.int32), total, cells)
+        self.aux.from_numpy(np.ascontiguousarray(target_q, np.int32))
+        self.k.sum_above(self.h, self.aux, total, cells)
         return total.to_numpy(), cells.to_numpy()
 
     def max_slope(self) -> np.ndarray:
         self._slope.fill(0)
-        red_k.max_slope(self.h, self._slope)
+        self.k.max_slope(self.h, self._slope)
         return self._slope.to_numpy()[:, 0]
 
     # ---- slippage ----------------------------------------------------------------------------------------
@@ -125,13 +139,13 @@ class TaichiBackend:
         transfers are counted in counts[:, k % SETTLE_CHUNK]."""
         ta, td = self.thresholds
         for k in range(0, n - 1, 2):
-            slip_k.slip_pair(self.h, self.scratch, self.wall, self.rate, window, *extent, ta, td, counts,
+            self.k.slip_pair(self.h, self.scratch, self.wall, self.rate, window, *extent, ta, td, counts,
                              k % SETTLE_CHUNK)
         if n % 2:
-            slip_k.slip_rates(self.h, self.wall, window, *extent, ta, td, self.rate)
-            slip_k.slip_apply(self.h, self.scratch, self.wall, self.rate, window, *extent, ta, td, counts,
+            self.k.slip_rates(self.h, self.wall, window, *extent, ta, td, self.rate)
+            self.k.slip_apply(self.h, self.scratch, self.wall, self.rate, window, *extent, ta, td, counts,
                               (n - 1) % SETTLE_CHUNK)
-            slip_k.copy_window(self.scratch, self.h, window, *extent)
+            self.k.copy_window(self.scratch, self.h, window, *extent)
 
     def settle(self, max_sweeps: int, window: np.ndarray | None = None) -> int:
         window = self.full_window if window is None else window
@@ -150,7 +164,7 @@ class TaichiBackend:
     # ---- particles ---------------------------------------------------------------------------------------
     def spawn(self, parcels: np.ndarray, envs: np.ndarray, quanta: np.ndarray) -> np.ndarray:
         taken = self._total("a")
-        part_k.spawn(self.parts, self.quanta, self.state, self.cursor, np.ascontiguousarray(parcels, np.float32),
+        self.k.spawn(self.parts, self.quanta, self.state, self.cursor, np.ascontiguousarray(parcels, np.float32),
                      np.ascontiguousarray(envs[None], np.int32), np.ascontiguousarray(quanta[None], np.int32),
                      taken)
         return taken.to_numpy()
@@ -164,10 +178,10 @@ class TaichiBackend:
         args = (self.h, self.wall, self.parts, self.quanta, self.state, dt, c.particle_dt, c.cell_size, c.quantum,
                 c.gravity, c.friction)
         for _ in range(math.ceil(PARTICLE_MAX_TIME / (PARTICLE_CHECK_STEPS * c.particle_dt))):
-            part_k.steps(*args, 0, moving)
+            self.k.steps(*args, 0, moving)
             if not moving.to_numpy().any():
                 return
-        part_k.steps(*args, 1, moving)
+        self.k.steps(*args, 1, moving)
 
     # ---- the blade ---------------------------------------------------------------------------------------
     def drive(self, plan: LegPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -183,18 +197,18 @@ class TaichiBackend:
         ta, td = self.thresholds
         floor = self._per_env_i["floor"]
         geometry = (c.cell_size, half, load_half, front_length(c))
-        slip_k.copy_window(self.h, self.before, plan.leg_window, *_extent(plan.leg_window))
+        self.k.copy_window(self.h, self.before, plan.leg_window, *_extent(plan.leg_window))
         for k in range(plan.substeps.shape[0]):
             blade, win = plan.substeps[k], plan.windows[k]
-            blade_k.push(self.h, self.target, self.wall, blade, win, *plan.extent, *geometry,
+            self.k.push(self.h, self.target, self.wall, blade, win, *plan.extent, *geometry,
                          int(round(m.max_cut_depth / c.quantum)), ta, td, c.carry_passes, floor)
             self._sweeps(c.slip_sweeps_per_substep, win, plan.extent, self._counts)
-            blade_k.spill(self.h, self.target, self.wall, blade, win, *plan.extent, c.cell_size, c.quantum, half,
+            self.k.spill(self.h, self.target, self.wall, blade, win, *plan.extent, c.cell_size, c.quantum, half,
                           load_half, front_length(c), int(round(m.blade.height / c.quantum)), ta, c.quantum_volume,
                           m.blade.j1265_capacity, m.forward_speed, m.loaded_speed, c.spill_speed, c.particle_dt,
                           c.gravity, c.friction, self.parts, self.quanta, self.state, self.cursor, floor,
                           self._per_env_f["dt"], elapsed, spilled, self._per_env_i["moving"])
         self.particles_to_rest()
         self.settle(c.settle_sweeps_after_leg, plan.leg_window)
-        slip_k.abs_change(self.h, self.before, plan.leg_window, *_extent(plan.leg_window), changed)
+        self.k.abs_change(self.h, self.before, plan.leg_window, *_extent(plan.leg_window), changed)
         return elapsed.to_numpy().astype(np.float64), changed.to_numpy() // 2, spilled.to_numpy()
