@@ -120,9 +120,6 @@ class SimConfig:
     """How far past each blade end the load that moves with the blade reaches, as a fraction of the load's
     length H_b / tan(repose): the flanks of a pushed pile are dragged along by the pile before they fall
     behind as windrows."""
-    carry_passes: int = 64
-    """Most ordered passes per blade sub-step that shove the load's over-steep face forward
-    (see ``kernels.blade.carry_forward``)."""
     settle_sweeps_after_leg: int = 64
     """Slippage sweeps over a leg's swept area once the leg ends."""
     particle_capacity: int = 4096
@@ -145,7 +142,7 @@ class SimConfig:
                  "repose_angle_deg", "in (0, 90)", self.repose_angle_deg)
         _positive("quantum", self.quantum)
         _require(isinstance(self.machine, MachineSpec), "machine", "a MachineSpec", self.machine)
-        for name in ("slip_sweeps_per_substep", "settle_sweeps_after_leg", "carry_passes"):
+        for name in ("slip_sweeps_per_substep", "settle_sweeps_after_leg"):
             value = getattr(self, name)
             _require(isinstance(value, int) and 0 <= value <= 10_000, name, "an integer in [0, 10000]", value)
         _require(isinstance(self.particle_capacity, int) and 1 <= self.particle_capacity <= 1 << 20,

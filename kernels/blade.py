@@ -13,7 +13,7 @@ import taichi as ti
 
 from .particles import advance_pass, alloc_slot, deposit_pass, emit
 from .slippage import fill_pass
-from .types import BLADE, GRIDS, LOAD, ParticleInts, Particles, PerEnvF, PerEnvI, Table, Totals, Windows
+from .types import BLADE, GRIDS, LOAD, Counts, ParticleInts, Particles, PerEnvF, PerEnvI, Table, Totals, Windows
 
 WALL_DEPTH = 1.5
 """Thickness of the blade wall behind the edge, in cells: enough to block 8-neighbour flow at any angle."""
@@ -137,13 +137,20 @@ def load_and_spill_pass(h: ti.template(), target: ti.template(), blade: ti.templ
 
 @ti.func
 def carry_forward_pass(h: ti.template(), wall: ti.template(), blade: ti.template(), dx, half_width, length,
-                       thr_axis, thr_diag, max_passes):
-    """The blade shoves its load forward: along lines parallel to the heading, one per cell of blade width,
-    from the blade out to ``length`` ahead, every step steeper than the repose angle passes half its excess
-    to the next cell, in ordered (Gauss-Seidel) passes until the line is at repose or ``max_passes``. Ordered
-    passes carry an over-steep face down to the toe of the load, which local Jacobi sweeps would need as many
-    sweeps as the load has cells to do. Serial per env: lines cross the same cells when the blade is turned,
-    so a fixed order keeps the result deterministic."""
+                       thr_axis, thr_diag, cells: ti.template(), hull_x: ti.template(), hull_y: ti.template()):
+    """The blade shoves its load forward: along lines parallel to the heading, one per cell of load width, from
+    the blade out to ``length`` ahead, soil moves forward, and only forward, until no step is steeper than the
+    repose angle, moving as little as it must.
+
+    With Q(s) the soil in the line's first s + 1 cells and t_s the stable step from cell s to s + 1, a profile
+    is stable when R(s) = Q(s) + C(s), C(s) = sum over m <= s of (t_0 + ... + t_(m-1)), is convex; forward-only
+    transport means Q <= P, the prefix sums of the line now. The least transport is therefore the greatest
+    convex minorant of P + C: its lower convex hull, found in one pass (monotone chain), rounded down to whole
+    quanta with both ends exact, so mass is conserved. One pass relaxes a whole line, where local sweeps (or
+    pairwise Gauss-Seidel passes) need as many as the line has cells.
+
+    Serial per env: lines cross the same cells when the blade is turned, so a fixed order keeps the result
+    deterministic. ``cells``, ``hull_x``, ``hull_y`` are per-env scratch of at least ceil(length / dx) + 1."""
     nrow, ncol = h.shape[1], h.shape[2]
     for b in range(h.shape[0]):
         if blade[b, 7] > 0:
@@ -152,24 +159,59 @@ def carry_forward_pass(h: ti.template(), wall: ti.template(), blade: ti.template
             steps = ti.cast(ti.ceil(length / dx), ti.i32)
             for k in range(lines):
                 u = -half_width + (k + 0.5) * 2 * half_width / lines
-                for _ in range(max_passes):
-                    changed = False
-                    pi, pj = -1, -1
-                    for s in range(steps):
-                        a = s + 0.5
-                        x, y = cx - u * fy + a * dx * fx, cy + u * fx + a * dx * fy
-                        i, j = ti.cast(ti.floor(y / dx), ti.i32), ti.cast(ti.floor(x / dx), ti.i32)
-                        if 0 <= i < nrow and 0 <= j < ncol and wall[b, i, j] != BLADE:
-                            if pi >= 0 and (i != pi or j != pj):
-                                thr = thr_axis if (i == pi or j == pj) else thr_diag
-                                e = h[b, pi, pj] - h[b, i, j] - thr
-                                if e > 1:
-                                    h[b, pi, pj] -= e // 2
-                                    h[b, i, j] += e // 2
-                                    changed = True
-                            pi, pj = i, j
-                    if not changed:
-                        break
+                # The line's distinct cells, nearest the blade first.
+                n = 0
+                for s in range(steps):
+                    a = s + 0.5
+                    x, y = cx - u * fy + a * dx * fx, cy + u * fx + a * dx * fy
+                    i, j = ti.cast(ti.floor(y / dx), ti.i32), ti.cast(ti.floor(x / dx), ti.i32)
+                    if 0 <= i < nrow and 0 <= j < ncol and wall[b, i, j] != BLADE:
+                        if n == 0 or cells[b, n - 1] != i * ncol + j:
+                            cells[b, n] = i * ncol + j
+                            n += 1
+                if n >= 2:
+                    # Lower convex hull of the points (m, P(m - 1) + C(m - 1)), m = 0..n.
+                    top = 0
+                    hull_x[b, 0] = 0
+                    hull_y[b, 0] = ti.i64(0)
+                    prefix = ti.i64(0)
+                    c_sum = ti.i64(0)
+                    c_step = ti.i64(0)
+                    for m in range(1, n + 1):
+                        cell = cells[b, m - 1]
+                        prefix += h[b, cell // ncol, cell % ncol]
+                        if m >= 2:
+                            prev = cells[b, m - 2]
+                            axis = (prev // ncol == cell // ncol) or (prev % ncol == cell % ncol)
+                            c_step += thr_axis if axis else thr_diag
+                        c_sum += c_step
+                        y_m = prefix + c_sum
+                        # Pop while the last hull point lies on or above the chord to the new point.
+                        while top >= 1 and (hull_x[b, top] - hull_x[b, top - 1]) * (y_m - hull_y[b, top - 1]) \
+                                <= (hull_y[b, top] - hull_y[b, top - 1]) * (m - hull_x[b, top - 1]):
+                            top -= 1
+                        top += 1
+                        hull_x[b, top] = m
+                        hull_y[b, top] = y_m
+                    # Heights from the hull: Q(m - 1) = floor(R(m)) - C(m - 1).
+                    seg = 0
+                    q_prev = ti.i64(0)
+                    c_sum = ti.i64(0)
+                    c_step = ti.i64(0)
+                    for m in range(1, n + 1):
+                        cell = cells[b, m - 1]
+                        if m >= 2:
+                            prev = cells[b, m - 2]
+                            axis = (prev // ncol == cell // ncol) or (prev % ncol == cell % ncol)
+                            c_step += thr_axis if axis else thr_diag
+                        c_sum += c_step
+                        while hull_x[b, seg + 1] < m:
+                            seg += 1
+                        x0, y0 = hull_x[b, seg], hull_y[b, seg]
+                        x1, y1 = hull_x[b, seg + 1], hull_y[b, seg + 1]
+                        q = y0 + (y1 - y0) * (m - x0) // (x1 - x0) - c_sum  # // floors, as in Python
+                        h[b, cell // ncol, cell % ncol] = ti.cast(q - q_prev, ti.i32)
+                        q_prev = q
 
 
 @functools.cache
@@ -180,11 +222,12 @@ def build(storage: str) -> SimpleNamespace:
     @ti.kernel
     def push(h: g.i32, target: g.i32, wall: g.u8, blade: Table, win: Windows, wh: ti.i32, ww: ti.i32, dx: ti.f32,
              half_width: ti.f32, load_half_width: ti.f32, front_length: ti.f32, max_cut_q: ti.i32, thr_axis: ti.i32,
-             thr_diag: ti.i32, carry_passes: ti.i32, floor_q: PerEnvI):
+             thr_diag: ti.i32, floor_q: PerEnvI, cells: ParticleInts, hull_x: ParticleInts, hull_y: Counts):
         """A sub-step's first half: the edge height, the cut, and the load carried forward."""
         edge_floor_pass(h, blade, dx, max_cut_q, floor_q)
         cut_pass(h, target, wall, blade, win, wh, ww, dx, half_width, load_half_width, front_length, floor_q)
-        carry_forward_pass(h, wall, blade, dx, load_half_width, front_length, thr_axis, thr_diag, carry_passes)
+        carry_forward_pass(h, wall, blade, dx, load_half_width, front_length, thr_axis, thr_diag, cells, hull_x,
+                           hull_y)
 
     @ti.kernel
     def spill(h: g.i32, target: g.i32, wall: g.u8, blade: Table, win: Windows, wh: ti.i32, ww: ti.i32, dx: ti.f32,

@@ -53,6 +53,9 @@ class TaichiBackend:
         self._per_env_f = {k: ti.ndarray(ti.f32, (b,)) for k in ("dt", "elapsed")}
         self._totals = {k: ti.ndarray(ti.i64, (b,)) for k in ("spilled", "a", "c")}
         self._counts = ti.ndarray(ti.i64, (b, SETTLE_CHUNK))
+        line = math.ceil(front_length(config) / config.cell_size) + 2  # the load's carry lines (blade.push)
+        self._line_cells, self._hull_x = ti.ndarray(ti.i32, (b, line)), ti.ndarray(ti.i32, (b, line))
+        self._hull_y = ti.ndarray(ti.i64, (b, line))
         self._slope = ti.ndarray(ti.f32, (b, 1))
         self.full_window = np.tile(np.array([0, nrow, 0, ncol], np.int32), (b, 1))
         for arr in (*grids.values(), self.parts, self.quanta, self.state, self.cursor):
@@ -201,7 +204,8 @@ class TaichiBackend:
         for k in range(plan.substeps.shape[0]):
             blade, win = plan.substeps[k], plan.windows[k]
             self.k.push(self.h, self.target, self.wall, blade, win, *plan.extent, *geometry,
-                         int(round(m.max_cut_depth / c.quantum)), ta, td, c.carry_passes, floor)
+                         int(round(m.max_cut_depth / c.quantum)), ta, td, floor, self._line_cells, self._hull_x,
+                         self._hull_y)
             self._sweeps(c.slip_sweeps_per_substep, win, plan.extent, self._counts)
             self.k.spill(self.h, self.target, self.wall, blade, win, *plan.extent, c.cell_size, c.quantum, half,
                           load_half, front_length(c), int(round(m.blade.height / c.quantum)), ta, c.quantum_volume,
