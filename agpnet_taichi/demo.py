@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import SimConfig
+from .io import atomic_write
 from .sim import SoilSim
 
 
@@ -84,16 +83,10 @@ def write_figure(results: list[DemoResult], config: SimConfig, path: Path) -> No
             ax.set_xlabel("x (m)")
             ax.set_ylabel("y (m)")
         fig.colorbar(im, ax=row.tolist(), label="height (m)", shrink=0.8)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=90)
-        os.replace(tmp, path)
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 def format_table(results: list[DemoResult]) -> str:

@@ -14,6 +14,7 @@ def test_demo_writes_png_and_prints_table(tmp_path, capsys):
     assert "| taichi | cpu |" in printed and "| light | numpy |" in printed
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert list(tmp_path.iterdir()) == [out]  # no temporary file left behind
+    assert out.stat().st_mode & 0o044  # readable by others, as a plainly written file would be
 
 
 def test_demo_grades_and_conserves_mass_in_both_backends():

@@ -58,8 +58,10 @@ class TaichiBackend:
         self._hull_y = ti.ndarray(ti.i64, (b, line))
         self._slope = ti.ndarray(ti.f32, (b, 1))
         self.full_window = np.tile(np.array([0, nrow, 0, ncol], np.int32), (b, 1))
-        for arr in (*grids.values(), self.parts, self.quanta, self.state, self.cursor):
+        for arr in (self.h, self.scratch, self.target, self.before, self.aux, self.rate, self.parts, self.quanta,
+                    self.state, self.cursor):
             arr.fill(0)
+        self.wall.from_numpy(np.zeros((b, nrow, ncol), np.uint8))  # fill() would warn of an i32 -> u8 cast
         self.thresholds = config.repose_thresholds()
 
     def _grids(self, storage: str, shape: tuple[int, int, int], dtypes: dict) -> dict:
