@@ -173,6 +173,21 @@ class SimConfig:
         """Volume (m^3) of one quantum over one cell."""
         return self.quantum * self.cell_size**2
 
+    @property
+    def load_length(self) -> float:
+        """How far ahead of the blade its load can reach (m): a face 1.5 blade heights tall at the repose angle,
+        and two cells."""
+        return 1.5 * self.machine.blade.height / math.tan(self.repose_angle) + 2 * self.cell_size
+
+    @property
+    def load_half_width(self) -> float:
+        """Half the width (m) of the load that moves with the blade: the blade's half width and a flank."""
+        return self.machine.blade.width / 2 + self.load_flank * self.machine.blade.height / math.tan(self.repose_angle)
+
+    def quanta(self, metres: float) -> int:
+        """A length in whole quanta."""
+        return int(round(metres / self.quantum))
+
     def repose_thresholds(self) -> tuple[int, int]:
         """Largest stable height difference, in quanta, to an axis and to a diagonal neighbour."""
         t = math.tan(self.repose_angle) * self.cell_size / self.quantum

@@ -41,17 +41,12 @@ def wrap_angle(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
-def front_length(config: SimConfig) -> float:
-    """How far ahead of the blade its load can reach (m): a face of the blade's height at the repose angle."""
-    return 1.5 * config.machine.blade.height / math.tan(config.repose_angle) + 2 * config.cell_size
-
-
 def blade_windows(config: SimConfig, cx, cy, fx, fy) -> np.ndarray:
     """Cell windows (..., 4) that hold the blade, its wall and its load, clamped to the site."""
     dx = config.cell_size
     half = config.machine.blade.width / 2 + config.machine.blade.height / math.tan(config.repose_angle) \
         + SIDE_MARGIN_CELLS * dx
-    ahead, behind = front_length(config) + 2 * dx, 3 * dx
+    ahead, behind = config.load_length + 2 * dx, 3 * dx
     xs, ys = [], []
     for a in (-behind, ahead):
         for s in (-half, half):

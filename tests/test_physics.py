@@ -79,7 +79,7 @@ def test_push_load_at_capacity_matches_sae_j1265(long_push):
     blade_col = int((9.3 + m.blade_offset) / dx)
     centre_row = int(3.2 / dx)
     # The load: soil above the layer ahead of the blade, across the blade and the flanks it drags along.
-    half = m.blade.width / 2 + cfg.load_flank * m.blade.height / math.tan(cfg.repose_angle)
+    half = cfg.load_half_width
     rows = slice(centre_row - int(half / dx), centre_row + int(half / dx) + 1)
     load = np.clip(h[rows, blade_col - 1:] - layer, 0, None).sum() * dx**2
     assert load == pytest.approx(m.blade.j1265_capacity, rel=0.15)

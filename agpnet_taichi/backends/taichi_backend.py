@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import math
+import weakref
 
 import numpy as np
 import taichi as ti
 
-import weakref
-
 from agpnet_taichi.kernels import kernel_set, runtime
 
 from ..config import SimConfig
-from ..legs import LegPlan, front_length
+from ..legs import LegPlan
 from ..piles import Stamp
 
 SETTLE_CHUNK = 32
@@ -53,7 +52,7 @@ class TaichiBackend:
         self._per_env_f = {k: ti.ndarray(ti.f32, (b,)) for k in ("dt", "elapsed")}
         self._totals = {k: ti.ndarray(ti.i64, (b,)) for k in ("spilled", "a", "c")}
         self._counts = ti.ndarray(ti.i64, (b, SETTLE_CHUNK))
-        line = math.ceil(front_length(config) / config.cell_size) + 2  # the load's carry lines (blade.push)
+        line = math.ceil(config.load_length / config.cell_size) + 2  # the load's carry lines (blade.push)
         self._line_cells, self._hull_x = ti.ndarray(ti.i32, (b, line)), ti.ndarray(ti.i32, (b, line))
         self._hull_y = ti.ndarray(ti.i64, (b, line))
         self._slope = ti.ndarray(ti.f32, (b, 1))
@@ -198,19 +197,18 @@ class TaichiBackend:
         if plan.substeps.shape[0] == 0:
             return np.zeros(self.num_envs), np.zeros(self.num_envs, np.int64), np.zeros(self.num_envs, np.int64)
         half = m.blade.width / 2
-        load_half = half + c.load_flank * m.blade.height / math.tan(c.repose_angle)
         ta, td = self.thresholds
         floor = self._per_env_i["floor"]
-        geometry = (c.cell_size, half, load_half, front_length(c))
+        geometry = (c.cell_size, half, c.load_half_width, c.load_length)
         self.k.copy_window(self.h, self.before, plan.leg_window, *_extent(plan.leg_window))
         for k in range(plan.substeps.shape[0]):
             blade, win = plan.substeps[k], plan.windows[k]
             self.k.push(self.h, self.target, self.wall, blade, win, *plan.extent, *geometry,
-                         int(round(m.max_cut_depth / c.quantum)), ta, td, floor, self._line_cells, self._hull_x,
+                         c.quanta(m.max_cut_depth), ta, td, floor, self._line_cells, self._hull_x,
                          self._hull_y)
             self._sweeps(c.slip_sweeps_per_substep, win, plan.extent, self._counts)
             self.k.spill(self.h, self.target, self.wall, blade, win, *plan.extent, c.cell_size, c.quantum, half,
-                          load_half, front_length(c), int(round(m.blade.height / c.quantum)), ta, c.quantum_volume,
+                          c.load_half_width, c.load_length, c.quanta(m.blade.height), ta, c.quantum_volume,
                           m.blade.j1265_capacity, m.forward_speed, m.loaded_speed, c.spill_speed, c.particle_dt,
                           c.gravity, c.friction, self.parts, self.quanta, self.state, self.cursor, floor,
                           self._per_env_f["dt"], elapsed, spilled, self._per_env_i["moving"])
