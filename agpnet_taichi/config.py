@@ -74,12 +74,12 @@ class MachineSpec:
         return math.radians(self.turn_rate_deg)
 
     @classmethod
-    def small_dozer(cls) -> "MachineSpec":
+    def small_dozer(cls) -> MachineSpec:
         """A full-size small crawler dozer (Cat D3 class: 2.44 m x 0.84 m straight blade)."""
         return cls()
 
     @classmethod
-    def prototype(cls, scale: float = 9.0) -> "MachineSpec":
+    def prototype(cls, scale: float = 9.0) -> MachineSpec:
         """The paper's 1:9 scaled prototype, from the small dozer by Froude scaling.
 
         Lengths scale by 1/scale; speeds by 1/sqrt(scale) and turn rates by sqrt(scale), so that a scaled
@@ -193,15 +193,15 @@ class SimConfig:
         t = math.tan(self.repose_angle) * self.cell_size / self.quantum
         return int(round(t)), int(round(t * math.sqrt(2.0)))
 
-    def with_(self, **changes) -> "SimConfig":
+    def with_(self, **changes) -> SimConfig:
         return replace(self, **changes)
 
     @classmethod
-    def small_dozer(cls, shape: tuple[int, int] = (128, 128), cell_size: float = 0.05, **kw) -> "SimConfig":
+    def small_dozer(cls, shape: tuple[int, int] = (128, 128), cell_size: float = 0.05, **kw) -> SimConfig:
         """A full-size small dozer on a site of ``shape`` cells of ``cell_size`` metres."""
         return cls(shape=shape, cell_size=cell_size, machine=MachineSpec.small_dozer(), **kw)
 
     @classmethod
-    def prototype(cls, shape: tuple[int, int] = (100, 150), cell_size: float = 0.01, **kw) -> "SimConfig":
+    def prototype(cls, shape: tuple[int, int] = (100, 150), cell_size: float = 0.01, **kw) -> SimConfig:
         """The 1:9 prototype in a 1.5 m x 1.0 m sandbox at 1 cm cells."""
         return cls(shape=shape, cell_size=cell_size, machine=MachineSpec.prototype(), **kw)

@@ -68,7 +68,7 @@ class Intrinsics:
                 raise ValueError(f"intrinsics.{name} must be a finite number (pixels), got {value!r}")
 
     @classmethod
-    def kinect_v2(cls) -> "Intrinsics":
+    def kinect_v2(cls) -> Intrinsics:
         """Typical factory values of a Microsoft Kinect v2 depth camera (512 x 424 pixels, about 70.6 x 60
         degrees): fx = fy = 365 px, cx = 256 px, cy = 208 px. Units differ by a few pixels."""
         return cls(fx=365.0, fy=365.0, cx=256.0, cy=208.0)
@@ -135,7 +135,7 @@ class Plane(NamedTuple):
         """Signed height (m) of ``points`` (..., 3) above the plane, positive towards the camera."""
         return np.asarray(points, dtype=np.float64) @ self.normal + self.offset
 
-    def shifted(self, dh: float) -> "Plane":
+    def shifted(self, dh: float) -> Plane:
         """The parallel plane ``dh`` metres higher (towards the camera)."""
         return Plane(self.normal, self.offset - float(dh))
 

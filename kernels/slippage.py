@@ -197,7 +197,9 @@ def build(storage: str) -> SimpleNamespace:
                         row += ti.abs(a[b, i, j] - b_[b, i, j])
                 ti.atomic_add(out[b], row)
 
-    return SimpleNamespace(slip_rates=slip_rates, slip_apply=slip_apply, slip_pair=slip_pair, copy_window=copy_window, abs_change=abs_change)
+    return SimpleNamespace(
+        slip_rates=slip_rates, slip_apply=slip_apply, slip_pair=slip_pair, copy_window=copy_window,
+        abs_change=abs_change)
 
 
 _ND = build("ndarray")

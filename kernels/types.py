@@ -1,8 +1,8 @@
 """Array types shared by the kernels. Heights are int32 quanta laid out (B, H, W): env, row (y), column (x)."""
 
-import taichi as ti
-
 from types import SimpleNamespace
+
+import taichi as ti
 
 Heights = ti.types.ndarray(dtype=ti.i32, ndim=3)
 """An int32 (B, H, W) array passed per call (a numpy array)."""

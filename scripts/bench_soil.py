@@ -40,7 +40,6 @@ import time
 
 import numpy as np
 import taichi as ti
-
 from agpnet_taichi.kernels import slippage as slip_k
 from agpnet_taichi.kernels.types import BLADE, LOAD
 
@@ -151,7 +150,7 @@ if numba is not None:
     @njit(inline="always")
     def _ex(c, n, thr):
         e = c - n - thr
-        return e if e > 0 else 0
+        return max(0, e)
 
     @njit(inline="always")
     def _rate_of(largest, total):

@@ -4,9 +4,9 @@ import math
 
 import numpy as np
 import pytest
+from agpnet_taichi.kernels import runtime
 
 from agpnet_taichi import BladeSpec, MachineSpec, SimConfig, SoilSim
-from agpnet_taichi.kernels import runtime
 
 from .conftest import small_config
 

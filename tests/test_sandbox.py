@@ -20,8 +20,8 @@ if not all(f.is_file() for f in FRAMES):
     pytest.skip(f"the shared folder next to the repository ({SHARED.resolve()}) with the real Kinect frames "
                 "data/real_sandbox/*.npy is absent", allow_module_level=True)
 
-from agpnet_taichi import MachineSpec, SimConfig, SoilSim  # noqa: E402
-from agpnet_taichi.perception import sandbox_height_map  # noqa: E402
+from agpnet_taichi import MachineSpec, SimConfig, SoilSim
+from agpnet_taichi.perception import sandbox_height_map
 
 CELL = 0.01
 FLAT_ROI = (110, 375, 110, 445)

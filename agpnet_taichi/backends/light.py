@@ -69,34 +69,37 @@ class LightBackend:
         return 0  # the paper's model has no slippage
 
     def drive(self, plan: LegPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        c = self.config
-        dx, half = c.cell_size, c.machine.blade.width / 2
-        nrow, ncol = c.shape
         before = self.h.copy()
-        wh, ww = plan.extent
         envs = np.flatnonzero(plan.grading)
         for k in range(plan.substeps.shape[0]):
-            blade, win = plan.substeps[k][envs].astype(np.float64), plan.windows[k][envs]
-            ii = win[:, 0, None, None] + np.arange(wh)[None, :, None]
-            jj = win[:, 2, None, None] + np.arange(ww)[None, None, :]
-            valid = (ii < win[:, 1, None, None]) & (jj < win[:, 3, None, None])
-            ii, jj = np.minimum(ii, nrow - 1), np.minimum(jj, ncol - 1)
-            bb = np.broadcast_to(envs[:, None, None], ii.shape)
-            cx, cy, fx, fy, d = (blade[:, n, None, None] for n in range(5))
-
-            def frame(i, j):
-                px, py = (j + 0.5) * dx - cx, (i + 0.5) * dx - cy
-                return px * fx + py * fy, -px * fy + py * fx
-
-            v, u = frame(ii, jj)
-            band = valid & (np.abs(u) <= half) & (-d < v) & (v <= 0)
-            ti_ = np.clip(np.floor((cy + u * fx + dx * fy) / dx), 0, nrow - 1).astype(np.int64)
-            tj = np.clip(np.floor((cx - u * fy + dx * fx) / dx), 0, ncol - 1).astype(np.int64)
-            tv, tu = frame(ti_, tj)
-            band &= ~((np.abs(tu) <= half) & (-d < tv) & (tv <= 0))
-            cut = np.where(band, np.maximum(self.h[bb, ii, jj] - self.target[bb, ii, jj], 0), 0)
-            np.subtract.at(self.h, (bb, ii, jj), cut)
-            np.add.at(self.h, (bb, ti_, tj), cut)
-        elapsed = np.where(plan.grading, plan.distance / c.machine.forward_speed, 0.0)
+            self._substep(envs, plan.substeps[k][envs].astype(np.float64), plan.windows[k][envs], plan.extent)
+        elapsed = np.where(plan.grading, plan.distance / self.config.machine.forward_speed, 0.0)
         moved = np.abs(self.h - before).sum(axis=(1, 2)) // 2
         return elapsed, moved, np.zeros(self.num_envs, np.int64)
+
+    def _substep(self, envs: np.ndarray, blade: np.ndarray, win: np.ndarray, extent: tuple[int, int]) -> None:
+        """Move the soil above the target in the band the blade swept, (-advance, 0], one cell ahead: the same
+        cells and the same targets as the Taichi backend's cut."""
+        dx, half = self.config.cell_size, self.config.machine.blade.width / 2
+        nrow, ncol = self.config.shape
+        ii = win[:, 0, None, None] + np.arange(extent[0])[None, :, None]
+        jj = win[:, 2, None, None] + np.arange(extent[1])[None, None, :]
+        valid = (ii < win[:, 1, None, None]) & (jj < win[:, 3, None, None])
+        ii, jj = np.minimum(ii, nrow - 1), np.minimum(jj, ncol - 1)
+        bb = np.broadcast_to(envs[:, None, None], ii.shape)
+        cx, cy, fx, fy, d = (blade[:, n, None, None] for n in range(5))
+        v, u = _blade_frame(cx, cy, fx, fy, ii, jj, dx)
+        band = valid & (np.abs(u) <= half) & (-d < v) & (v <= 0)
+        ti_ = np.clip(np.floor((cy + u * fx + dx * fy) / dx), 0, nrow - 1).astype(np.int64)
+        tj = np.clip(np.floor((cx - u * fy + dx * fx) / dx), 0, ncol - 1).astype(np.int64)
+        tv, tu = _blade_frame(cx, cy, fx, fy, ti_, tj, dx)
+        band &= ~((np.abs(tu) <= half) & (-d < tv) & (tv <= 0))  # at the border the cell ahead may be in the band
+        cut = np.where(band, np.maximum(self.h[bb, ii, jj] - self.target[bb, ii, jj], 0), 0)
+        np.subtract.at(self.h, (bb, ii, jj), cut)
+        np.add.at(self.h, (bb, ti_, tj), cut)
+
+
+def _blade_frame(cx, cy, fx, fy, i, j, dx):
+    """(v, u) of cell centres (i, j): distance ahead of the cutting edge and to the side of its centre."""
+    px, py = (j + 0.5) * dx - cx, (i + 0.5) * dx - cy
+    return px * fx + py * fy, -px * fy + py * fx
