@@ -114,3 +114,27 @@ def test_dumper_drop_lands_as_a_cone_at_repose():
     peak = np.unravel_index(np.argmax(h), h.shape)
     assert flank_slope_deg(h[peak[0], peak[1]:], cfg.cell_size) == pytest.approx(32.0, abs=1.5)
     assert flank_slope_deg(h[peak[0]:, peak[1]], cfg.cell_size) == pytest.approx(32.0, abs=1.5)
+
+
+@pytest.mark.parametrize("yaw_deg", [30.0, 45.0, 120.0])
+def test_turned_push_grades_its_strip_and_carries_the_load(yaw_deg):
+    """Off the grid's axes the blade sweeps every cell once: the strip behind it is at grade, the load ahead."""
+    cfg = SimConfig.small_dozer(shape=(200, 200))
+    sim = SoilSim(cfg, arch="cpu")
+    layer, yaw = 0.1, math.radians(yaw_deg)
+    sim.set_heights(np.full(cfg.shape, layer))
+    heading = np.array([math.cos(yaw), math.sin(yaw)])
+    start = np.array([5.0, 5.0]) - 2.5 * heading  # centred on the site
+    before = sim.total_quanta()
+    sim.drive([*start, yaw], [*(start + 4.0 * heading), yaw])
+    assert np.array_equal(sim.total_quanta(), before)
+    h = sim.heights()[0]
+    m, dx = cfg.machine, cfg.cell_size
+    ys, xs = (np.mgrid[: cfg.shape[0], : cfg.shape[1]] + 0.5) * dx
+    edge0 = start + m.blade_offset * heading
+    ahead = (xs - edge0[0]) * heading[0] + (ys - edge0[1]) * heading[1]
+    side = -(xs - edge0[0]) * heading[1] + (ys - edge0[1]) * heading[0]
+    strip = (np.abs(side) < m.blade.width / 2 - 2 * dx) & (ahead > 2 * dx) & (ahead < 4.0 - 1.0)
+    assert np.median(h[strip]) < 0.1 * layer
+    front = (np.abs(side) < m.blade.width / 2) & (ahead > 4.0) & (ahead < 4.0 + cfg.load_length)
+    assert h[front].max() > 3 * layer
