@@ -195,7 +195,7 @@ def test_height_map_round_trips_the_bump(points):
     seen = np.zeros(h.shape, bool)
     seen[row, col] = True
     tol = _tolerance(points)
-    assert 1.5e-3 < tol < 4e-3  # the bound itself: a few percent of the 60 mm bump
+    assert 0.0015 < tol < 0.004  # the bound itself: a few percent of the 60 mm bump
     assert np.max(np.abs(h - truth)[seen]) < tol
     # the peak: its height, and where it is (the cell nearest the bump's centre)
     assert abs(h.max() - SCENE.amplitude) < tol
