@@ -216,17 +216,18 @@ class SoilSim:
         """Soil volume per env (m^3) above the datum 0, particles in flight included."""
         return self.total_quanta() * self.config.quantum_volume
 
-    def _target_quanta(self, target) -> np.ndarray:
-        return self._impl.get_target() if target is None else self._to_quanta(target, "target")
+    def _sum_above(self, target) -> tuple[np.ndarray, np.ndarray]:
+        """Quanta above ``target`` (the simulator's own target grade when None) and the cells above it."""
+        return self._impl.sum_above(None if target is None else self._to_quanta(target, "target"))
 
     def volume_above(self, target=None) -> np.ndarray:
         """Volume (m^3) per env above ``target`` (m, default the simulator's target grade)."""
-        total, _ = self._impl.sum_above(self._target_quanta(target))
+        total, _ = self._sum_above(target)
         return total * self.config.quantum_volume
 
     def mean_height_above(self, target=None) -> np.ndarray:
         """Mean height (m) above ``target`` over the cells that are above it (0 where none is)."""
-        total, cells = self._impl.sum_above(self._target_quanta(target))
+        total, cells = self._sum_above(target)
         return np.where(cells > 0, total / np.maximum(cells, 1), 0.0) * self.config.quantum
 
     def max_slope(self) -> np.ndarray:

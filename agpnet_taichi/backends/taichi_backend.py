@@ -126,10 +126,13 @@ class TaichiBackend:
         self.k.carried(self.quanta, out)
         return out.to_numpy()
 
-    def sum_above(self, target_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def sum_above(self, target_q: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         total, cells = self._total("a"), self._total("c")
-        self.aux.from_numpy(np.ascontiguousarray(target_q, np.int32))
-        self.k.sum_above(self.h, self.aux, total, cells)
+        target = self.target
+        if target_q is not None:
+            self.aux.from_numpy(np.ascontiguousarray(target_q, np.int32))
+            target = self.aux
+        self.k.sum_above(self.h, target, total, cells)
         return total.to_numpy(), cells.to_numpy()
 
     def max_slope(self) -> np.ndarray:
