@@ -1,0 +1,60 @@
+"""The paper's multi-objective reward, R = l_v f_v - l_t f_t + l_h f_h + l_d 1[done] - l_f 1[failed].
+
+The paper leaves the f-functions to tuning; here they are differences of the grading metrics, scaled, so that
+the rewards of an episode telescope: their sum is the same formula applied to the initial and final states
+(``episode_return``), whatever the path.
+- f_v: volume above the target removed by the action (m^3) / ``volume_scale``;
+- f_t: the action's duration (s) / ``time_scale``;
+- f_h: mean height above the target removed by the action (m) / ``height_scale``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    volume: float = 1.0
+    """l_v, weight of the volume removed."""
+    time: float = 1.0
+    """l_t, weight of the time spent."""
+    height: float = 1.0
+    """l_h, weight of the mean height removed."""
+    done: float = 10.0
+    """l_d, bonus when the volume above the target falls under ``done_volume``."""
+    failed: float = 10.0
+    """l_f, penalty when an action fails (a way-point outside the site)."""
+    volume_scale: float = 1.0
+    """m^3 that count as 1 in f_v."""
+    time_scale: float = 60.0
+    """s that count as 1 in f_t."""
+    height_scale: float = 0.1
+    """m that count as 1 in f_h."""
+    done_volume: float = 0.05
+    """The task is done when the volume above the target is at most this (m^3)."""
+
+    def __post_init__(self) -> None:
+        for name in ("volume", "time", "height", "done", "failed"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"reward.{name} must be a finite number >= 0, got {value!r}")
+        for name in ("volume_scale", "time_scale", "height_scale", "done_volume"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"reward.{name} must be a finite number > 0, got {value!r}")
+
+    def step(self, volume_before, volume_after, height_before, height_after, duration, done, failed):
+        """The reward of one action (arrays or scalars, one per environment)."""
+        f_v = (np.asarray(volume_before) - volume_after) / self.volume_scale
+        f_t = np.asarray(duration) / self.time_scale
+        f_h = (np.asarray(height_before) - height_after) / self.height_scale
+        return (self.volume * f_v - self.time * f_t + self.height * f_h + self.done * np.asarray(done, float)
+                - self.failed * np.asarray(failed, float))
+
+    def episode_return(self, volume_first, volume_last, height_first, height_last, total_time, done, failed):
+        """The sum of an episode's rewards, from its first and last states alone."""
+        return self.step(volume_first, volume_last, height_first, height_last, total_time, done, failed)
