@@ -73,23 +73,29 @@ def plan_leg(config: SimConfig, start: np.ndarray, end: np.ndarray, blade_down: 
     drive_time = distance / np.where(forward, m.forward_speed, m.reverse_speed)
     fixed_time = turn_time + np.where(grading, 0.0, drive_time)
 
-    n = int(np.ceil(distance[grading].max() / config.cell_size)) if grading.any() else 0
+    # Each env takes ceil(distance / dx) sub-steps of its own, whatever the others do, so an env's result does
+    # not depend on the batch it runs in; envs with shorter legs idle through the last sub-steps.
+    steps = np.where(grading, np.ceil(distance / config.cell_size), 0).astype(np.int64)
+    n = int(steps.max()) if grading.any() else 0
     num_envs = start.shape[0]
-    t = (np.arange(1, n + 1) / max(n, 1))[:, None]
+    k = np.arange(1, n + 1)[:, None]
+    active = (k <= steps[None, :]) & grading[None, :]
+    t = np.minimum(k, steps[None, :]) / np.maximum(steps, 1)[None, :]
     x = start[None, :, 0] + t * disp[None, :, 0]
     y = start[None, :, 1] + t * disp[None, :, 1]
     yaw = start[None, :, 2] + t * dyaw[None, :]
     fx, fy = np.cos(yaw), np.sin(yaw)
     cx, cy = x + m.blade_offset * fx, y + m.blade_offset * fy
-    advance = np.broadcast_to(distance / max(n, 1), (n, num_envs))
-    active = np.broadcast_to(grading, (n, num_envs)).astype(np.float64)
-    substeps = np.stack([cx, cy, fx, fy, advance, x, y, active], axis=-1).astype(np.float32)
+    advance = np.broadcast_to(distance / np.maximum(steps, 1), (n, num_envs))
+    substeps = np.stack([cx, cy, fx, fy, advance, x, y, active.astype(np.float64)], axis=-1).astype(np.float32)
     windows = blade_windows(config, cx, cy, fx, fy)
-    windows[:, ~grading] = 0
+    windows[~active] = 0
     if n:
         extent = (int((windows[..., 1] - windows[..., 0]).max()), int((windows[..., 3] - windows[..., 2]).max()))
-        leg_window = np.stack([windows[..., 0].min(0), windows[..., 1].max(0),
-                               windows[..., 2].min(0), windows[..., 3].max(0)], axis=-1).astype(np.int32)
+        big = np.iinfo(np.int32).max
+        leg_window = np.stack([np.where(active, windows[..., 0], big).min(0), windows[..., 1].max(0),
+                               np.where(active, windows[..., 2], big).min(0), windows[..., 3].max(0)],
+                              axis=-1).astype(np.int32)
         leg_window[~grading] = 0
     else:
         extent, leg_window = (0, 0), np.zeros((num_envs, 4), np.int32)

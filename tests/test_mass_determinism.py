@@ -122,3 +122,19 @@ def test_fields_storage_is_bit_identical_to_ndarrays():
                                   sim.mean_height_above(), sim.max_slope()])
         digests.append(hashlib.sha256(sim.heights().tobytes() + figures.tobytes()).hexdigest())
     assert digests[0] == digests[1]
+
+
+def test_an_env_does_not_depend_on_its_batch():
+    """Env 0 with a short leg gives the same bits alone and beside an env with a long one."""
+    start = np.array([[0.05, 0.3, 0.0], [0.05, 0.2, 0.0]])
+    end = np.array([[0.25, 0.3, 0.0], [0.55, 0.2, 0.0]])
+    results = []
+    for b in (1, 2):
+        sim = SoilSim(CFG, num_envs=b, arch="cpu")
+        sim.set_heights(np.full(CFG.shape, 0.02))
+        sim.deposit_piles([[0.3, 0.3]], np.eye(2) * 0.003, [2e-3])
+        leg = sim.drive(start[:b], end[:b])
+        sim.settle(50)
+        results.append((sim.heights()[0], leg.duration[0], leg.moved_volume[0]))
+    assert np.array_equal(results[0][0], results[1][0])
+    assert results[0][1:] == results[1][1:]
