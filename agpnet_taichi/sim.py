@@ -18,6 +18,8 @@ from .legs import plan_leg
 from .piles import pile_stamps
 
 BACKENDS = ("taichi", "light")
+_DROP_SETTLE_SWEEPS = 10_000
+"""Bound on the sweeps that settle a dumped load (a 0.25 m^3 load at 5 cm cells takes a few hundred)."""
 _MAX_QUANTA = 2**30
 """Largest |height| in quanta a caller may set: half of int32, leaving room for the loads pushed onto it."""
 
@@ -188,15 +190,30 @@ class SoilSim:
             quanta.append(share)
         taken = self._impl.spawn(np.concatenate(new), np.concatenate(env_ids), np.concatenate(quanta))
         self._impl.particles_to_rest()
+        # The landed parcels stand in columns: let them slide into a cone, near the drop only.
+        reach = (3 * volume / (math.pi * math.tan(c.repose_angle))) ** (1 / 3) + radius + 2 * c.cell_size
+        self._impl.settle(_DROP_SETTLE_SWEEPS, self._windows(e, x - reach, x + reach, y - reach, y + reach))
         return taken * c.quantum_volume
 
+    def _windows(self, envs: np.ndarray, x0: float, x1: float, y0: float, y1: float) -> np.ndarray:
+        """(B, 4) cell windows [i0, i1, j0, j1) over the rectangle for ``envs``, empty for the others."""
+        dx, (nrow, ncol) = self.config.cell_size, self.config.shape
+        box = [int(np.clip(np.floor(y0 / dx), 0, nrow)), int(np.clip(np.ceil(y1 / dx), 0, nrow)),
+               int(np.clip(np.floor(x0 / dx), 0, ncol)), int(np.clip(np.ceil(x1 / dx), 0, ncol))]
+        windows = np.zeros((self.num_envs, 4), np.int32)
+        windows[envs] = box
+        return windows
+
     # ---- dynamics ---------------------------------------------------------------------------------------
-    def settle(self, max_sweeps: int = 10_000) -> int:
-        """Relax slopes steeper than the repose angle until no soil moves or ``max_sweeps`` sweeps; returns the
-        number of sweeps that moved soil (0 when already stable; always 0 in the light backend)."""
+    def settle(self, max_sweeps: int = 10_000, envs=None) -> int:
+        """Relax slopes steeper than the repose angle in ``envs`` (indices; all when None) until no soil moves or
+        ``max_sweeps`` sweeps; returns the number of sweeps that moved soil (0 when already stable; always 0 in
+        the light backend). The other environments are left exactly as they are."""
         if not (isinstance(max_sweeps, int) and 0 <= max_sweeps <= 10_000_000):
             raise ValueError(f"max_sweeps must be an integer in [0, 10000000], got {max_sweeps!r}")
-        return self._impl.settle(max_sweeps)
+        e = np.arange(self.num_envs) if envs is None else self._envs(envs, np.size(envs))
+        width, height = self.config.extent
+        return self._impl.settle(max_sweeps, self._windows(e, 0.0, width, 0.0, height))
 
     def drive(self, start, end, blade_down: bool = True) -> LegResult:
         """Drive one leg per environment from pose ``start`` to pose ``end`` ((x, y, yaw), shape (3,) or (B, 3),
@@ -206,6 +223,20 @@ class SoilSim:
         graded_time, moved, spilled = self._impl.drive(plan)
         qv = self.config.quantum_volume
         return LegResult(plan.fixed_time + graded_time, moved * qv, spilled * qv)
+
+    # ---- observation -----------------------------------------------------------------------------------
+    def observe(self, poses, config=None) -> np.ndarray:
+        """The agent's ego-centric view at ``poses`` ((x, y, yaw), shape (3,) or (B, 3), m and rad, in the site):
+        float32 (B, *config.shape), channel 0 the mean of clip((H - H_des) / dh_range, -1, 1) per down-sampled
+        pixel, channel 1 the fraction of it outside the site. ``config`` is an ``ObservationConfig`` (default
+        when None); the geometry is documented in ``agpnet_taichi.observation``."""
+        from .observation import ObservationConfig
+
+        config = ObservationConfig() if config is None else config
+        if not isinstance(config, ObservationConfig):
+            raise ValueError(f"config must be an ObservationConfig, got {type(config).__name__}")
+        config.clip_quanta(self.config.quantum)  # dh_range of at least one quantum
+        return self._impl.observe(self._poses(poses, "poses"), config)
 
     # ---- measurements -----------------------------------------------------------------------------------
     def total_quanta(self) -> np.ndarray:

@@ -167,3 +167,15 @@ def test_bad_input_leaves_state_unchanged(sim, call, name):
     assert before.keys() == after.keys()
     for key in before:
         assert np.array_equal(before[key], after[key]), key
+
+
+def test_settle_one_env_leaves_the_others_alone():
+    s = SoilSim(CFG, num_envs=2, arch="cpu")
+    h = np.zeros((2, *CFG.shape))
+    h[:, 28:32, 28:32] = 0.2  # a column in both
+    s.set_heights(h)
+    assert s.settle(max_sweeps=2000, envs=[1]) > 0
+    after = s.heights()
+    assert np.array_equal(after[0], h[0]) and not np.array_equal(after[1], h[1])
+    with pytest.raises(ValueError, match="envs"):
+        s.settle(envs=[2])
