@@ -8,7 +8,7 @@ gives the kernels for a storage of the (B, H, W) state arrays: "ndarray" or "fie
 import functools
 from types import SimpleNamespace
 
-from . import blade, particles, reductions, slippage
+from . import blade, observation, particles, reductions, slippage
 from .runtime import ARCHS, current_arch, init, resolve_arch
 from .types import GRIDS
 
@@ -21,7 +21,7 @@ def kernel_set(storage: str) -> SimpleNamespace:
     if storage not in GRIDS:
         raise ValueError(f"storage must be one of {STORAGES}, got {storage!r}")
     merged = {}
-    for module in (slippage, blade, particles, reductions):
+    for module in (slippage, blade, particles, reductions, observation):
         merged.update(vars(module.build(storage)))
     return SimpleNamespace(**merged, spawn=particles.spawn, carried=particles.carried)
 

@@ -1,0 +1,316 @@
+"""``GradingEnv``: the grading MDP of the paper's section III as a Gymnasium environment.
+
+- Observation: the ego-centric view of dH = H - H_des around the dozer, rotated into its frame and down-sampled
+  (``agpnet_taichi.observation``): float32 (2, m / 2^N, n / 2^N); channel 0 is dH / dh_range clipped to
+  [-1, 1], channel 1 the share of the pixel outside the site.
+- Action: ``MultiDiscrete([P, P])``, two pixels of the view: p, where the push ends, and s, where the next one
+  starts. The planner (``agpnet_taichi.planner``) runs them as six legs on the soil simulator.
+- Reward: the paper's R = l_v f_v - l_t f_t + l_h f_h + l_d 1[done] - l_f 1[failed] (``agpnet_taichi.reward``).
+- Termination: done when the volume above the target is at most ``reward.done_volume``; failed when p or s lies
+  outside the site (the action is not run). Truncation: at ``max_actions`` actions or ``max_time`` seconds.
+- ``info``: the paper's four metrics (``volume`` left above the target in m^3, mean ``height`` left in m,
+  ``time`` in s, ``total_reward``), plus ``legs`` (name, start, end, blade) and ``trajectory`` (the poses the
+  legs passed through) of the last action.
+
+Randomness comes only from ``self.np_random`` (seeded by ``reset(seed=...)``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+
+from .config import SimConfig
+from .observation import ObservationConfig, pixel_centres
+from .planner import plan_action
+from .reward import RewardConfig
+from .scenarios import SCENARIOS, ScenarioConfig, apply_dump, apply_scenario, make_scenario
+from .sim import SoilSim
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Everything an episode depends on; every part validates itself."""
+
+    sim: SimConfig = field(default_factory=SimConfig.small_dozer)
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    max_actions: int = 40
+    """Truncate after this many actions."""
+    max_time: float = 1800.0
+    """Truncate once the machine has worked this long (s)."""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.max_actions, int) and self.max_actions >= 1):
+            raise ValueError(f"max_actions must be an integer >= 1, got {self.max_actions!r}")
+        if not (isinstance(self.max_time, (int, float)) and math.isfinite(self.max_time) and self.max_time > 0):
+            raise ValueError(f"max_time must be a finite number > 0 (s), got {self.max_time!r}")
+        self.scenario.check(self.sim)
+        view_m = (self.observation.view[0] * self.sim.cell_size, self.observation.view[1] * self.sim.cell_size)
+        width, height = self.sim.extent
+        if max(view_m) > 2 * max(width, height):
+            raise ValueError(f"observation.view {self.observation.view} cells ({view_m[0]:g} x {view_m[1]:g} m) must "
+                             f"be at most twice the site ({width:g} x {height:g} m)")
+
+
+class GradingCore:
+    """The MDP for B sites at once on one batched simulator: what ``GradingEnv`` (B = 1) and
+    ``GradingVectorEnv`` share. Env i draws all its randomness from its own generator, and its soil does not
+    depend on the others (``legs.plan_leg``), so env i of a batch behaves as a single env with the same
+    generator."""
+
+    def __init__(self, scenario: str, config: EnvConfig, num_envs: int, backend: str, arch: str, storage: str):
+        if scenario not in SCENARIOS:
+            raise ValueError(f"scenario must be one of {SCENARIOS}, got {scenario!r}")
+        if not isinstance(config, EnvConfig):
+            raise ValueError(f"config must be an EnvConfig, got {type(config).__name__}")
+        self.scenario_name, self.config, self.num_envs = scenario, config, num_envs
+        self.sim = SoilSim(config.sim, num_envs=num_envs, backend=backend, arch=arch, storage=storage)
+        obs = config.observation
+        low = np.stack([np.full(obs.shape[1:], -1.0), np.zeros(obs.shape[1:])]).astype(np.float32)
+        self.observation_space = gym.spaces.Box(low=low, high=np.ones(obs.shape, np.float32), dtype=np.float32)
+        self.action_space = gym.spaces.MultiDiscrete([obs.pixels, obs.pixels])
+        self.rngs: list[np.random.Generator | None] = [None] * num_envs
+        self.scenarios = [None] * num_envs
+        self.pose = np.zeros((num_envs, 3))
+        self.actions = np.zeros(num_envs, np.int64)
+        self.elapsed = np.zeros(num_envs)
+        self.total_reward = np.zeros(num_envs)
+        self.volume = np.zeros(num_envs)
+        self.height = np.zeros(num_envs)
+        self.trajectories: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
+
+    def reset_env(self, i: int, rng: np.random.Generator) -> None:
+        """A new episode in env i, drawn from ``rng`` (kept as env i's generator)."""
+        self.rngs[i] = rng
+        sc = make_scenario(self.scenario_name, self.config.sim, self.config.scenario, rng)
+        apply_scenario(self.sim, sc, env=i)
+        self.scenarios[i] = sc
+        self.pose[i] = sc.pose
+        self.actions[i], self.elapsed[i], self.total_reward[i] = 0, 0.0, 0.0
+        self.trajectories[i] = [self.pose[i].copy()]
+        self.volume[i], self.height[i] = self._metrics(i)
+
+    def _metrics(self, i=slice(None)):
+        return self.sim.volume_above()[i], self.sim.mean_height_above()[i]
+
+    def observe(self) -> np.ndarray:
+        return self.sim.observe(self.pose, self.config.observation)
+
+    def check_actions(self, actions) -> np.ndarray:
+        a = np.asarray(actions)
+        n = self.action_space.nvec[0]
+        if a.shape != (self.num_envs, 2) or not np.issubdtype(a.dtype, np.integer) or a.min() < 0 or a.max() >= n:
+            raise ValueError(f"action must be two integer pixel indices in [0, {n}) per env, shape "
+                             f"({self.num_envs}, 2) (or (2,) for a single env), got {actions!r}")
+        return a.astype(np.int64)
+
+    def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
+        """Run one action per env; returns rewards, terminated, truncated and the per-env infos."""
+        a = self.check_actions(actions)
+        c = self.config
+        points = pixel_centres(self.pose, a, c.observation, c.sim.cell_size)  # (B, 2, 2): p and s
+        width, height = c.sim.extent
+        failed = ((points[..., 0] < 0) | (points[..., 0] > width) | (points[..., 1] < 0)
+                  | (points[..., 1] > height)).any(axis=1)
+        # A failed action is not run: its env stays where it is.
+        p = np.where(failed[:, None], self.pose[:, :2], points[:, 0])
+        s = np.where(failed[:, None], self.pose[:, :2], points[:, 1])
+        face = np.array([sc.pose[2] for sc in self.scenarios])
+        legs = plan_action(self.pose, p, s, face)
+        duration = np.zeros(self.num_envs)
+        for leg in legs:
+            duration += self.sim.drive(leg.start, leg.end, leg.blade_down).duration
+            for i in np.flatnonzero(~failed):
+                self.trajectories[i].append(leg.end[i].copy())
+        self.pose = legs[-1].end.copy()
+        self.actions += 1
+        self.elapsed += duration
+        for i, sc in enumerate(self.scenarios):
+            for dump in sc.dumps:
+                if dump.after_action == self.actions[i]:
+                    apply_dump(self.sim, dump, env=i,
+                               seed=int(self.rngs[i].integers(2**31)))
+        volume, mean_height = self._metrics()
+        done = volume <= c.reward.done_volume
+        reward = c.reward.step(self.volume, volume, self.height, mean_height, duration, done, failed)
+        self.volume, self.height = volume, mean_height
+        self.total_reward += reward
+        terminated = done | failed
+        truncated = ~terminated & ((self.actions >= c.max_actions) | (self.elapsed >= c.max_time))
+        infos = [self.info(i, legs if not failed[i] else []) for i in range(self.num_envs)]
+        return reward, terminated, truncated, infos
+
+    def info(self, i: int, legs) -> dict:
+        """Env i's metrics (the paper's four) and its last action's legs and trajectory."""
+        return {"volume": float(self.volume[i]), "height": float(self.height[i]), "time": float(self.elapsed[i]),
+                "total_reward": float(self.total_reward[i]), "actions": int(self.actions[i]),
+                "legs": [(leg.name, leg.start[i].copy(), leg.end[i].copy(), leg.blade_down) for leg in legs],
+                "trajectory": np.array(self.trajectories[i])}
+
+    def save_state(self) -> dict:
+        """A copy of everything the next steps depend on: soil, poses, counters, scenarios and generators."""
+        return {"soil": self.sim.get_state(), "pose": self.pose.copy(), "actions": self.actions.copy(),
+                "elapsed": self.elapsed.copy(), "total_reward": self.total_reward.copy(),
+                "volume": self.volume.copy(), "height": self.height.copy(),
+                "trajectories": [[p.copy() for p in t] for t in self.trajectories],
+                "scenarios": list(self.scenarios), "rngs": [r.bit_generator.state if r else None for r in self.rngs]}
+
+    def restore_state(self, state: dict) -> None:
+        self.sim.set_state(state["soil"])
+        for key in ("pose", "actions", "elapsed", "total_reward", "volume", "height"):
+            setattr(self, key, state[key].copy())
+        self.trajectories = [[p.copy() for p in t] for t in state["trajectories"]]
+        self.scenarios = list(state["scenarios"])
+        for r, saved in zip(self.rngs, state["rngs"]):
+            if r is not None:
+                r.bit_generator.state = saved
+
+
+class GradingEnv(gym.Env):
+    """One grading site; see the module docstring for the MDP."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(self, scenario: str = "random", config: EnvConfig | None = None, backend: str = "taichi",
+                 arch: str = "auto", storage: str = "ndarray", render_mode: str | None = None):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        self.core = GradingCore(scenario, EnvConfig() if config is None else config, 1, backend, arch, storage)
+        self.config, self.sim = self.core.config, self.core.sim
+        self.observation_space, self.action_space = self.core.observation_space, self.core.action_space
+        self._started = False
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.core.reset_env(0, self.np_random)
+        self._started = True
+        return self.core.observe()[0], self.core.info(0, [])
+
+    def step(self, action):
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        reward, terminated, truncated, infos = self.core.step(np.asarray(action)[None])
+        return self.core.observe()[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]), infos[0]
+
+    def save_state(self) -> dict:
+        return self.core.save_state()
+
+    def restore_state(self, state: dict) -> None:
+        self.core.restore_state(state)
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        core = self.core
+        zone = core.scenarios[0].target > core.scenarios[0].base if core.scenarios[0] is not None else None
+        return render_site(self.sim.heights()[0] - self.sim.target()[0], self.config.sim, core.pose[0],
+                           np.array(core.trajectories[0]), zone)
+
+
+def render_site(dh: np.ndarray, config: SimConfig, pose: np.ndarray, trajectory: np.ndarray,
+                zone: np.ndarray | None, scale: int = 3) -> np.ndarray:
+    """An RGB picture (uint8) of dH (blue below the target, white at it, brown above), the target zone's
+    outline, the trajectory and the dozer (a triangle pointing along its heading); row 0 at the top is y max."""
+    import cv2
+
+    level = np.clip(dh / max(float(np.abs(dh).max()), 1e-6), -1, 1)
+    rgb = np.empty((*dh.shape, 3), np.float64)
+    above, below = np.clip(level, 0, 1)[..., None], np.clip(-level, 0, 1)[..., None]
+    rgb[:] = 1.0
+    rgb = rgb * (1 - above) + np.array([0.55, 0.35, 0.15]) * above
+    rgb = rgb * (1 - below) + np.array([0.15, 0.35, 0.8]) * below
+    img = np.ascontiguousarray(np.flipud((rgb * 255).astype(np.uint8)))
+    img = np.ascontiguousarray(np.repeat(np.repeat(img, scale, axis=0), scale, axis=1))
+    rows = dh.shape[0]
+
+    def px(xy):
+        xy = np.atleast_2d(xy)
+        return np.stack([xy[:, 0] / config.cell_size * scale, (rows - xy[:, 1] / config.cell_size) * scale],
+                        axis=-1).round().astype(np.int32)
+
+    if zone is not None:
+        contours, _ = cv2.findContours(np.flipud(zone).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(img, [c * scale for c in contours], -1, (0, 150, 0), 1)
+    if len(trajectory) > 1:
+        cv2.polylines(img, [px(trajectory[:, :2])], False, (200, 0, 0), 1)
+    m = config.machine
+    f, left = np.array([math.cos(pose[2]), math.sin(pose[2])]), np.array([-math.sin(pose[2]), math.cos(pose[2])])
+    tip = pose[:2] + m.blade_offset * f
+    tail = pose[:2] - 0.5 * m.length * f
+    triangle = np.stack([tip, tail + 0.5 * m.blade.width * left, tail - 0.5 * m.blade.width * left])
+    cv2.fillPoly(img, [px(triangle)], (230, 180, 0))
+    return img
+
+
+class GradingVectorEnv(gym.vector.VectorEnv):
+    """B grading sites stepped together through the batched kernels: one simulator, one launch per stage.
+
+    Autoreset is SAME_STEP: an env that terminates or truncates is reset within the same ``step``; the
+    observation returned is the new episode's first, and the last one of the episode that ended is kept in
+    ``infos["final_obs"]`` (with ``infos["final_info"]``; ``infos["_final_obs"]`` marks the envs), for
+    bootstrapping. ``reset(seed=S)`` seeds env i with S + i, so env i behaves exactly as ``GradingEnv`` reset
+    with seed S + i.
+    """
+
+    metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int, scenario: str = "random", config: EnvConfig | None = None,
+                 backend: str = "taichi", arch: str = "auto", storage: str = "ndarray"):
+        if not (isinstance(num_envs, int) and 1 <= num_envs <= 4096):
+            raise ValueError(f"num_envs must be an integer in [1, 4096], got {num_envs!r}")
+        self.core = GradingCore(scenario, EnvConfig() if config is None else config, num_envs, backend, arch,
+                                storage)
+        self.num_envs = num_envs
+        self.single_observation_space = self.core.observation_space
+        self.single_action_space = self.core.action_space
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+        self._started = False
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
+        if seed is None or isinstance(seed, int):
+            seeds = [None if seed is None else seed + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"seed must be an int, None or {self.num_envs} seeds, got {len(seeds)}")
+        for i, s in enumerate(seeds):
+            self.core.reset_env(i, gym.utils.seeding.np_random(s)[0])
+        self._started = True
+        return self.core.observe(), self._stack([self.core.info(i, []) for i in range(self.num_envs)])
+
+    def step(self, actions):
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        reward, terminated, truncated, infos = self.core.step(actions)
+        obs = self.core.observe()
+        ended = terminated | truncated
+        info = self._stack(infos)
+        if ended.any():
+            info["final_obs"] = np.where(ended[:, None, None, None], obs, 0).astype(np.float32)
+            info["_final_obs"] = ended
+            info["final_info"] = [infos[i] if ended[i] else {} for i in range(self.num_envs)]
+            for i in np.flatnonzero(ended):
+                self.core.reset_env(i, self.core.rngs[i])
+            obs = self.core.observe()
+        return obs, reward.astype(np.float64), terminated, truncated, info
+
+    @staticmethod
+    def _stack(infos: list[dict]) -> dict:
+        """Per-env infos as arrays of the paper's metrics, and lists of the rest."""
+        out = {k: np.array([d[k] for d in infos]) for k in ("volume", "height", "time", "total_reward", "actions")}
+        out["legs"] = [d["legs"] for d in infos]
+        out["trajectory"] = [d["trajectory"] for d in infos]
+        return out
+
+    def save_state(self) -> dict:
+        return self.core.save_state()
+
+    def restore_state(self, state: dict) -> None:
+        self.core.restore_state(state)
