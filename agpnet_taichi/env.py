@@ -77,6 +77,9 @@ class GradingCore:
         self.rngs: list[np.random.Generator | None] = [None] * num_envs
         self.scenarios = [None] * num_envs
         self.pose = np.zeros((num_envs, 3))
+        self.belief_error = np.zeros((num_envs, 3))
+        """Where the agent believes it is, less where it is (x, y, yaw): the view is cropped, and the action's
+        pixels placed, at the believed pose; the legs run from the true one (``PoseNoise``)."""
         self.actions = np.zeros(num_envs, np.int64)
         self.elapsed = np.zeros(num_envs)
         self.total_reward = np.zeros(num_envs)
@@ -98,8 +101,14 @@ class GradingCore:
     def _metrics(self, i=slice(None)):
         return self.sim.volume_above()[i], self.sim.mean_height_above()[i]
 
+    def believed_pose(self) -> np.ndarray:
+        """The poses the agent believes in, kept inside the site (where the view can be cropped)."""
+        width, height = self.config.sim.extent
+        b = self.pose + self.belief_error
+        return np.column_stack([np.clip(b[:, 0], 0, width), np.clip(b[:, 1], 0, height), b[:, 2]])
+
     def observe(self) -> np.ndarray:
-        return self.sim.observe(self.pose, self.config.observation)
+        return self.sim.observe(self.believed_pose(), self.config.observation)
 
     def check_actions(self, actions) -> np.ndarray:
         a = np.asarray(actions)
@@ -113,7 +122,7 @@ class GradingCore:
         """Run one action per env; returns rewards, terminated, truncated and the per-env infos."""
         a = self.check_actions(actions)
         c = self.config
-        points = pixel_centres(self.pose, a, c.observation, c.sim.cell_size)  # (B, 2, 2): p and s
+        points = pixel_centres(self.believed_pose(), a, c.observation, c.sim.cell_size)  # (B, 2, 2): p and s
         width, height = c.sim.extent
         failed = ((points[..., 0] < 0) | (points[..., 0] > width) | (points[..., 1] < 0)
                   | (points[..., 1] > height)).any(axis=1)
