@@ -27,7 +27,7 @@ from .config import SimConfig
 from .observation import ObservationConfig, pixel_centres
 from .planner import plan_action
 from .reward import RewardConfig
-from .scenarios import SCENARIOS, ScenarioConfig, apply_dump, apply_scenario, make_scenario
+from .scenarios import SCENARIOS, ScenarioConfig, apply_scenario, make_scenario
 from .sim import SoilSim
 
 
@@ -50,11 +50,9 @@ class EnvConfig:
         if not (isinstance(self.max_time, (int, float)) and math.isfinite(self.max_time) and self.max_time > 0):
             raise ValueError(f"max_time must be a finite number > 0 (s), got {self.max_time!r}")
         self.scenario.check(self.sim)
-        view_m = (self.observation.view[0] * self.sim.cell_size, self.observation.view[1] * self.sim.cell_size)
-        width, height = self.sim.extent
-        if max(view_m) > 2 * max(width, height):
-            raise ValueError(f"observation.view {self.observation.view} cells ({view_m[0]:g} x {view_m[1]:g} m) must "
-                             f"be at most twice the site ({width:g} x {height:g} m)")
+        view, site = self.observation.view, self.sim.shape
+        if view[0] > max(site) or view[1] > max(site):
+            raise ValueError(f"observation.view {view} cells must not be larger than the site {site} cells")
 
 
 class GradingCore:
@@ -139,11 +137,7 @@ class GradingCore:
         self.pose = legs[-1].end.copy()
         self.actions += 1
         self.elapsed += duration
-        for i, sc in enumerate(self.scenarios):
-            for dump in sc.dumps:
-                if dump.after_action == self.actions[i]:
-                    apply_dump(self.sim, dump, env=i,
-                               seed=int(self.rngs[i].integers(2**31)))
+        self._dump()
         volume, mean_height = self._metrics()
         done = volume <= c.reward.done_volume
         reward = c.reward.step(self.volume, volume, self.height, mean_height, duration, done, failed)
@@ -153,6 +147,15 @@ class GradingCore:
         truncated = ~terminated & ((self.actions >= c.max_actions) | (self.elapsed >= c.max_time))
         infos = [self.info(i, legs if not failed[i] else []) for i in range(self.num_envs)]
         return reward, terminated, truncated, infos
+
+    def _dump(self) -> None:
+        """The dumper's loads due after this action, in every env, landing together in one batch."""
+        due = [(i, d) for i, sc in enumerate(self.scenarios) for d in sc.dumps if d.after_action == self.actions[i]]
+        if due:
+            seeds = [int(self.rngs[i].integers(2**31)) for i, _ in due]
+            self.sim.drop([d.x for _, d in due], [d.y for _, d in due], [d.volume for _, d in due],
+                          height=[d.height for _, d in due], radius=[d.radius for _, d in due],
+                          envs=[i for i, _ in due], seed=seeds)
 
     def info(self, i: int, legs) -> dict:
         """Env i's metrics (the paper's four) and its last action's legs and trajectory."""

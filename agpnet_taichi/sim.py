@@ -155,44 +155,67 @@ class SoilSim:
         self._impl.add_stamps(stamps, e)
         return (self._impl.sum_quanta() - before) * self.config.quantum_volume
 
-    def drop(self, x: float, y: float, volume: float, height: float = 1.0, radius: float | None = None,
-             envs=None, parcels: int = 64, seed: int = 0) -> np.ndarray:
-        """The dumper: release ``volume`` m^3 from ``height`` m above the ground at (x, y), spread over a disc of
-        ``radius`` m (default two cells), as ``parcels`` particles that land and settle. The light backend,
-        which has no particles, deposits a Gaussian pile of sigma radius / 2 instead. Returns the volume added
-        per env (m^3)."""
+    def drop(self, x, y, volume, height=1.0, radius=None, envs=None, parcels: int = 64, seed=0) -> np.ndarray:
+        """The dumper: release loads of ``volume`` m^3 from ``height`` m above the ground at (x, y), each spread
+        over a disc of ``radius`` m (default two cells) as ``parcels`` particles that land and settle around
+        the drop. Scalars drop one load in each env of ``envs`` (every env when None); arrays of K loads need
+        ``envs`` of K env indices, and ``height``, ``radius`` and ``seed`` may be scalars or K values. Loads in
+        one call land together, in one batch. The light backend, which has no particles, deposits Gaussian
+        piles of sigma radius / 2 instead. Returns the volume added per env (m^3)."""
         c = self.config
-        radius = 2 * c.cell_size if radius is None else radius
-        for name, value in (("volume", volume), ("height", height), ("radius", radius)):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        many = np.ndim(x) > 0 or np.ndim(y) > 0 or np.ndim(volume) > 0
+        if many and envs is None:
+            raise ValueError("envs must give the env of each load when x, y or volume are arrays")
+        if many:
+            e = np.asarray(envs, np.int64).ravel()
+            e = self._envs(e, e.size)
+        else:
+            e = np.arange(self.num_envs) if envs is None else np.unique(self._envs(envs, np.size(envs)))
+        k = e.size
+        try:
+            xs, ys, vs, hs, rs, seeds = (np.broadcast_to(np.asarray(v, dtype), (k,)).copy() for v, dtype in (
+                (x, float), (y, float), (volume, float), (height, float),
+                (2 * c.cell_size if radius is None else radius, float), (seed, np.int64)))
+        except ValueError as err:
+            raise ValueError(f"x, y, volume, height, radius and seed must be scalars or one value per load ({k})"
+                             ) from err
+        for name, values in (("volume", vs), ("height", hs), ("radius", rs)):
+            if not np.all(np.isfinite(values)) or np.any(values <= 0):
+                raise ValueError(f"{name} must be finite and > 0, got {values!r}")
         if not (isinstance(parcels, int) and 1 <= parcels <= c.particle_capacity):
             raise ValueError(f"parcels must be an integer in [1, {c.particle_capacity}], got {parcels!r}")
-        self._poses([x, y, 0.0], "drop point (x, y)")
-        e = np.arange(self.num_envs) if envs is None else np.unique(self._envs(envs, np.size(envs)))
+        width, site_height = c.extent
+        if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(ys)) and np.all((xs >= 0) & (xs <= width))
+                and np.all((ys >= 0) & (ys <= site_height))):
+            raise ValueError(f"drop point (x, y) must lie in the site: x in [0, {width:g}] m and y in "
+                             f"[0, {site_height:g}] m")
         if self.backend == "light":
-            sigma2 = (radius / 2) ** 2
-            return self.deposit_piles(np.tile([x, y], (len(e), 1)), np.eye(2) * sigma2, np.full(len(e), volume), e)
-        total_q = int(round(volume / c.quantum_volume))
-        share = np.full(parcels, total_q // parcels, np.int64)
-        share[: total_q % parcels] += 1
-        rng = np.random.default_rng(seed)
-        r = radius * np.sqrt(rng.random(parcels))
-        a = 2 * np.pi * rng.random(parcels)
-        px, py = np.clip(x + r * np.cos(a), 0, c.extent[0]), np.clip(y + r * np.sin(a), 0, c.extent[1])
-        ground = self.heights()[:, np.clip((py / c.cell_size).astype(int), 0, c.shape[0] - 1),
-                                np.clip((px / c.cell_size).astype(int), 0, c.shape[1] - 1)]
-        new, env_ids, quanta = [], [], []
-        for b in e:
-            new.append(np.stack([px, py, ground[b] + height, np.zeros(parcels), np.zeros(parcels),
-                                 np.zeros(parcels)], axis=-1))
-            env_ids.append(np.full(parcels, b))
+            return self.deposit_piles(np.column_stack([xs, ys]), np.eye(2)[None] * (rs[:, None, None] / 2) ** 2, vs, e)
+        ground = self.heights()
+        new, quanta = [], []
+        for b, xk, yk, vk, hk, rk, sk in zip(e, xs, ys, vs, hs, rs, seeds):
+            total = int(round(vk / c.quantum_volume))
+            share = np.full(parcels, total // parcels, np.int64)
+            share[: total % parcels] += 1
+            rng = np.random.default_rng(int(sk))
+            r, a = rk * np.sqrt(rng.random(parcels)), 2 * np.pi * rng.random(parcels)
+            px, py = np.clip(xk + r * np.cos(a), 0, c.extent[0]), np.clip(yk + r * np.sin(a), 0, c.extent[1])
+            z = ground[b, np.clip((py / c.cell_size).astype(int), 0, c.shape[0] - 1),
+                       np.clip((px / c.cell_size).astype(int), 0, c.shape[1] - 1)] + hk
+            zero = np.zeros(parcels)
+            new.append(np.stack([px, py, z, zero, zero, zero], axis=-1))
             quanta.append(share)
-        taken = self._impl.spawn(np.concatenate(new), np.concatenate(env_ids), np.concatenate(quanta))
+        taken = self._impl.spawn(np.concatenate(new), np.repeat(e, parcels), np.concatenate(quanta))
         self._impl.particles_to_rest()
-        # The landed parcels stand in columns: let them slide into a cone, near the drop only.
-        reach = (3 * volume / (math.pi * math.tan(c.repose_angle))) ** (1 / 3) + radius + 2 * c.cell_size
-        self._impl.settle(_DROP_SETTLE_SWEEPS, self._windows(e, x - reach, x + reach, y - reach, y + reach))
+        # The landed parcels stand in columns: let them slide into cones, near the drops only.
+        reach = (3 * vs / (math.pi * math.tan(c.repose_angle))) ** (1 / 3) + rs + 2 * c.cell_size
+        windows = np.zeros((self.num_envs, 4), np.int32)
+        for b in np.unique(e):
+            mine = e == b
+            box = self._windows(np.array([b]), (xs - reach)[mine].min(), (xs + reach)[mine].max(),
+                                (ys - reach)[mine].min(), (ys + reach)[mine].max())
+            windows[b] = box[b]
+        self._impl.settle(_DROP_SETTLE_SWEEPS, windows)
         return taken * c.quantum_volume
 
     def _windows(self, envs: np.ndarray, x0: float, x1: float, y0: float, y1: float) -> np.ndarray:

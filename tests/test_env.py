@@ -7,6 +7,7 @@ from gymnasium.utils.env_checker import check_env
 
 import agpnet_taichi  # noqa: F401  (registers agpnet/Grading-v0)
 from agpnet_taichi.env import EnvConfig, GradingEnv
+from agpnet_taichi.observation import ObservationConfig
 from agpnet_taichi.scenarios import SCENARIOS
 
 
@@ -87,6 +88,18 @@ def test_bad_input():
         env.step(np.array([-1, 0]))
     with pytest.raises(ValueError, match="max_actions"):
         EnvConfig(max_actions=0)
+    with pytest.raises(ValueError, match="observation.view"):
+        EnvConfig(observation=ObservationConfig(view=(256, 256)))  # the default site is 128 x 128 cells
+    with pytest.raises(ValueError, match="downsample_log2"):
+        ObservationConfig(downsample_log2=9)
+
+
+def test_no_nan_reaches_an_observation_at_the_site_corner():
+    env = small_env("random")
+    env.reset(seed=0)
+    env.unwrapped.core.pose[0] = [0.0, 0.0, 3.9]  # in the corner, facing out of the site
+    obs = env.unwrapped.core.observe()[0]
+    assert np.all(np.isfinite(obs)) and obs[1].max() == 1.0
 
 
 @pytest.mark.parametrize("backend", ["taichi", "light"])
