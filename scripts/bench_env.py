@@ -47,6 +47,8 @@ def main(argv=None) -> int:
     ap.add_argument("--paper", action="store_true", help="600^2-cell site and view, down-sampled 2^3 to 75^2")
     ap.add_argument("--envs", default="1,16,64", help="vector-env batch sizes")
     ap.add_argument("--actions", type=int, default=4, help="timed actions per measurement")
+    ap.add_argument("--variants", default="light,taichi ndarray,taichi fields",
+                    help="which of: light, taichi ndarray, taichi fields (the single light env always runs)")
     args = ap.parse_args(argv)
     n = 600 if args.paper else 128
     config = EnvConfig(sim=SimConfig.small_dozer(shape=(n, n)), observation=ObservationConfig(view=(n, n)),
@@ -54,12 +56,17 @@ def main(argv=None) -> int:
                        max_actions=10_000, max_time=1e9)
     print(f"site {n}^2 cells, view {config.observation.shape}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}")
     rows, single = [], {}
+    wanted = {v.strip() for v in args.variants.split(",")}
     for backend, storage in (("light", "ndarray"), ("taichi", "ndarray"), ("taichi", "fields")):
         name = backend if backend == "light" else f"{backend} {storage}"
+        if name not in wanted and name != "light":
+            continue
         env = GradingEnv("init", config, backend=backend, arch="cpu", storage=storage)
         single[name] = rate(env, env.core, args.actions, vector=False)
         rows.append((f"single {name}", 1, single[name]))
         print(rows[-1], flush=True)
+        if name not in wanted:
+            continue
         for b in (int(x) for x in args.envs.split(",")):
             venv = GradingVectorEnv(b, "init", config, backend=backend, arch="cpu", storage=storage)
             rows.append((f"vector {name}", b, rate(venv, venv.core, args.actions, vector=True)))
