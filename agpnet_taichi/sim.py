@@ -212,20 +212,16 @@ class SoilSim:
         windows = np.zeros((self.num_envs, 4), np.int32)
         for b in np.unique(e):
             mine = e == b
-            box = self._windows(np.array([b]), (xs - reach)[mine].min(), (xs + reach)[mine].max(),
-                                (ys - reach)[mine].min(), (ys + reach)[mine].max())
-            windows[b] = box[b]
+            windows[b] = self._cell_box((xs - reach)[mine].min(), (xs + reach)[mine].max(),
+                                        (ys - reach)[mine].min(), (ys + reach)[mine].max())
         self._impl.settle(_DROP_SETTLE_SWEEPS, windows)
         return taken * c.quantum_volume
 
-    def _windows(self, envs: np.ndarray, x0: float, x1: float, y0: float, y1: float) -> np.ndarray:
-        """(B, 4) cell windows [i0, i1, j0, j1) over the rectangle for ``envs``, empty for the others."""
+    def _cell_box(self, x0: float, x1: float, y0: float, y1: float) -> list[int]:
+        """The cell window [i0, i1, j0, j1) over a rectangle (m), clamped to the site."""
         dx, (nrow, ncol) = self.config.cell_size, self.config.shape
-        box = [int(np.clip(np.floor(y0 / dx), 0, nrow)), int(np.clip(np.ceil(y1 / dx), 0, nrow)),
-               int(np.clip(np.floor(x0 / dx), 0, ncol)), int(np.clip(np.ceil(x1 / dx), 0, ncol))]
-        windows = np.zeros((self.num_envs, 4), np.int32)
-        windows[envs] = box
-        return windows
+        return [int(np.clip(np.floor(y0 / dx), 0, nrow)), int(np.clip(np.ceil(y1 / dx), 0, nrow)),
+                int(np.clip(np.floor(x0 / dx), 0, ncol)), int(np.clip(np.ceil(x1 / dx), 0, ncol))]
 
     # ---- dynamics ---------------------------------------------------------------------------------------
     def settle(self, max_sweeps: int = 10_000, envs=None) -> int:
@@ -236,7 +232,9 @@ class SoilSim:
             raise ValueError(f"max_sweeps must be an integer in [0, 10000000], got {max_sweeps!r}")
         e = np.arange(self.num_envs) if envs is None else self._envs(envs, np.size(envs))
         width, height = self.config.extent
-        return self._impl.settle(max_sweeps, self._windows(e, 0.0, width, 0.0, height))
+        windows = np.zeros((self.num_envs, 4), np.int32)
+        windows[e] = self._cell_box(0.0, width, 0.0, height)
+        return self._impl.settle(max_sweeps, windows)
 
     def drive(self, start, end, blade_down: bool = True) -> LegResult:
         """Drive one leg per environment from pose ``start`` to pose ``end`` ((x, y, yaw), shape (3,) or (B, 3),
