@@ -31,11 +31,17 @@ from .scenarios import SCENARIOS, ScenarioConfig, apply_scenario, make_scenario
 from .sim import SoilSim
 
 
+DEFAULT_SITE = (128, 192)
+"""(rows along y, columns along x) of the default site, in 5 cm cells."""
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Everything an episode depends on; every part validates itself."""
 
-    sim: SimConfig = field(default_factory=SimConfig.small_dozer)
+    sim: SimConfig = field(default_factory=lambda: SimConfig.small_dozer(shape=DEFAULT_SITE))
+    """The site and the machine; by default 6.4 m across (y) and 9.6 m long (x) at 5 cm cells, so that the
+    soil pushed ahead has room to fill beyond the last row of piles."""
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     observation: ObservationConfig = field(default_factory=ObservationConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)

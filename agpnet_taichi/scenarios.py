@@ -81,8 +81,10 @@ class ScenarioConfig:
     """Rows of piles at the start of Init and Continuous (each row across the dozer's path, constant x)."""
     cols: int = 3
     """Piles per row (columns, along y)."""
-    volume_range: tuple[float, float] = (0.1, 0.4)
-    """(low, high) volume (m^3) of one pile, drawn uniformly. The small dozer's blade holds 1.38 m^3."""
+    volume_range: tuple[float, float] = (0.04, 0.16)
+    """(low, high) volume (m^3) of one pile, drawn uniformly. The small dozer's blade holds 1.38 m^3. With the
+    defaults, the soil of Init and Continuous (piles and dumps) is 20-34 % of the room below the target on the
+    environment's default 128 x 192 site (82 % at most on a 128^2 one), so that an episode can be done."""
     sigma_range: tuple[float, float] = (0.25, 0.4)
     """(low, high) standard deviation (m) of a pile's Gaussian along each of its principal axes, drawn
     uniformly and independently; the axes take a uniform random orientation."""
@@ -107,7 +109,7 @@ class ScenarioConfig:
     """Rows of piles the dumper adds during Init and Continuous episodes, beyond the initial rows; 0 for none."""
     dump_every: int = 4
     """The dumper drops its k-th row (k = 1, 2, ...) after action k * dump_every of the episode."""
-    dump_volume: float = 0.25
+    dump_volume: float = 0.1
     """Volume (m^3) of each pile the dumper drops."""
     dump_height: float = 1.0
     """Height (m) above the ground from which the dumper releases its soil."""

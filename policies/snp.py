@@ -1,0 +1,248 @@
+"""SnP, the rule-based expert (after Hirayama et al. 2019): detect the piles, push the lane ahead far enough
+for its soil to fill the ground below the target, then start the next push behind the lane with the most soil.
+
+SnP works on the agent's own observation (the ego view, dozer facing up), so it runs where a learner runs
+(vector envs, noisy wrappers) and its actions are the ones a learner imitates. Everything is in view pixels:
+pixel (R, C) is the down-sampled block of the view, row 0 the farthest ahead; the dozer's reference point is at
+view coordinates ``ObservationConfig.dozer_view`` and its blade's cutting edge ``blade_offset`` ahead.
+
+1. Detection (OpenCV): dH per pixel is channel 0 times ``dh_range``; pixels above ``threshold`` are soil to
+   move; a morphological closing joins a pile's pixels, connected components (8-connected) are the piles, and a
+   component with less than ``min_volume`` of soil above the target is noise.
+2. The push p (``plan_push``): the lane is the blade's width straight ahead. Walking forward from the blade,
+   the soil above the target in the lane is carried and the room below the target fills; the push ends one
+   pixel past the last soil of the lane where the room passed since the first soil holds ``fill_margin`` times
+   the soil carried (or at the last pixel inside the site). A lane with no soil gets the shortest push.
+3. The next start s (``plan_start``): the soil of the pushed lane is taken as moved to where the push ends;
+   among the lanes (one per pixel column whose blade stays in the site), the one with the most soil left in
+   its piles wins (ties: the nearest), and s puts the blade's edge one pixel short of that soil. With no soil
+   left, s is the dozer's own pixel.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+_MIN_THRESHOLD = 1e-4
+
+
+@dataclass(frozen=True)
+class SnPConfig:
+    threshold: float = 0.01
+    """dH (m, mean over a pixel) above which a pixel holds soil to move."""
+    min_volume: float = 0.005
+    """Soil above the target (m^3) that makes a detected component a pile."""
+    fill_margin: float = 1.25
+    """The push goes on until the room below the target it passed is this many times the soil it carries."""
+
+    def __post_init__(self) -> None:
+        for name, low in (("threshold", _MIN_THRESHOLD), ("min_volume", 0.0), ("fill_margin", 0.0)):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= low):
+                raise ValueError(f"snp.{name} must be a finite number >= {low:g}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """The numbers SnP needs from the environment's config, in view pixels."""
+
+    rows: int
+    cols: int
+    pixel_m: float
+    """Side of one down-sampled pixel (m)."""
+    dh_range: float
+    dozer: tuple[float, float]
+    """The dozer's reference point in pixel units (continuous: pixel (R, C) spans [R, R+1) x [C, C+1))."""
+    blade_ahead: float
+    """Pixels from the reference point to the blade's cutting edge."""
+    half_lane_width: float
+    """Half the blade's width in pixels."""
+
+    @classmethod
+    def of(cls, env_config) -> Geometry:
+        obs, sim = env_config.observation, env_config.sim
+        rows, cols = obs.pixel_grid
+        pixel_m = obs.block * sim.cell_size
+        r0, c0 = obs.dozer_view
+        return cls(rows, cols, pixel_m, obs.dh_range, (r0 / obs.block, c0 / obs.block),
+                   sim.machine.blade_offset / pixel_m, sim.machine.blade.width / 2 / pixel_m)
+
+    def index(self, row: int, col: int) -> int:
+        return int(row) * self.cols + int(col)
+
+    @property
+    def dozer_pixel(self) -> tuple[int, int]:
+        """The pixel the reference point lies in (or whose top-left corner it is)."""
+        return (min(int(math.floor(self.dozer[0])), self.rows - 1), min(int(math.floor(self.dozer[1])), self.cols - 1))
+
+
+def soil_map(obs: np.ndarray, geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:
+    """(dH in m per pixel, pixels wholly inside the site) of one env's observation (C, rows, cols)."""
+    return obs[0].astype(np.float64) * geometry.dh_range, obs[1] == 0
+
+
+def detect_piles(obs: np.ndarray, geometry: Geometry, config: SnPConfig) -> tuple[np.ndarray, int]:
+    """Label image (rows, cols) int32 of the piles (0 none, 1..n) and n: threshold on dH, closing, connected
+    components, small components dropped."""
+    import cv2
+
+    dh, inside = soil_map(obs, geometry)
+    mask = ((dh > config.threshold) & inside).astype(np.uint8)
+    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((2, 2), np.uint8)) & inside.astype(np.uint8)
+    n, labels = cv2.connectedComponents(mask, connectivity=8)
+    excess = np.clip(dh, 0, None) * geometry.pixel_m**2
+    volumes = np.bincount(labels.ravel(), weights=excess.ravel(), minlength=n)
+    keep = np.flatnonzero(volumes >= config.min_volume)
+    keep = keep[keep > 0]
+    relabel = np.zeros(n, np.int32)
+    relabel[keep] = np.arange(1, len(keep) + 1)
+    return relabel[labels], len(keep)
+
+
+def rotate_point(row: float, col: float, k: int, size: int) -> tuple[float, float]:
+    """Continuous pixel coordinates of a point after ``np.rot90(map, k)`` of a square map of side ``size``."""
+    for _ in range(k % 4):
+        row, col = size - col, row
+    return row, col
+
+
+@dataclass(frozen=True)
+class Push:
+    """A push straight "up" in a map rotated by ``k`` quarter turns: its start (the reference point, in
+    continuous pixel coordinates of the rotated map), the row its blade's edge stops at, and the soil it places
+    below the target (m^3)."""
+
+    k: int
+    start: tuple[float, float]
+    stop_row: int
+    placed: float
+    carried: float
+    lane: slice
+    rows: np.ndarray
+
+
+class SnPPolicy:
+    """The rule-based expert; ``act(obs)`` takes a batch (B, C, rows, cols) and returns actions (B, 2).
+
+    Pushes go along the view's four axes: ahead, back or to either side (the first leg turns the machine to
+    face p); a map turned by k quarter turns makes each of them a push "up"."""
+
+    name = "snp"
+
+    def __init__(self, env_config, config: SnPConfig | None = None):
+        self.geometry = Geometry.of(env_config)
+        if self.geometry.rows != self.geometry.cols:
+            raise ValueError(f"SnP needs a square view, got {self.geometry.rows} x {self.geometry.cols} pixels")
+        self.config = SnPConfig() if config is None else config
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs)
+        return np.array([self.act_one(o) for o in obs], np.int64).reshape(len(obs), 2)
+
+    def act_one(self, obs: np.ndarray) -> tuple[int, int]:
+        g = self.geometry
+        labels, _ = detect_piles(obs, g, self.config)
+        dh, inside = soil_map(obs, g)
+        soil = np.where(labels > 0, np.clip(dh, 0, None), 0.0) * g.pixel_m**2
+        room = np.where(inside, np.clip(-dh, 0, None), 0.0) * g.pixel_m**2
+        maps = (soil, room, inside)
+        push = self.best_push([self.push(maps, k, rotate_point(*g.dozer, k, g.rows)) for k in range(4)])
+        if push is None:  # nothing to place from here: the shortest push, ahead
+            p = g.index(max(g.dozer_pixel[0] - 1, 0), g.dozer_pixel[1])
+        else:
+            p = self.pixel_of(push, push.stop_row + g.blade_ahead)
+            soil, room = self.after(push, soil, room)
+        return p, self.plan_start((soil, room, inside))
+
+    def pixel_of(self, push: Push, row: float) -> int:
+        """The pixel index, in the view, of the point on the push's centre line at ``row`` (rotated map)."""
+        g = self.geometry
+        r, c = rotate_point(row, push.start[1], -push.k, g.rows)
+        r = min(max(int(math.floor(r)), 0), g.rows - 1)
+        c = min(max(int(math.floor(c)), 0), g.cols - 1)
+        return g.index(r, c)
+
+    def lane(self, centre: float) -> slice:
+        """Pixel columns whose centres the blade covers when the reference point runs along column ``centre``."""
+        hw = self.geometry.half_lane_width
+        lo, hi = int(math.ceil(centre - hw - 0.5)), int(math.ceil(centre + hw - 0.5))
+        return slice(max(lo, 0), min(hi, self.geometry.cols))
+
+    def push(self, maps, k: int, start: tuple[float, float]) -> Push | None:
+        """The push "up" from ``start`` in the maps turned by k quarter turns, or None when it places nothing:
+        walking ahead of the blade's edge, it carries the lane's soil and fills the room it passes (from the
+        first soil on), and stops one pixel past the last soil where the room passed holds ``fill_margin``
+        times the soil carried, or at the lane's last pixel in the site."""
+        g = self.geometry
+        soil, room, inside = (np.rot90(m, k) for m in maps)
+        ref_row, centre = start
+        rows = np.arange(min(int(math.ceil(ref_row - g.blade_ahead)) - 1, g.rows - 1), -1, -1)
+        col = int(math.floor(centre))
+        if len(rows) == 0 or not 0 <= col < g.cols:
+            return None
+        lane = self.lane(centre)
+        lane_soil, lane_room = soil[rows, lane].sum(axis=1), room[rows, lane].sum(axis=1)
+        lane_in = inside[rows, col]
+        if not lane_soil.any() or not lane_in[0]:
+            return None
+        last_in = int(np.argmin(lane_in)) - 1 if not lane_in.all() else len(rows) - 1
+        has = np.flatnonzero(lane_soil[: last_in + 1] > 0)
+        if len(has) == 0:
+            return None
+        first, last = int(has.min()), int(has.max())
+        i = np.arange(len(rows))
+        carried = np.cumsum(lane_soil)
+        passed = np.cumsum(np.where(i >= first, lane_room, 0.0))
+        enough = np.flatnonzero((i > last) & (i <= last_in) & (passed >= self.config.fill_margin * carried))
+        stop = int(enough[0]) if len(enough) else last_in
+        placed = float(min(passed[stop], carried[stop]))
+        if placed <= self.config.min_volume:
+            return None
+        return Push(k, (ref_row, centre), int(rows[stop]), placed, float(carried[stop]), lane, rows[: stop + 1])
+
+    @staticmethod
+    def best_push(pushes) -> Push | None:
+        pushes = [p for p in pushes if p is not None]
+        return max(pushes, key=lambda p: p.placed) if pushes else None
+
+    def after(self, push: Push, soil: np.ndarray, room: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The soil and room maps as the push leaves them: the lane's soil taken, its room filled by what was
+        placed, and what the room could not hold left where the push ends."""
+        s, r = np.rot90(soil, push.k).copy(), np.rot90(room, push.k).copy()
+        lane_room = r[push.rows, push.lane].sum()
+        s[push.rows, push.lane] = 0.0
+        r[push.rows, push.lane] *= 1 - min(push.placed / max(lane_room, 1e-12), 1.0)
+        width = max(push.lane.stop - push.lane.start, 1)
+        s[push.stop_row, push.lane] += max(push.carried - push.placed, 0.0) / width
+        return np.rot90(s, -push.k), np.rot90(r, -push.k)
+
+    def plan_start(self, maps) -> int:
+        """The pixel of s: the start, in any of the four directions, of the push that would place the most soil
+        below the target, its blade's edge one pixel short of the lane's nearest soil (ties: the nearest start);
+        the dozer's own pixel when no push would place any."""
+        g = self.geometry
+        soil = maps[0]
+        best, best_key = None, None
+        for k in range(4):
+            rot_soil, rot_in = np.rot90(soil, k), np.rot90(maps[2], k)
+            dr, dc = rotate_point(*g.dozer, k, g.rows)
+            for col in range(g.cols):
+                column = rot_soil[:, self.lane(col + 0.5)].sum(axis=1)
+                if not column.any():
+                    continue
+                nearest = int(np.flatnonzero(column > 0).max())
+                s_row = min(int(math.floor(nearest + 1 + g.blade_ahead)), g.rows - 1)
+                if not rot_in[s_row, col]:
+                    continue
+                push = self.push(maps, k, (s_row + 0.5, col + 0.5))
+                if push is None:
+                    continue
+                key = (-round(push.placed, 6), abs(col + 0.5 - dc) + abs(s_row + 0.5 - dr))
+                if best_key is None or key < best_key:
+                    best, best_key = push, key
+        if best is None:
+            return g.index(*g.dozer_pixel)
+        return self.pixel_of(best, best.start[0])
