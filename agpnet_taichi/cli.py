@@ -23,6 +23,69 @@ def _info(args) -> int:
     return 0
 
 
+def _config(args):
+    """The default ``EnvConfig``, with ``--max-actions`` where given."""
+    import dataclasses
+
+    from .env import EnvConfig
+
+    config = EnvConfig()
+    return config if args.max_actions is None else dataclasses.replace(config, max_actions=args.max_actions)
+
+
+def _evaluate(args) -> int:
+    from .evaluate import evaluate, to_markdown, write_csv, write_json
+
+    if args.figures:
+        from .figures import write_episode_figures  # before the episodes run: fail early where it is missing
+    config = _config(args)
+    result = evaluate(args.policy, args.scenario, args.episodes, seed=args.seed, config=config, backend=args.backend,
+                      storage=args.storage, arch=args.arch, num_envs=args.num_envs, progress=True,
+                      record_maps=(0,) if args.figures else ())
+    print(to_markdown(result))
+    if args.json:
+        print(f"json: {write_json(result, args.json)}")
+    if args.csv:
+        print(f"csv: {write_csv(result, args.csv)}")
+    if args.figures:
+        for policy in args.policy:
+            for scenario in args.scenario:
+                episode = result.episodes[policy][scenario][0]
+                for path in write_episode_figures(episode, config, Path(args.figures), f"{policy}_{scenario}_ep0"):
+                    print(f"figure: {path}")
+    return 0
+
+
+def _render(args) -> int:
+    from .figures import write_episode_figures
+    from .rollout import run_episodes
+
+    config = _config(args)
+    (episode,) = run_episodes(args.policy, args.scenario, 1, seed=args.seed, config=config, backend=args.backend,
+                              storage=args.storage, arch=args.arch, record_maps=True)
+    print(f"{args.policy} on {args.scenario}, seed {args.seed}: {episode.length} actions, volume "
+          f"{episode.volume:.3f} m^3, height {episode.height:.4f} m, time {episode.time:.1f} s, reward "
+          f"{episode.total_reward:.2f}, {'done' if episode.done else 'failed' if episode.failed else 'truncated'}")
+    prefix = f"{args.policy}_{args.scenario}_seed{args.seed}"
+    for path in write_episode_figures(episode, config, Path(args.out), prefix):
+        print(f"figure: {path}")
+    return 0
+
+
+def _collect(args) -> int:
+    from .dataset import collect_dataset, load_dataset
+
+    config = _config(args)
+    path = collect_dataset(args.policy, args.scenario, args.episodes, seed=args.seed, config=config,
+                           backend=args.backend, storage=args.storage, arch=args.arch, num_envs=args.num_envs,
+                           out=args.out, progress=True)
+    data = load_dataset(path, config)
+    print(f"dataset: {path}: {data.episodes()} episodes, {len(data)} steps "
+          f"({int(data.episode_done.sum())} done, {int(data.episode_failed.sum())} failed, "
+          f"{int(data.episode_truncated.sum())} truncated)")
+    return 0
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -30,8 +93,26 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _run_options(parser, num_envs: bool = True) -> None:
+    """The simulator options the evaluate, render and collect commands share."""
+    from .kernels import STORAGES
+    from .kernels.runtime import ARCHS
+    from .sim import BACKENDS
+
+    parser.add_argument("--backend", choices=BACKENDS, default="taichi", help="soil simulator (default taichi)")
+    parser.add_argument("--storage", choices=STORAGES, default="ndarray", help="height grids (default ndarray)")
+    parser.add_argument("--arch", choices=ARCHS, default="auto")
+    if num_envs:
+        parser.add_argument("--num-envs", type=_positive_int, default=None,
+                            help="sites stepped together (default min(episodes, 16))")
+    parser.add_argument("--max-actions", type=_positive_int, default=None,
+                        help="truncate episodes after this many actions (default: EnvConfig's)")
+
+
 def main(argv: list[str] | None = None) -> int:
     from .kernels.runtime import ARCHS
+    from .policies import POLICIES
+    from .scenarios import SCENARIOS
 
     parser = argparse.ArgumentParser(prog="agpnet", description="Autonomous grading simulator and learners.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -45,9 +126,40 @@ def main(argv: list[str] | None = None) -> int:
     info = sub.add_parser("info", help="version and the Taichi architecture that would be used")
     info.add_argument("--arch", choices=ARCHS, default="auto")
     info.set_defaults(run=_info)
+    paper = ["init", "continuous", "edge"]
+    ev = sub.add_parser("evaluate", help="every policy on every scenario over the same seeded episodes; print the "
+                                         "table, write JSON, CSV and figures")
+    ev.add_argument("--policy", nargs="+", choices=POLICIES, default=list(POLICIES))
+    ev.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=paper)
+    ev.add_argument("--episodes", type=_positive_int, default=50, help="episodes per policy and scenario (default 50)")
+    ev.add_argument("--seed", type=int, default=0, help="episode k is reset with seed + k (default 0)")
+    ev.add_argument("--json", help="write the table and its meta as JSON to this file")
+    ev.add_argument("--csv", help="write the table as CSV (policy, scenario, metric, mean, std) to this file")
+    ev.add_argument("--figures", help="write figures of episode 0 of every policy and scenario into this folder")
+    _run_options(ev)
+    ev.set_defaults(run=_evaluate)
+    render = sub.add_parser("render", help="run one episode and write its figures")
+    render.add_argument("--policy", choices=POLICIES, default="snp")
+    render.add_argument("--scenario", choices=SCENARIOS, default="init")
+    render.add_argument("--seed", type=int, default=0)
+    render.add_argument("--out", required=True, help="folder for the figures")
+    _run_options(render, num_envs=False)
+    render.set_defaults(run=_render)
+    collect = sub.add_parser("collect", help="run a policy (the SnP expert) and write its episodes as a dataset")
+    collect.add_argument("--policy", choices=POLICIES, default="snp")
+    collect.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=paper)
+    collect.add_argument("--episodes", type=_positive_int, default=150, help="episodes per scenario (default 150)")
+    collect.add_argument("--seed", type=int, default=0)
+    collect.add_argument("--out", required=True, help="dataset file (.npz) to write")
+    _run_options(collect)
+    collect.set_defaults(run=_collect)
     args = parser.parse_args(argv)
     if args.command == "demo" and args.size < 32:
         parser.error("--size must be at least 32 cells (the dozer needs room)")
+    for option in ("policy", "scenario"):
+        names = getattr(args, option, None)
+        if isinstance(names, list) and len(set(names)) != len(names):
+            parser.error(f"--{option} must name each choice at most once, got {' '.join(names)}")
     return args.run(args)
 
 

@@ -6,7 +6,7 @@
 - Action: ``MultiDiscrete([P, P])``, two pixels of the view: p, where the push ends, and s, where the next one
   starts. The planner (``agpnet_taichi.planner``) runs them as six legs on the soil simulator.
 - Reward: the paper's R = l_v f_v - l_t f_t + l_h f_h + l_d 1[done] - l_f 1[failed] (``agpnet_taichi.reward``).
-- Termination: done when the volume above the target is at most ``reward.done_volume``; failed when p or s lies
+- Termination: done when the volume above the target is at most ``reward.done_volume`` and the dumper has dropped all its loads; failed when p or s lies
   outside the site (the action is not run). Truncation: at ``max_actions`` actions or ``max_time`` seconds.
 - ``info``: the paper's four metrics (``volume`` left above the target in m^3, mean ``height`` left in m,
   ``time`` in s, ``total_reward``), plus ``legs`` (name, start, end, blade) and ``trajectory`` (the poses the
@@ -33,6 +33,8 @@ from .sim import SoilSim
 
 DEFAULT_SITE = (128, 192)
 """(rows along y, columns along x) of the default site, in 5 cm cells."""
+DEFAULT_VIEW = (192, 192)
+"""(rows, columns) of the default ego view, in site cells."""
 
 
 @dataclass(frozen=True)
@@ -43,7 +45,9 @@ class EnvConfig:
     """The site and the machine; by default 6.4 m across (y) and 9.6 m long (x) at 5 cm cells, so that the
     soil pushed ahead has room to fill beyond the last row of piles."""
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
-    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    observation: ObservationConfig = field(default_factory=lambda: ObservationConfig(view=DEFAULT_VIEW))
+    """The ego view; by default 192 x 192 cells (9.6 m, 24 x 24 pixels of 40 cm), enough to see the whole
+    default site from most poses, so that the expert and the learners see the soil left at its sides."""
     reward: RewardConfig = field(default_factory=RewardConfig)
     max_actions: int = 40
     """Truncate after this many actions."""
@@ -122,41 +126,60 @@ class GradingCore:
                              f"({self.num_envs}, 2) (or (2,) for a single env), got {actions!r}")
         return a.astype(np.int64)
 
-    def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
-        """Run one action per env; returns rewards, terminated, truncated and the per-env infos."""
+    def step(self, actions, frozen=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
+        """Run one action per env; returns rewards, terminated, truncated and the per-env infos.
+
+        ``frozen`` (B,) bool marks envs that sit this step out (the vector env's DISABLED autoreset): their
+        action is treated like a failed one, not run, but without the penalty, and nothing about them changes
+        (no legs, no soil, no dumper, no counters, reward 0); their flags and info are the caller's to keep."""
         a = self.check_actions(actions)
+        if frozen is None:
+            frozen = np.zeros(self.num_envs, bool)
+        else:
+            frozen = np.asarray(frozen)
+            if frozen.shape != (self.num_envs,) or frozen.dtype != bool:
+                raise ValueError(f"frozen must be a bool array of shape ({self.num_envs},), got {frozen!r}")
         c = self.config
         points = pixel_centres(self.believed_pose(), a, c.observation, c.sim.cell_size)  # (B, 2, 2): p and s
         width, height = c.sim.extent
         failed = ((points[..., 0] < 0) | (points[..., 0] > width) | (points[..., 1] < 0)
-                  | (points[..., 1] > height)).any(axis=1)
-        # A failed action is not run: its env stays where it is.
-        p = np.where(failed[:, None], self.pose[:, :2], points[:, 0])
-        s = np.where(failed[:, None], self.pose[:, :2], points[:, 1])
-        face = np.array([sc.pose[2] for sc in self.scenarios])
+                  | (points[..., 1] > height)).any(axis=1) & ~frozen
+        # A failed action is not run: its env stays where it is. A frozen env does not even turn to the piles.
+        idle = failed | frozen
+        p = np.where(idle[:, None], self.pose[:, :2], points[:, 0])
+        s = np.where(idle[:, None], self.pose[:, :2], points[:, 1])
+        face = np.array([self.pose[i, 2] if frozen[i] else sc.pose[2] for i, sc in enumerate(self.scenarios)])
         legs = plan_action(self.pose, p, s, face)
         duration = np.zeros(self.num_envs)
         for leg in legs:
             duration += self.sim.drive(leg.start, leg.end, leg.blade_down).duration
-            for i in np.flatnonzero(~failed):
+            for i in np.flatnonzero(~idle):
                 self.trajectories[i].append(leg.end[i].copy())
-        self.pose = legs[-1].end.copy()
-        self.actions += 1
+        duration[frozen] = 0.0
+        self.pose = np.where(frozen[:, None], self.pose, legs[-1].end)
+        self.actions += ~frozen
         self.elapsed += duration
-        self._dump()
+        self._dump(~frozen)
         volume, mean_height = self._metrics()
-        done = volume <= c.reward.done_volume
+        volume = np.where(frozen, self.volume, volume)
+        mean_height = np.where(frozen, self.height, mean_height)
+        # Done once the soil above the target is within tolerance and the dumper has no load left to drop.
+        pending = np.array([bool(sc.dumps) and sc.dumps[-1].after_action > n for sc, n in zip(self.scenarios,
+                                                                                            self.actions)])
+        done = (volume <= c.reward.done_volume) & ~pending
         reward = c.reward.step(self.volume, volume, self.height, mean_height, duration, done, failed)
+        reward = np.where(frozen, 0.0, reward)
         self.volume, self.height = volume, mean_height
         self.total_reward += reward
         terminated = done | failed
         truncated = ~terminated & ((self.actions >= c.max_actions) | (self.elapsed >= c.max_time))
-        infos = [self.info(i, legs if not failed[i] else []) for i in range(self.num_envs)]
+        infos = [self.info(i, legs if not idle[i] else []) for i in range(self.num_envs)]
         return reward, terminated, truncated, infos
 
-    def _dump(self) -> None:
-        """The dumper's loads due after this action, in every env, landing together in one batch."""
-        due = [(i, d) for i, sc in enumerate(self.scenarios) for d in sc.dumps if d.after_action == self.actions[i]]
+    def _dump(self, running: np.ndarray) -> None:
+        """The dumper's loads due after this action, in every env that ran one, landing together in one batch."""
+        due = [(i, d) for i, sc in enumerate(self.scenarios) if running[i] for d in sc.dumps
+               if d.after_action == self.actions[i]]
         if due:
             seeds = [int(self.rngs[i].integers(2**31)) for i, _ in due]
             self.sim.drop([d.x for _, d in due], [d.y for _, d in due], [d.volume for _, d in due],
@@ -266,46 +289,92 @@ def render_site(dh: np.ndarray, config: SimConfig, pose: np.ndarray, trajectory:
     return img
 
 
+_AUTORESET_MODES = {"same_step": gym.vector.AutoresetMode.SAME_STEP, "disabled": gym.vector.AutoresetMode.DISABLED}
+
+
+def _autoreset_mode(mode) -> gym.vector.AutoresetMode:
+    if isinstance(mode, str) and mode in _AUTORESET_MODES:
+        return _AUTORESET_MODES[mode]
+    if isinstance(mode, gym.vector.AutoresetMode) and mode in _AUTORESET_MODES.values():
+        return mode
+    raise ValueError("autoreset_mode must be AutoresetMode.SAME_STEP, AutoresetMode.DISABLED, 'same_step' or "
+                     f"'disabled', got {mode!r}")
+
+
 class GradingVectorEnv(gym.vector.VectorEnv):
     """B grading sites stepped together through the batched kernels: one simulator, one launch per stage.
 
-    Autoreset is SAME_STEP: an env that terminates or truncates is reset within the same ``step``; the
-    observation returned is the new episode's first, and the last one of the episode that ended is kept in
-    ``infos["final_obs"]`` (with ``infos["final_info"]``; ``infos["_final_obs"]`` marks the envs), for
-    bootstrapping. ``reset(seed=S)`` seeds env i with S + i, so env i behaves exactly as ``GradingEnv`` reset
-    with seed S + i.
+    ``autoreset_mode`` SAME_STEP (the default): an env that terminates or truncates is reset within the same
+    ``step``; the observation returned is the new episode's first, and the last one of the episode that ended is
+    kept in ``infos["final_obs"]`` (with ``infos["final_info"]``; ``infos["_final_obs"]`` marks the envs), for
+    bootstrapping.
+
+    DISABLED: an env whose episode ended is frozen. Later ``step`` calls do not run its action (no legs, no
+    soil change, reward 0), and repeat its terminated and truncated flags, observation and info as they were at
+    the end, until ``reset(seed=..., options={"reset_mask": mask})`` starts a new episode in the envs of the
+    (B,) bool ``mask``. Evaluation queues episodes through the slots this way (``rollout.run_episodes``).
+
+    ``reset(seed=S)`` seeds env i with S + i (also with a mask: the masked envs get S + i), or takes a list of
+    B seeds (with a mask, only the masked ones are used), so env i behaves exactly as ``GradingEnv`` reset with
+    that seed.
     """
 
     metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP, "render_modes": []}
 
     def __init__(self, num_envs: int, scenario: str = "random", config: EnvConfig | None = None,
-                 backend: str = "taichi", arch: str = "auto", storage: str = "ndarray"):
+                 backend: str = "taichi", arch: str = "auto", storage: str = "ndarray",
+                 autoreset_mode: gym.vector.AutoresetMode | str = gym.vector.AutoresetMode.SAME_STEP):
         if not (isinstance(num_envs, int) and 1 <= num_envs <= 4096):
             raise ValueError(f"num_envs must be an integer in [1, 4096], got {num_envs!r}")
+        self.autoreset_mode = _autoreset_mode(autoreset_mode)
         self.core = GradingCore(scenario, EnvConfig() if config is None else config, num_envs, backend, arch,
                                 storage)
+        self.metadata = {**type(self).metadata, "autoreset_mode": self.autoreset_mode}
         self.num_envs = num_envs
         self.single_observation_space = self.core.observation_space
         self.single_action_space = self.core.action_space
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
         self._started = False
+        # DISABLED mode: which envs have ended (frozen), with their final flags and infos.
+        self._ended, self._terminated, self._truncated = (np.zeros(num_envs, bool) for _ in range(3))
+        self._final_infos: list[dict | None] = [None] * num_envs
+
+    def _clear_ended(self, envs: np.ndarray) -> None:
+        """Forget the ended episodes of ``envs``: they run again."""
+        for i in np.flatnonzero(envs):
+            self._ended[i] = self._terminated[i] = self._truncated[i] = False
+            self._final_infos[i] = None
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
-        if seed is None or isinstance(seed, int):
-            seeds = [None if seed is None else seed + i for i in range(self.num_envs)]
+        b = self.num_envs
+        mask = np.ones(b, bool)
+        if options is not None and options.get("reset_mask") is not None:
+            mask = np.asarray(options["reset_mask"])
+            if mask.shape != (b,) or mask.dtype != bool or not mask.any():
+                raise ValueError(f"options['reset_mask'] must be a bool array of shape ({b},) with at least one "
+                                 f"True, got {options['reset_mask']!r}")
+            if not self._started and not mask.all():
+                raise ValueError("options['reset_mask'] must select every env on the first reset")
+        if seed is None or isinstance(seed, (int, np.integer)):
+            seeds = [None if seed is None else int(seed) + i for i in range(b)]
         else:
             seeds = list(seed)
-            if len(seeds) != self.num_envs:
-                raise ValueError(f"seed must be an int, None or {self.num_envs} seeds, got {len(seeds)}")
-        for i, s in enumerate(seeds):
-            self.core.reset_env(i, gym.utils.seeding.np_random(s)[0])
+            if len(seeds) != b:
+                raise ValueError(f"seed must be an int, None or {b} seeds, got {len(seeds)}")
+        for i in np.flatnonzero(mask):
+            self.core.reset_env(i, gym.utils.seeding.np_random(seeds[i])[0])
+        self._clear_ended(mask)
         self._started = True
-        return self.core.observe(), self._stack([self.core.info(i, []) for i in range(self.num_envs)])
+        infos = [self.core.info(i, []) if mask[i] or self._final_infos[i] is None else self._final_infos[i]
+                 for i in range(b)]
+        return self.core.observe(), self._stack(infos)
 
     def step(self, actions):
         if not self._started:
             raise RuntimeError("call reset() before step()")
+        if self.autoreset_mode == gym.vector.AutoresetMode.DISABLED:
+            return self._step_disabled(actions)
         reward, terminated, truncated, infos = self.core.step(actions)
         obs = self.core.observe()
         ended = terminated | truncated
@@ -319,6 +388,20 @@ class GradingVectorEnv(gym.vector.VectorEnv):
             obs = self.core.observe()
         return obs, reward.astype(np.float64), terminated, truncated, info
 
+    def _step_disabled(self, actions):
+        """One step with the ended envs frozen: they keep their last flags and info until a masked reset."""
+        frozen = self._ended.copy()
+        reward, terminated, truncated, infos = self.core.step(actions, frozen=frozen)
+        terminated = np.where(frozen, self._terminated, terminated)
+        truncated = np.where(frozen, self._truncated, truncated)
+        for i in range(self.num_envs):
+            if frozen[i]:
+                infos[i] = self._final_infos[i]
+            elif terminated[i] or truncated[i]:
+                self._ended[i], self._terminated[i], self._truncated[i] = True, terminated[i], truncated[i]
+                self._final_infos[i] = infos[i]
+        return self.core.observe(), reward.astype(np.float64), terminated, truncated, self._stack(infos)
+
     @staticmethod
     def _stack(infos: list[dict]) -> dict:
         """Per-env infos as arrays of the paper's metrics, and lists of the rest."""
@@ -328,7 +411,13 @@ class GradingVectorEnv(gym.vector.VectorEnv):
         return out
 
     def save_state(self) -> dict:
-        return self.core.save_state()
+        """The core's state plus which envs are frozen (DISABLED mode), with their final flags and infos."""
+        return {**self.core.save_state(), "ended": (self._ended.copy(), self._terminated.copy(),
+                                                   self._truncated.copy(), list(self._final_infos))}
 
     def restore_state(self, state: dict) -> None:
         self.core.restore_state(state)
+        if "ended" in state:
+            ended, terminated, truncated, final_infos = state["ended"]
+            self._ended, self._terminated, self._truncated = ended.copy(), terminated.copy(), truncated.copy()
+            self._final_infos = list(final_infos)

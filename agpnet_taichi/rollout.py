@@ -1,7 +1,15 @@
-"""Episodes: what a policy did in the environment, kept for the evaluation table, the figures and the dataset."""
+"""Episodes: what a policy did in the environment, kept for the evaluation table, the figures and the dataset.
+
+``run_episodes`` runs a policy for a number of seeded episodes on one ``GradingVectorEnv`` in DISABLED autoreset
+mode: its B slots take episodes from a queue (episode k is reset with seed + k), a slot whose episode ended is
+reset with the next episode's seed, and a slot with nothing left to run stays frozen until all are done. Env i
+of a batch behaves as a single env with the same seed, so the episodes of a deterministic policy do not depend
+on B.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,3 +60,178 @@ class Episode:
         """The paper's four metrics and whether the episode was done."""
         return {"volume": self.volume, "height": self.height, "time": self.time, "reward": self.total_reward,
                 "done_rate": float(self.done)}
+
+
+MAX_DEFAULT_ENVS = 16
+"""Slots of the vector env when ``num_envs`` is not given (fewer when there are fewer episodes)."""
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def _recorded(record_maps, episodes: int) -> set[int]:
+    """The episode indices whose maps are kept, from False, True or a collection of indices."""
+    if record_maps is False or record_maps is None:
+        return set()
+    if record_maps is True:
+        return set(range(episodes))
+    if isinstance(record_maps, (str, bytes)) or not isinstance(record_maps, Collection) \
+            or not all(_is_int(k) and 0 <= k < episodes for k in record_maps):
+        raise ValueError(f"record_maps must be False, True or a collection of episode indices in [0, {episodes}), "
+                         f"got {record_maps!r}")
+    return {int(k) for k in record_maps}
+
+
+class _Recorder:
+    """What one slot gathers of the episode it runs."""
+
+    def __init__(self, k: int, seed: int, pose: np.ndarray, info: dict, i: int, dh, zone):
+        self.k, self.seed = k, seed
+        self.observations: list[np.ndarray] = []
+        self.actions: list[np.ndarray] = []
+        self.rewards: list[float] = []
+        self.poses = [pose.copy()]
+        self.volume_first, self.height_first = float(info["volume"][i]), float(info["height"][i])
+        self.maps = None if dh is None else [dh]
+        self.zone = zone
+
+
+def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=None, backend: str = "taichi",
+                 storage: str = "ndarray", arch: str = "auto", num_envs: int | None = None, record_maps=False,
+                 progress: bool = False) -> list[Episode]:
+    """Run ``episodes`` episodes of ``policy`` (an object with ``act``, or a name for
+    ``policies.make_policy(name, config, seed)``) on ``scenario``; episode k is reset with ``seed + k``. Returns
+    them ordered by k. ``num_envs`` slots (default min(episodes, 16); never more than ``episodes``) run on one
+    vector env. ``record_maps`` (False, True, or a collection of episode indices) says whose dH maps and target
+    zone are kept. ``progress`` shows a rich progress bar of finished episodes on stderr."""
+    from .env import EnvConfig, GradingVectorEnv
+    from .policies import POLICIES, make_policy
+    from .scenarios import SCENARIOS
+
+    config = EnvConfig() if config is None else config
+    if not isinstance(config, EnvConfig):
+        raise ValueError(f"config must be an EnvConfig or None, got {type(config).__name__}")
+    if scenario not in SCENARIOS:
+        raise ValueError(f"scenario must be one of {SCENARIOS}, got {scenario!r}")
+    if not (_is_int(episodes) and episodes >= 1):
+        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+    if not _is_int(seed):
+        raise ValueError(f"seed must be an integer, got {seed!r}")
+    if num_envs is not None and not (_is_int(num_envs) and 1 <= num_envs <= 4096):
+        raise ValueError(f"num_envs must be None or an integer in [1, 4096], got {num_envs!r}")
+    if policy not in POLICIES if isinstance(policy, str) else not callable(getattr(policy, "act", None)):
+        raise ValueError(f"policy must be one of {POLICIES} or an object with act(obs), got {policy!r}")
+    recorded = _recorded(record_maps, episodes)
+    if isinstance(policy, str):
+        policy = make_policy(policy, config, seed)
+    name = str(getattr(policy, "name", type(policy).__name__))
+    seed, episodes = int(seed), int(episodes)
+
+    b = min(episodes, MAX_DEFAULT_ENVS if num_envs is None else int(num_envs))
+    venv = GradingVectorEnv(b, scenario, config, backend=backend, arch=arch, storage=storage,
+                            autoreset_mode="disabled")
+    core = venv.core
+    slots: list[_Recorder | None] = [None] * b
+    results: list[Episode | None] = [None] * episodes
+
+    def dh_maps() -> np.ndarray:
+        return (core.sim.heights() - core.sim.target()).astype(np.float32)
+
+    def start(slot_ids, first_k: dict[int, int], info) -> None:
+        """Slot i begins episode first_k[i], just reset."""
+        dh = dh_maps() if any(first_k[i] in recorded for i in slot_ids) else None
+        for i in slot_ids:
+            k = first_k[i]
+            keep = k in recorded
+            sc = core.scenarios[i]
+            slots[i] = _Recorder(k, seed + k, core.pose[i], info, i, dh[i].copy() if keep else None,
+                                 np.asarray(sc.target > sc.base) if keep else None)
+
+    obs, info = venv.reset(seed=[seed + k for k in range(b)])
+    start(range(b), {i: i for i in range(b)}, info)
+    queued = b
+
+    with _ProgressBar(progress, f"{name} / {scenario}", episodes) as advance:
+        while any(r is not None for r in slots):
+            active = np.array([r is not None for r in slots])
+            ids = np.flatnonzero(active)
+            chosen = np.asarray(policy.act(obs[ids]))
+            if chosen.shape != (len(ids), 2) or not np.issubdtype(chosen.dtype, np.integer):
+                raise ValueError(f"policy.act must return integer actions of shape ({len(ids)}, 2), got "
+                                 f"{chosen.dtype} {chosen.shape}")
+            actions = np.zeros((b, 2), np.int64)
+            actions[ids] = chosen
+            for i in ids:
+                slots[i].observations.append(obs[i].copy())
+                slots[i].actions.append(actions[i].copy())
+            obs, reward, terminated, truncated, info = venv.step(actions)
+            dh = dh_maps() if any(slots[i].maps is not None for i in ids) else None
+            ended = []
+            for i in ids:
+                r = slots[i]
+                r.rewards.append(float(reward[i]))
+                r.poses.append(core.pose[i].copy())
+                if r.maps is not None:
+                    r.maps.append(dh[i].copy())
+                if terminated[i] or truncated[i]:
+                    results[r.k] = _finish(r, name, scenario, config, bool(terminated[i]), bool(truncated[i]),
+                                           info, i)
+                    slots[i] = None
+                    ended.append(i)
+                    advance()
+            refill = ended[: max(0, episodes - queued)]
+            if refill:
+                mask = np.zeros(b, bool)
+                mask[refill] = True
+                ks = {i: queued + n for n, i in enumerate(refill)}
+                queued += len(refill)
+                seeds = [seed + ks[i] if i in ks else None for i in range(b)]
+                obs, info = venv.reset(seed=seeds, options={"reset_mask": mask})
+                start(refill, ks, info)
+    return results
+
+
+def _finish(r: _Recorder, policy: str, scenario: str, config, terminated: bool, truncated: bool, info: dict,
+            i: int) -> Episode:
+    volume = float(info["volume"][i])
+    done = terminated and volume <= config.reward.done_volume
+    return Episode(
+        policy=policy, scenario=scenario, seed=r.seed,
+        observations=np.array(r.observations, np.float32),
+        actions=np.array(r.actions, np.int64).reshape(-1, 2),
+        rewards=np.array(r.rewards, np.float64),
+        poses=np.array(r.poses, np.float64),
+        trajectory=np.array(info["trajectory"][i], np.float64),
+        volume=volume, height=float(info["height"][i]), time=float(info["time"][i]),
+        total_reward=float(info["total_reward"][i]),
+        done=done, failed=terminated and not done, truncated=truncated,
+        volume_first=r.volume_first, height_first=r.height_first,
+        maps=None if r.maps is None else np.array(r.maps, np.float32),
+        target_zone=r.zone)
+
+
+class _ProgressBar:
+    """A rich progress bar of finished episodes on stderr, or nothing; the context gives ``advance()``."""
+
+    def __init__(self, show: bool, description: str, total: int):
+        self.show, self.description, self.total = bool(show), description, total
+        self._progress = None
+
+    def __enter__(self):
+        if not self.show:
+            return lambda: None
+        from rich.console import Console
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                                   TimeRemainingColumn)
+
+        self._progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                  TimeElapsedColumn(), TimeRemainingColumn(), console=Console(stderr=True))
+        self._progress.__enter__()
+        task = self._progress.add_task(self.description, total=self.total)
+        return lambda: self._progress.advance(task)
+
+    def __exit__(self, *exc):
+        if self._progress is not None:
+            self._progress.__exit__(*exc)
+        return False

@@ -32,7 +32,7 @@ the dozer spreads to build the platform. Heights and target are exact multiples 
   dumper adds rows as in Init. The dozer pushes them forward and extends the platform.
 - ``edge`` (Fig. 2c): the platform covers ``edge_graded_fraction`` of the site's length; the final row of piles
   is dumped at its edge (centres at the edge), and ``edge_leftovers`` small leftover bumps lie on the platform
-  (never under the dozer). No dumper: the dozer pushes the last row over the edge (a decline) into the strip still
+  ahead of the blade (never under the dozer). No dumper: the dozer pushes the last row over the edge (a decline) into the strip still
   at natural ground, and smooths the leftovers.
 
 ``Scenario.graded`` marks the graded surface at the start: the cells whose natural ground (``base``) already
@@ -124,6 +124,9 @@ class ScenarioConfig:
     leftover_sigma_range: tuple[float, float] = (0.08, 0.15)
     """Edge: (low, high) standard deviation (m) of a leftover bump's Gaussian along each principal axis."""
     random_piles: tuple[int, int] = (1, 8)
+    random_volume_range: tuple[float, float] = (0.1, 0.3)
+    """Random: (low, high) volume (m^3) of one pile, drawn uniformly; larger than ``volume_range``, so that a
+    training site rarely starts with nothing above the target."""
     """Random: (low, high) number of piles, inclusive, drawn uniformly."""
     random_platform_prob: float = 0.5
     """Random: the probability that the dozer starts on a platform at H_des rather than on natural ground."""
@@ -145,7 +148,8 @@ class ScenarioConfig:
                 _fail(name, "a finite number >= 0 (m)", value)
         if self.col_spacing is not None and not (_number(self.col_spacing) and self.col_spacing > 0):
             _fail("col_spacing", "None or a finite number > 0 (m)", self.col_spacing)
-        for name in ("volume_range", "sigma_range", "leftover_volume_range", "leftover_sigma_range"):
+        for name in ("volume_range", "sigma_range", "leftover_volume_range", "leftover_sigma_range",
+                     "random_volume_range"):
             value = tuple(getattr(self, name)) if isinstance(getattr(self, name), (tuple, list)) else None
             if not (value is not None and len(value) == 2 and all(_number(v) for v in value)
                     and 0 < value[0] <= value[1]):
@@ -177,7 +181,7 @@ class ScenarioConfig:
                    "platform_ahead", "dump_height", "dump_radius")
         scaled = {name: getattr(full, name) * s for name in lengths}
         for name, power in (("volume_range", 3), ("sigma_range", 1), ("leftover_volume_range", 3),
-                            ("leftover_sigma_range", 1)):
+                            ("leftover_sigma_range", 1), ("random_volume_range", 3)):
             scaled[name] = tuple(v * s**power for v in getattr(full, name))
         scaled["dump_volume"] = full.dump_volume * s**3
         return replace(full, **{**scaled, **changes})
@@ -312,7 +316,7 @@ def _layout(sc: SimConfig, cfg: ScenarioConfig) -> _Layout:
               cfg.edge_graded_fraction)
     if cfg.target_height < sc.quantum:
         _fail("target_height", f">= one height quantum ({sc.quantum:g} m)", cfg.target_height)
-    for name in ("volume_range", "leftover_volume_range"):
+    for name in ("volume_range", "leftover_volume_range", "random_volume_range"):
         if getattr(cfg, name)[0] < sc.quantum_volume:
             _fail(name, f"at least one quantum ({sc.quantum_volume:g} m^3) at its low end", getattr(cfg, name))
     if cfg.dump_volume < sc.quantum_volume:
@@ -336,13 +340,16 @@ def _lattice(rng: np.random.Generator, cfg: ScenarioConfig, row_x: np.ndarray, c
     return centers + rng.uniform(-cfg.jitter, cfg.jitter, size=centers.shape)
 
 
-def _piles(rng: np.random.Generator, cfg: ScenarioConfig, centers: np.ndarray):
+def _piles(rng: np.random.Generator, cfg: ScenarioConfig, centers: np.ndarray, volume_range=None):
     n = len(centers)
-    return centers, _covariances(rng, n, cfg.sigma_range), rng.uniform(*cfg.volume_range, size=n)
+    covs = _covariances(rng, n, cfg.sigma_range)
+    return centers, covs, rng.uniform(*(cfg.volume_range if volume_range is None else volume_range), size=n)
 
 
 def _leftovers(rng: np.random.Generator, sc: SimConfig, cfg: ScenarioConfig, lay: _Layout, pose: np.ndarray):
-    """Small bumps on the Edge platform, kept ``_REACH_SIGMAS`` sigmas clear of the dozer's footprint."""
+    """Small bumps on the Edge platform ahead of the blade (a forward push can reach them; behind it, a bump
+    by the site's low-x border could not be pushed anywhere), kept ``_REACH_SIGMAS`` sigmas clear of the
+    dozer's footprint."""
     n = int(rng.integers(cfg.edge_leftovers[0], cfg.edge_leftovers[1] + 1))
     _, height = sc.extent
     corners = machine_corners(sc, pose)
@@ -353,7 +360,7 @@ def _leftovers(rng: np.random.Generator, sc: SimConfig, cfg: ScenarioConfig, lay
     for _ in range(100):
         if len(centers) >= n:
             break
-        cand = np.stack([rng.uniform(cfg.site_margin, lay.edge_x, 64),
+        cand = np.stack([rng.uniform(min(lay.blade_x + clear, lay.edge_x), lay.edge_x, 64),
                          rng.uniform(cfg.site_margin, height - cfg.site_margin, 64)], axis=1)
         free = ~((cand[:, 0] >= fx0) & (cand[:, 0] <= fx1) & (cand[:, 1] >= fy0) & (cand[:, 1] <= fy1))
         centers = np.concatenate([centers, cand[free]])
@@ -406,7 +413,7 @@ def make_scenario(name: str, sim_config: SimConfig, config: ScenarioConfig | Non
         n = int(rng.integers(cfg.random_piles[0], cfg.random_piles[1] + 1))
         centers = np.stack([rng.uniform(lay.blade_x + cfg.front_gap, width - cfg.site_margin, n),
                             rng.uniform(cfg.site_margin, height - cfg.site_margin, n)], axis=1)
-        centers, covs, volumes = _piles(rng, cfg, centers)
+        centers, covs, volumes = _piles(rng, cfg, centers, cfg.random_volume_range)
     elif name in ("init", "continuous"):
         platform = lay.platform_edge if name == "continuous" else None
         centers, covs, volumes = _piles(rng, cfg, _lattice(rng, cfg, lay.row_x[: cfg.rows], lay.col_y))

@@ -31,9 +31,9 @@ _MIN_THRESHOLD = 1e-4
 
 @dataclass(frozen=True)
 class SnPConfig:
-    threshold: float = 0.01
+    threshold: float = 0.005
     """dH (m, mean over a pixel) above which a pixel holds soil to move."""
-    min_volume: float = 0.005
+    min_volume: float = 0.002
     """Soil above the target (m^3) that makes a detected component a pile."""
     fill_margin: float = 1.25
     """The push goes on until the room below the target it passed is this many times the soil it carries."""
@@ -79,9 +79,14 @@ class Geometry:
         return (min(int(math.floor(self.dozer[0])), self.rows - 1), min(int(math.floor(self.dozer[1])), self.cols - 1))
 
 
+INSIDE_SHARE = 0.4
+"""A pixel counts as in the site when less than this share of it is outside: along a straight border, its
+centre (where p or s would put the machine) is then inside, and soil along the border stays reachable."""
+
+
 def soil_map(obs: np.ndarray, geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:
-    """(dH in m per pixel, pixels wholly inside the site) of one env's observation (C, rows, cols)."""
-    return obs[0].astype(np.float64) * geometry.dh_range, obs[1] == 0
+    """(dH in m per pixel, pixels in the site) of one env's observation (C, rows, cols)."""
+    return obs[0].astype(np.float64) * geometry.dh_range, obs[1] < INSIDE_SHARE
 
 
 def detect_piles(obs: np.ndarray, geometry: Geometry, config: SnPConfig) -> tuple[np.ndarray, int]:
@@ -91,8 +96,10 @@ def detect_piles(obs: np.ndarray, geometry: Geometry, config: SnPConfig) -> tupl
 
     dh, inside = soil_map(obs, geometry)
     mask = ((dh > config.threshold) & inside).astype(np.uint8)
-    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((2, 2), np.uint8)) & inside.astype(np.uint8)
-    n, labels = cv2.connectedComponents(mask, connectivity=8)
+    # A symmetric (3 x 3 cross) closing joins a pile's pixels without shifting them, as an even kernel would.
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, cross) & (dh > 0) & inside
+    n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
     excess = np.clip(dh, 0, None) * geometry.pixel_m**2
     volumes = np.bincount(labels.ravel(), weights=excess.ravel(), minlength=n)
     keep = np.flatnonzero(volumes >= config.min_volume)
@@ -150,11 +157,10 @@ class SnPPolicy:
         room = np.where(inside, np.clip(-dh, 0, None), 0.0) * g.pixel_m**2
         maps = (soil, room, inside)
         push = self.best_push([self.push(maps, k, rotate_point(*g.dozer, k, g.rows)) for k in range(4)])
-        if push is None:  # nothing to place from here: the shortest push, ahead
-            p = g.index(max(g.dozer_pixel[0] - 1, 0), g.dozer_pixel[1])
-        else:
-            p = self.pixel_of(push, push.stop_row + g.blade_ahead)
-            soil, room = self.after(push, soil, room)
+        if push is None:  # nothing to place from here: the shortest push, in the site
+            return self.stay_pixel(inside), self.plan_start(maps, explore=True)
+        p = self.pixel_of(push, push.stop_row + g.blade_ahead)
+        soil, room = self.after(push, soil, room)
         return p, self.plan_start((soil, room, inside))
 
     def pixel_of(self, push: Push, row: float) -> int:
@@ -199,6 +205,10 @@ class SnPPolicy:
         enough = np.flatnonzero((i > last) & (i <= last_in) & (passed >= self.config.fill_margin * carried))
         stop = int(enough[0]) if len(enough) else last_in
         placed = float(min(passed[stop], carried[stop]))
+        if not len(enough) and last_in == len(rows) - 1 and rows[-1] == 0:
+            # The lane leaves the view still in the site: its room beyond is unseen, so count the load as
+            # placeable there (the next actions, from further ahead, will see it).
+            placed = float(carried[stop])
         if placed <= self.config.min_volume:
             return None
         return Push(k, (ref_row, centre), int(rows[stop]), placed, float(carried[stop]), lane, rows[: stop + 1])
@@ -219,7 +229,7 @@ class SnPPolicy:
         s[push.stop_row, push.lane] += max(push.carried - push.placed, 0.0) / width
         return np.rot90(s, -push.k), np.rot90(r, -push.k)
 
-    def plan_start(self, maps) -> int:
+    def plan_start(self, maps, explore: bool = False) -> int:
         """The pixel of s: the start, in any of the four directions, of the push that would place the most soil
         below the target, its blade's edge one pixel short of the lane's nearest soil (ties: the nearest start);
         the dozer's own pixel when no push would place any."""
@@ -243,6 +253,26 @@ class SnPPolicy:
                 key = (-round(push.placed, 6), abs(col + 0.5 - dc) + abs(s_row + 0.5 - dr))
                 if best_key is None or key < best_key:
                     best, best_key = push, key
-        if best is None:
-            return g.index(*g.dozer_pixel)
-        return self.pixel_of(best, best.start[0])
+        if best is not None:
+            return self.pixel_of(best, best.start[0])
+        # No push would place soil: when nothing was pushed either, look for soil out of view, behind first (the
+        # view reaches less far behind than ahead), then ahead; else stay close.
+        dr, dc = g.dozer_pixel
+        if explore:
+            column = np.flatnonzero(maps[2][:, dc])
+            behind, ahead = column[column > dr], column[column < dr - 1]
+            if len(behind) and behind.max() >= g.rows - 1:
+                return g.index(int(behind.max()), dc)
+            if len(ahead) and ahead.min() == 0:
+                return g.index(int(ahead.min()), dc)
+        return self.stay_pixel(maps[2])
+
+    def stay_pixel(self, inside: np.ndarray) -> int:
+        """Of the four pixels around the reference point (it sits on their shared corner), the one nearest the
+        middle of the part of the site in view: the shortest move that keeps the machine away from the border."""
+        g = self.geometry
+        dr, dc = g.dozer_pixel
+        rows, cols = np.nonzero(inside)
+        middle = (rows.mean() + 0.5, cols.mean() + 0.5) if len(rows) else g.dozer
+        near = [(r, c) for r in (dr - 1, dr) for c in (dc - 1, dc) if 0 <= r < g.rows and 0 <= c < g.cols]
+        return g.index(*min(near, key=lambda rc: math.hypot(rc[0] + 0.5 - middle[0], rc[1] + 0.5 - middle[1])))

@@ -17,7 +17,8 @@ def test_pose_noise_moves_the_view_not_the_machine():
     o_noisy, _ = noisy.reset(seed=2)
     assert not np.array_equal(o_clean, o_noisy)  # cropped elsewhere
     assert np.array_equal(clean.unwrapped.core.pose, noisy.unwrapped.core.pose)  # the machine is where it was
-    action = np.array([40, 50])
+    rows, cols = clean.config.observation.pixel_grid
+    action = np.array([(rows // 2) * cols + cols // 2, (rows // 2 + 2) * cols + cols // 2 - 2])  # in the site
     _, _, _, _, i_clean = clean.step(action)
     _, _, _, _, i_noisy = noisy.step(action)
     assert not np.allclose(i_clean["trajectory"][-1], i_noisy["trajectory"][-1])  # the legs went elsewhere
