@@ -7,9 +7,24 @@ from pathlib import Path
 
 
 def _demo(args) -> int:
-    from .demo import format_table, run_demo
+    from .demo import GRADING_SCENARIO, run_grading_demo
+    from .evaluate import to_markdown
 
-    results = run_demo(Path(args.out), size=args.size, piles=args.piles, seed=args.seed, arch=args.arch)
+    demo = run_grading_demo(Path(args.out), episodes=args.episodes, seed=args.seed, backend=args.backend,
+                            arch=args.arch, max_actions=args.max_actions, progress=True)
+    print(to_markdown(demo.evaluation))
+    episode = demo.evaluation.episodes["snp"][GRADING_SCENARIO][0]
+    state = "done" if episode.done else "failed" if episode.failed else "truncated"
+    print(f"\nsnp on {GRADING_SCENARIO}, episode 0 (seed {episode.seed}): {episode.length} actions, {state}")
+    for path in demo.figures:
+        print(f"figure: {path}")
+    return 0
+
+
+def _pushes(args) -> int:
+    from .demo import format_table, run_pushes
+
+    results = run_pushes(Path(args.out), size=args.size, piles=args.piles, seed=args.seed, arch=args.arch)
     print(format_table(results))
     print(f"figure: {args.out}")
     return 0
@@ -113,16 +128,27 @@ def main(argv: list[str] | None = None) -> int:
     from .kernels.runtime import ARCHS
     from .policies import POLICIES
     from .scenarios import SCENARIOS
+    from .sim import BACKENDS
 
     parser = argparse.ArgumentParser(prog="agpnet", description="Autonomous grading simulator and learners.")
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="push seeded Gaussian piles in both backends; print figures, write a PNG")
-    demo.add_argument("--out", default="agpnet_demo.png", help="PNG to write (default: agpnet_demo.png)")
-    demo.add_argument("--size", type=_positive_int, default=128, help="site size in 5 cm cells (default 128)")
-    demo.add_argument("--piles", type=_positive_int, default=3, help="number of piles (default 3)")
-    demo.add_argument("--seed", type=int, default=0)
+    demo = sub.add_parser("demo", help="SnP (and the random policy) grading seeded Init sites: print the metrics "
+                                       "table, write the figures of SnP's episode 0")
+    demo.add_argument("--out", default="agpnet_demo", help="folder for the figures (default: agpnet_demo/)")
+    demo.add_argument("--episodes", type=_positive_int, default=2, help="episodes per policy (default 2)")
+    demo.add_argument("--seed", type=int, default=0, help="episode k is reset with seed + k (default 0)")
     demo.add_argument("--arch", choices=ARCHS, default="auto")
+    demo.add_argument("--backend", choices=BACKENDS, default="taichi", help="soil simulator (default taichi)")
+    demo.add_argument("--max-actions", type=_positive_int, default=None,
+                      help="truncate episodes after this many actions (default: EnvConfig's)")
     demo.set_defaults(run=_demo)
+    pushes = sub.add_parser("pushes", help="push seeded Gaussian piles in both backends; print figures, write a PNG")
+    pushes.add_argument("--out", default="agpnet_demo.png", help="PNG to write (default: agpnet_demo.png)")
+    pushes.add_argument("--size", type=_positive_int, default=128, help="site size in 5 cm cells (default 128)")
+    pushes.add_argument("--piles", type=_positive_int, default=3, help="number of piles (default 3)")
+    pushes.add_argument("--seed", type=int, default=0)
+    pushes.add_argument("--arch", choices=ARCHS, default="auto")
+    pushes.set_defaults(run=_pushes)
     info = sub.add_parser("info", help="version and the Taichi architecture that would be used")
     info.add_argument("--arch", choices=ARCHS, default="auto")
     info.set_defaults(run=_info)
@@ -154,7 +180,9 @@ def main(argv: list[str] | None = None) -> int:
     _run_options(collect)
     collect.set_defaults(run=_collect)
     args = parser.parse_args(argv)
-    if args.command == "demo" and args.size < 32:
+    if args.command == "demo" and Path(args.out).exists() and not Path(args.out).is_dir():
+        parser.error(f"--out must be a folder (or not exist yet), got the file {args.out}")
+    if args.command == "pushes" and args.size < 32:
         parser.error("--size must be at least 32 cells (the dozer needs room)")
     for option in ("policy", "scenario"):
         names = getattr(args, option, None)

@@ -1,16 +1,27 @@
-"""The grading demo: seeded Gaussian piles pushed by a few blade legs in both backends, with figures."""
+"""The two demos of the command line.
+
+- ``agpnet demo`` (``run_grading_demo``), the README's main job: the SnP expert, and the random policy for
+  comparison, grading a few seeded Init sites through ``evaluate.evaluate``; the metrics table, and the figures
+  of SnP's episode 0.
+- ``agpnet pushes`` (``run_pushes``), the soil core alone: seeded Gaussian piles pushed by three blade legs in
+  both backends, a PNG of the height maps before and after, and the mass error.
+"""
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .config import SimConfig
 from .io import atomic_write
 from .sim import SoilSim
+
+if TYPE_CHECKING:
+    from .evaluate import Evaluation
 
 
 @dataclass(frozen=True)
@@ -99,8 +110,49 @@ def format_table(results: list[DemoResult]) -> str:
     return "\n".join(lines)
 
 
-def run_demo(out: Path, size: int = 128, piles: int = 3, seed: int = 0, arch: str = "auto") -> list[DemoResult]:
+def run_pushes(out: Path, size: int = 128, piles: int = 3, seed: int = 0, arch: str = "auto") -> list[DemoResult]:
+    """Push seeded piles in both backends (``run_backend``) on a ``size`` x ``size`` site and write the figure
+    (``write_figure``) to ``out``; ``agpnet pushes``."""
     config = SimConfig.small_dozer(shape=(size, size))
     results = [run_backend(config, backend, arch, piles, seed) for backend in ("taichi", "light")]
     write_figure(results, config, out)
     return results
+
+
+# --- the grading demo (agpnet demo) ----------------------------------------------------------------------------
+
+GRADING_POLICIES = ("snp", "random")
+"""The expert, and the random policy for comparison."""
+GRADING_SCENARIO = "init"
+GRADING_PREFIX = "snp_init_ep0"
+"""File names of the figures: ``{prefix}_trajectory.png``, ``{prefix}_snapshots.png`` and ``{prefix}.gif``."""
+
+
+@dataclass
+class GradingDemo:
+    evaluation: Evaluation
+    """The ``evaluate.Evaluation`` of every policy on the Init scenario (its episodes included)."""
+    figures: list[Path]
+    """The figures of SnP's episode 0, in ``write_episode_figures``' order."""
+
+
+def run_grading_demo(out_dir, episodes: int = 2, seed: int = 0, backend: str = "taichi", arch: str = "auto",
+                     max_actions: int | None = None, progress: bool = False) -> GradingDemo:
+    """SnP and the random policy on ``episodes`` Init episodes (episode k reset with ``seed + k``), on
+    ``EnvConfig()`` with ``max_actions`` replaced where given, ndarray storage; the dH maps are kept for episode 0
+    only, and SnP's are drawn into ``out_dir`` (created if missing) with the prefix ``GRADING_PREFIX``."""
+    import dataclasses
+
+    # figures (matplotlib) is imported before the episodes run: fail early where it is missing.
+    from .env import EnvConfig
+    from .evaluate import evaluate
+    from .figures import write_episode_figures
+
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out_dir must be a folder (or not exist yet), got the file {str(out)!r}")
+    config = EnvConfig() if max_actions is None else dataclasses.replace(EnvConfig(), max_actions=max_actions)
+    result = evaluate(list(GRADING_POLICIES), [GRADING_SCENARIO], episodes, seed=seed, config=config,
+                      backend=backend, storage="ndarray", arch=arch, progress=progress, record_maps=(0,))
+    episode = result.episodes["snp"][GRADING_SCENARIO][0]
+    return GradingDemo(result, write_episode_figures(episode, config, out, GRADING_PREFIX))

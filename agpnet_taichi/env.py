@@ -107,7 +107,9 @@ class GradingCore:
         self.volume[i], self.height[i] = self._metrics(i)
 
     def _metrics(self, i=slice(None)):
-        return self.sim.volume_above()[i], self.sim.mean_height_above()[i]
+        """Volume and mean height left above the target (plus the grade tolerance)."""
+        tol = self.config.reward.grade_tolerance
+        return self.sim.volume_above(tolerance=tol)[i], self.sim.mean_height_above(tolerance=tol)[i]
 
     def believed_pose(self) -> np.ndarray:
         """The poses the agent believes in, kept inside the site (where the view can be cropped)."""

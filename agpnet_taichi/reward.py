@@ -36,12 +36,20 @@ class RewardConfig:
     """m that count as 1 in f_h."""
     done_volume: float = 0.05
     """The task is done when the volume above the target is at most this (m^3)."""
+    grade_tolerance: float = 0.01
+    """Soil up to this height (m) above the target counts as graded: the volume and mean height left are
+    measured above H_des + grade_tolerance. Finished-grade specifications allow 1-3 cm; without a tolerance,
+    the millimetre films that slippage and spilled particles leave over tens of square metres would count."""
 
     def __post_init__(self) -> None:
         for name in ("volume", "time", "height", "done", "failed"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"reward.{name} must be a finite number >= 0, got {value!r}")
+        if not (isinstance(self.grade_tolerance, (int, float)) and math.isfinite(self.grade_tolerance)
+                and 0 <= self.grade_tolerance <= 1):
+            raise ValueError(f"reward.grade_tolerance must be a finite number in [0, 1] (m), got "
+                             f"{self.grade_tolerance!r}")
         for name in ("volume_scale", "time_scale", "height_scale", "done_volume"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):

@@ -81,11 +81,11 @@ class ScenarioConfig:
     """Rows of piles at the start of Init and Continuous (each row across the dozer's path, constant x)."""
     cols: int = 3
     """Piles per row (columns, along y)."""
-    volume_range: tuple[float, float] = (0.04, 0.16)
+    volume_range: tuple[float, float] = (0.08, 0.2)
     """(low, high) volume (m^3) of one pile, drawn uniformly. The small dozer's blade holds 1.38 m^3. With the
     defaults, the soil of Init and Continuous (piles and dumps) is 20-34 % of the room below the target on the
     environment's default 128 x 192 site (82 % at most on a 128^2 one), so that an episode can be done."""
-    sigma_range: tuple[float, float] = (0.25, 0.4)
+    sigma_range: tuple[float, float] = (0.2, 0.35)
     """(low, high) standard deviation (m) of a pile's Gaussian along each of its principal axes, drawn
     uniformly and independently; the axes take a uniform random orientation."""
     row_spacing: float = 0.9

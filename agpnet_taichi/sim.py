@@ -268,18 +268,24 @@ class SoilSim:
         """Soil volume per env (m^3) above the datum 0, particles in flight included."""
         return self.total_quanta() * self.config.quantum_volume
 
-    def _sum_above(self, target) -> tuple[np.ndarray, np.ndarray]:
-        """Quanta above ``target`` (the simulator's own target grade when None) and the cells above it."""
-        return self._impl.sum_above(None if target is None else self._to_quanta(target, "target"))
+    def _sum_above(self, target, tolerance) -> tuple[np.ndarray, np.ndarray]:
+        """Quanta more than ``tolerance`` (m) above ``target`` (the simulator's own target grade when None) and
+        the cells above it."""
+        if not (isinstance(tolerance, (int, float, np.floating)) and math.isfinite(tolerance)
+                and 0 <= tolerance <= 1e3):
+            raise ValueError(f"tolerance must be a finite number in [0, 1000] (m), got {tolerance!r}")
+        offset = self.config.quanta(float(tolerance))
+        return self._impl.sum_above(None if target is None else self._to_quanta(target, "target"), offset)
 
-    def volume_above(self, target=None) -> np.ndarray:
-        """Volume (m^3) per env above ``target`` (m, default the simulator's target grade)."""
-        total, _ = self._sum_above(target)
+    def volume_above(self, target=None, tolerance: float = 0.0) -> np.ndarray:
+        """Volume (m^3) per env of the soil more than ``tolerance`` (m) above ``target`` (m, default the
+        simulator's target grade): sum of max(H - target - tolerance, 0) over the cells."""
+        total, _ = self._sum_above(target, tolerance)
         return total * self.config.quantum_volume
 
-    def mean_height_above(self, target=None) -> np.ndarray:
-        """Mean height (m) above ``target`` over the cells that are above it (0 where none is)."""
-        total, cells = self._sum_above(target)
+    def mean_height_above(self, target=None, tolerance: float = 0.0) -> np.ndarray:
+        """Mean height (m) above ``target`` + ``tolerance`` over the cells that are above it (0 where none is)."""
+        total, cells = self._sum_above(target, tolerance)
         return np.where(cells > 0, total / np.maximum(cells, 1), 0.0) * self.config.quantum
 
     def max_slope(self) -> np.ndarray:

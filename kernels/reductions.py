@@ -22,13 +22,13 @@ def build(storage: str) -> SimpleNamespace:
             ti.atomic_add(out[b], row)
 
     @ti.kernel
-    def sum_above(h: g.i32, target: g.i32, total: Totals, cells: Totals):
-        """Quanta above the target and the number of cells above it."""
+    def sum_above(h: g.i32, target: g.i32, offset: ti.i32, total: Totals, cells: Totals):
+        """Quanta above the target raised by ``offset`` quanta, and the number of cells above it."""
         for b, i in ti.ndrange(h.shape[0], h.shape[1]):
             row = ti.i64(0)
             count = ti.i64(0)
             for j in range(h.shape[2]):
-                excess = h[b, i, j] - target[b, i, j]
+                excess = h[b, i, j] - target[b, i, j] - offset
                 if excess > 0:
                     row += excess
                     count += 1

@@ -205,9 +205,10 @@ class SnPPolicy:
         enough = np.flatnonzero((i > last) & (i <= last_in) & (passed >= self.config.fill_margin * carried))
         stop = int(enough[0]) if len(enough) else last_in
         placed = float(min(passed[stop], carried[stop]))
-        if not len(enough) and last_in == len(rows) - 1 and rows[-1] == 0:
-            # The lane leaves the view still in the site: its room beyond is unseen, so count the load as
-            # placeable there (the next actions, from further ahead, will see it).
+        if k == 0 and not len(enough) and last_in == len(rows) - 1 and rows[-1] == 0:
+            # A push ahead whose lane leaves the view still in the site: its room beyond is unseen, so count the
+            # load as placeable there (the next actions, from further ahead, will see it). Only ahead: the
+            # view reaches far there, while behind and to the sides a push would end at the view's edge.
             placed = float(carried[stop])
         if placed <= self.config.min_volume:
             return None

@@ -1,23 +1,61 @@
-"""The README's main job: ``agpnet demo`` prints the figures and writes the picture."""
+"""The README's main job: ``agpnet demo`` grades Init sites with SnP (and the random policy), prints the metrics
+table and writes the figures; ``agpnet pushes``, the soil core's demo, prints its table and writes a PNG."""
 
 import numpy as np
+import pytest
 
 from agpnet_taichi.cli import main
 from agpnet_taichi.config import SimConfig
 from agpnet_taichi.demo import run_backend
 
+PNG, GIF = b"\x89PNG\r\n\x1a\n", (b"GIF87a", b"GIF89a")
+FIGURES = ("snp_init_ep0_trajectory.png", "snp_init_ep0_snapshots.png", "snp_init_ep0.gif")
 
-def test_demo_writes_png_and_prints_table(tmp_path, capsys):
+
+def _check_demo(tmp_path, printed: str, backend: str, episodes: int) -> None:
+    out = tmp_path / "figs"
+    rows = [line for line in printed.splitlines() if line.startswith("| ")]
+    assert [row.split(" | ")[:2] for row in rows[1:]] == [["| snp", "init"], ["| random", "init"]]
+    assert f"{episodes} episodes per cell, seeds 0 .. {episodes - 1}, {backend} backend" in printed
+    assert sorted(p.name for p in out.iterdir()) == sorted(FIGURES)  # no temporary file left behind
+    assert list(tmp_path.iterdir()) == [out]
+    for name in FIGURES:
+        assert f"figure: {out / name}" in printed
+        head = (out / name).read_bytes()[:8]
+        assert head == PNG if name.endswith(".png") else head[:6] in GIF
+
+
+def test_demo_grades_init_prints_table_and_writes_figures(tmp_path, capsys):
+    out = tmp_path / "figs"
+    assert main(["demo", "--out", str(out), "--backend", "light", "--episodes", "1", "--max-actions", "3"]) == 0
+    _check_demo(tmp_path, capsys.readouterr().out, "light", 1)
+
+
+def test_demo_on_taichi(tmp_path, capsys):
+    out = tmp_path / "figs"
+    assert main(["demo", "--out", str(out), "--arch", "cpu", "--episodes", "2", "--max-actions", "2"]) == 0
+    _check_demo(tmp_path, capsys.readouterr().out, "taichi", 2)
+
+
+def test_demo_refuses_a_file_as_out(tmp_path, capsys):
+    out = tmp_path / "figs"
+    out.write_text("")
+    with pytest.raises(SystemExit):
+        main(["demo", "--out", str(out), "--backend", "light"])
+    assert "--out must be a folder" in capsys.readouterr().err
+
+
+def test_pushes_writes_png_and_prints_table(tmp_path, capsys):
     out = tmp_path / "demo.png"
-    assert main(["demo", "--out", str(out), "--size", "64", "--piles", "2", "--arch", "cpu"]) == 0
+    assert main(["pushes", "--out", str(out), "--size", "64", "--piles", "2", "--arch", "cpu"]) == 0
     printed = capsys.readouterr().out
     assert "| taichi | cpu |" in printed and "| light | numpy |" in printed
-    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert out.read_bytes()[:8] == PNG
     assert list(tmp_path.iterdir()) == [out]  # no temporary file left behind
     assert out.stat().st_mode & 0o044  # readable by others, as a plainly written file would be
 
 
-def test_demo_grades_and_conserves_mass_in_both_backends():
+def test_pushes_grade_and_conserve_mass_in_both_backends():
     cfg = SimConfig.small_dozer(shape=(96, 96))
     for backend in ("taichi", "light"):
         r = run_backend(cfg, backend, "cpu", piles=2, seed=1)

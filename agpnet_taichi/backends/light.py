@@ -53,8 +53,8 @@ class LightBackend:
     def particle_quanta(self) -> np.ndarray:
         return np.zeros(self.num_envs, np.int64)
 
-    def sum_above(self, target_q: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        excess = np.maximum(self.h - (self.target if target_q is None else target_q), 0)
+    def sum_above(self, target_q: np.ndarray | None, offset: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        excess = np.maximum(self.h - (self.target if target_q is None else target_q) - offset, 0)
         return excess.sum(axis=(1, 2)), (excess > 0).sum(axis=(1, 2)).astype(np.int64)
 
     def max_slope(self) -> np.ndarray:

@@ -126,13 +126,13 @@ class TaichiBackend:
         self.k.carried(self.quanta, out)
         return out.to_numpy()
 
-    def sum_above(self, target_q: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    def sum_above(self, target_q: np.ndarray | None, offset: int = 0) -> tuple[np.ndarray, np.ndarray]:
         total, cells = self._total("a"), self._total("c")
         target = self.target
         if target_q is not None:
             self.aux.from_numpy(np.ascontiguousarray(target_q, np.int32))
             target = self.aux
-        self.k.sum_above(self.h, target, total, cells)
+        self.k.sum_above(self.h, target, offset, total, cells)
         return total.to_numpy(), cells.to_numpy()
 
     def max_slope(self) -> np.ndarray:
