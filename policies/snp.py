@@ -27,6 +27,12 @@ from dataclasses import dataclass
 import numpy as np
 
 _MIN_THRESHOLD = 1e-4
+APPROACH_SHARE = 0.5
+"""Soil behind the machine, nearer than a push ahead could start in view, is worth this share of its volume
+when choosing s: backing up towards it comes before a push that places less."""
+MIN_PUSH_ROWS = 3
+"""The blade's edge passes at least this many pixel rows in a push: shorter pushes (a push backwards from
+where the machine stands reaches barely past the view's edge) only shuffle soil and make SnP loop."""
 
 
 @dataclass(frozen=True)
@@ -156,7 +162,11 @@ class SnPPolicy:
         soil = np.where(labels > 0, np.clip(dh, 0, None), 0.0) * g.pixel_m**2
         room = np.where(inside, np.clip(-dh, 0, None), 0.0) * g.pixel_m**2
         maps = (soil, room, inside)
-        push = self.best_push([self.push(maps, k, rotate_point(*g.dozer, k, g.rows)) for k in range(4)])
+        # The reference point sits on a pixel corner and p is a pixel's centre: the push runs along the pixel
+        # column on either side of it, the lanes plan_start weighs.
+        here = [rotate_point(*g.dozer, k, g.rows) for k in range(4)]
+        push = self.best_push([self.push(maps, k, (r, c + side)) for k, (r, c) in enumerate(here)
+                               for side in (-0.5, 0.5)])
         if push is None:  # nothing to place from here: the shortest push, in the site
             return self.stay_pixel(inside), self.plan_start(maps, explore=True)
         p = self.pixel_of(push, push.stop_row + g.blade_ahead)
@@ -198,13 +208,18 @@ class SnPPolicy:
         has = np.flatnonzero(lane_soil[: last_in + 1] > 0)
         if len(has) == 0:
             return None
-        first, last = int(has.min()), int(has.max())
-        i = np.arange(len(rows))
+        last = int(has.max())
+        # The load fills the room it passes, a row at a time, at 1 / fill_margin of the room (Lindley's
+        # recursion: load_r = max(load_(r-1) + soil_r - room_r / fill_margin, 0)).
+        x = np.cumsum(lane_soil - lane_room / self.config.fill_margin)
+        load = x - np.minimum(np.minimum.accumulate(x), 0.0)
         carried = np.cumsum(lane_soil)
-        passed = np.cumsum(np.where(i >= first, lane_room, 0.0))
-        enough = np.flatnonzero((i > last) & (i <= last_in) & (passed >= self.config.fill_margin * carried))
-        stop = int(enough[0]) if len(enough) else last_in
-        placed = float(min(passed[stop], carried[stop]))
+        i = np.arange(len(rows))
+        enough = np.flatnonzero((i > last) & (i <= last_in) & (load <= self.config.min_volume))
+        if last_in < MIN_PUSH_ROWS - 1:
+            return None
+        stop = max(int(enough[0]) if len(enough) else last_in, MIN_PUSH_ROWS - 1)
+        placed = float(carried[stop] - load[stop])
         if k == 0 and not len(enough) and last_in == len(rows) - 1 and rows[-1] == 0:
             # A push ahead whose lane leaves the view still in the site: its room beyond is unseen, so count the
             # load as placeable there (the next actions, from further ahead, will see it). Only ahead: the
@@ -249,6 +264,11 @@ class SnPPolicy:
                 if not rot_in[s_row, col]:
                     continue
                 push = self.push(maps, k, (s_row + 0.5, col + 0.5))
+                behind = column[int(math.ceil(s_row + 0.5 - g.blade_ahead)):].sum()
+                if k == 0 and s_row == g.rows - 1 and behind * APPROACH_SHARE > (push.placed if push else 0.0):
+                    # The soil lies too close behind for a push ahead to start in view: back up towards it.
+                    push = Push(0, (s_row + 0.5, col + 0.5), s_row, float(behind * APPROACH_SHARE), 0.0,
+                                slice(0, 0), np.zeros(0, int))
                 if push is None:
                     continue
                 key = (-round(push.placed, 6), abs(col + 0.5 - dc) + abs(s_row + 0.5 - dr))
