@@ -6,8 +6,9 @@
 - Action: ``MultiDiscrete([P, P])``, two pixels of the view: p, where the push ends, and s, where the next one
   starts. The planner (``agpnet_taichi.planner``) runs them as six legs on the soil simulator.
 - Reward: the paper's R = l_v f_v - l_t f_t + l_h f_h + l_d 1[done] - l_f 1[failed] (``agpnet_taichi.reward``).
-- Termination: done when the volume above the target is at most ``reward.done_volume`` and the dumper has dropped all its loads; failed when p or s lies
-  outside the site (the action is not run). Truncation: at ``max_actions`` actions or ``max_time`` seconds.
+- Termination: done when the volume above the target is at most ``reward.done_fraction`` of the soil to grade
+  (``to_grade``: the volume above the target at the start plus what the dumper has dropped) and the dumper has
+  dropped all its loads; failed when p or s lies outside the site (the action is not run). Truncation: at ``max_actions`` actions or ``max_time`` seconds.
 - ``info``: the paper's four metrics (``volume`` left above the target in m^3, mean ``height`` left in m,
   ``time`` in s, ``total_reward``), plus ``legs`` (name, start, end, blade) and ``trajectory`` (the poses the
   legs passed through) of the last action.
@@ -94,6 +95,10 @@ class GradingCore:
         self.volume = np.zeros(num_envs)
         self.height = np.zeros(num_envs)
         self.trajectories: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
+        self.to_grade = np.zeros(num_envs)
+        """The soil to grade (m^3): the volume above the target at the start plus what the dumper dropped."""
+        self.done = np.zeros(num_envs, bool)
+        self.failed = np.zeros(num_envs, bool)
 
     def reset_env(self, i: int, rng: np.random.Generator) -> None:
         """A new episode in env i, drawn from ``rng`` (kept as env i's generator)."""
@@ -105,6 +110,8 @@ class GradingCore:
         self.actions[i], self.elapsed[i], self.total_reward[i] = 0, 0.0, 0.0
         self.trajectories[i] = [self.pose[i].copy()]
         self.volume[i], self.height[i] = self._metrics(i)
+        self.to_grade[i] = self.volume[i]
+        self.done[i] = self.failed[i] = False
 
     def _metrics(self, i=slice(None)):
         """Volume and mean height left above the target (plus the grade tolerance)."""
@@ -168,12 +175,13 @@ class GradingCore:
         # Done once the soil above the target is within tolerance and the dumper has no load left to drop.
         pending = np.array([bool(sc.dumps) and sc.dumps[-1].after_action > n for sc, n in zip(self.scenarios,
                                                                                             self.actions)])
-        done = (volume <= c.reward.done_volume) & ~pending
+        done = (volume <= c.reward.done_fraction * self.to_grade) & ~pending
         reward = c.reward.step(self.volume, volume, self.height, mean_height, duration, done, failed)
         reward = np.where(frozen, 0.0, reward)
         self.volume, self.height = volume, mean_height
         self.total_reward += reward
         terminated = done | failed
+        self.done, self.failed = np.where(frozen, self.done, done), np.where(frozen, self.failed, failed)
         truncated = ~terminated & ((self.actions >= c.max_actions) | (self.elapsed >= c.max_time))
         infos = [self.info(i, legs if not idle[i] else []) for i in range(self.num_envs)]
         return reward, terminated, truncated, infos
@@ -184,6 +192,8 @@ class GradingCore:
                if d.after_action == self.actions[i]]
         if due:
             seeds = [int(self.rngs[i].integers(2**31)) for i, _ in due]
+            for i, d in due:
+                self.to_grade[i] += d.volume
             self.sim.drop([d.x for _, d in due], [d.y for _, d in due], [d.volume for _, d in due],
                           height=[d.height for _, d in due], radius=[d.radius for _, d in due],
                           envs=[i for i, _ in due], seed=seeds)
@@ -192,6 +202,7 @@ class GradingCore:
         """Env i's metrics (the paper's four) and its last action's legs and trajectory."""
         return {"volume": float(self.volume[i]), "height": float(self.height[i]), "time": float(self.elapsed[i]),
                 "total_reward": float(self.total_reward[i]), "actions": int(self.actions[i]),
+                "done": bool(self.done[i]), "failed": bool(self.failed[i]), "to_grade": float(self.to_grade[i]),
                 "legs": [(leg.name, leg.start[i].copy(), leg.end[i].copy(), leg.blade_down) for leg in legs],
                 "trajectory": np.array(self.trajectories[i])}
 
@@ -199,13 +210,14 @@ class GradingCore:
         """A copy of everything the next steps depend on: soil, poses, counters, scenarios and generators."""
         return {"soil": self.sim.get_state(), "pose": self.pose.copy(), "actions": self.actions.copy(),
                 "elapsed": self.elapsed.copy(), "total_reward": self.total_reward.copy(),
-                "volume": self.volume.copy(), "height": self.height.copy(),
+                "volume": self.volume.copy(), "height": self.height.copy(), "to_grade": self.to_grade.copy(),
+                "done": self.done.copy(), "failed": self.failed.copy(),
                 "trajectories": [[p.copy() for p in t] for t in self.trajectories],
                 "scenarios": list(self.scenarios), "rngs": [r.bit_generator.state if r else None for r in self.rngs]}
 
     def restore_state(self, state: dict) -> None:
         self.sim.set_state(state["soil"])
-        for key in ("pose", "actions", "elapsed", "total_reward", "volume", "height"):
+        for key in ("pose", "actions", "elapsed", "total_reward", "volume", "height", "to_grade", "done", "failed"):
             setattr(self, key, state[key].copy())
         self.trajectories = [[p.copy() for p in t] for t in state["trajectories"]]
         self.scenarios = list(state["scenarios"])
@@ -407,7 +419,8 @@ class GradingVectorEnv(gym.vector.VectorEnv):
     @staticmethod
     def _stack(infos: list[dict]) -> dict:
         """Per-env infos as arrays of the paper's metrics, and lists of the rest."""
-        out = {k: np.array([d[k] for d in infos]) for k in ("volume", "height", "time", "total_reward", "actions")}
+        out = {k: np.array([d[k] for d in infos]) for k in ("volume", "height", "time", "total_reward", "actions",
+                                                             "done", "failed", "to_grade")}
         out["legs"] = [d["legs"] for d in infos]
         out["trajectory"] = [d["trajectory"] for d in infos]
         return out

@@ -25,7 +25,7 @@ class RewardConfig:
     height: float = 1.0
     """l_h, weight of the mean height removed."""
     done: float = 10.0
-    """l_d, bonus when the volume above the target falls under ``done_volume``."""
+    """l_d, bonus when the task is done (see ``done_fraction``)."""
     failed: float = 10.0
     """l_f, penalty when an action fails (a way-point outside the site)."""
     volume_scale: float = 1.0
@@ -34,8 +34,10 @@ class RewardConfig:
     """s that count as 1 in f_t."""
     height_scale: float = 0.1
     """m that count as 1 in f_h."""
-    done_volume: float = 0.05
-    """The task is done when the volume above the target is at most this (m^3)."""
+    done_fraction: float = 0.05
+    """The task is done when the volume left above the target is at most this share of the soil to grade (the
+    volume above the target at the start plus what the dumper dropped), once the dumper is through: 0.05 means
+    95 % of it graded. A share, not a volume, so that it means the same on a 6 m and on a 30 m site."""
     grade_tolerance: float = 0.01
     """Soil up to this height (m) above the target counts as graded: the volume and mean height left are
     measured above H_des + grade_tolerance. Finished-grade specifications allow 1-3 cm; without a tolerance,
@@ -50,7 +52,10 @@ class RewardConfig:
                 and 0 <= self.grade_tolerance <= 1):
             raise ValueError(f"reward.grade_tolerance must be a finite number in [0, 1] (m), got "
                              f"{self.grade_tolerance!r}")
-        for name in ("volume_scale", "time_scale", "height_scale", "done_volume"):
+        if not (isinstance(self.done_fraction, (int, float)) and math.isfinite(self.done_fraction)
+                and 0 < self.done_fraction < 1):
+            raise ValueError(f"reward.done_fraction must be a number in (0, 1), got {self.done_fraction!r}")
+        for name in ("volume_scale", "time_scale", "height_scale"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"reward.{name} must be a finite number > 0, got {value!r}")

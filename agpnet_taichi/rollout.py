@@ -51,6 +51,13 @@ class Episode:
     """(T + 1, H, W) float32 dH = H - H_des before each action and at the end, when recorded."""
     target_zone: np.ndarray | None = None
     """(H, W) bool: where the target lies above the natural ground (the area to build), when recorded."""
+    to_grade: float = 0.0
+    """The soil to grade (m^3): the volume above the target at the start plus what the dumper dropped."""
+
+    @property
+    def graded_share(self) -> float:
+        """The share of the soil to grade that no longer stands above the target: 1 - volume / to_grade."""
+        return 1.0 - self.volume / self.to_grade if self.to_grade > 0 else 1.0
 
     @property
     def length(self) -> int:
@@ -195,7 +202,7 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
 def _finish(r: _Recorder, policy: str, scenario: str, config, terminated: bool, truncated: bool, info: dict,
             i: int) -> Episode:
     volume = float(info["volume"][i])
-    done = terminated and volume <= config.reward.done_volume
+    done = bool(info["done"][i])
     return Episode(
         policy=policy, scenario=scenario, seed=r.seed,
         observations=np.array(r.observations, np.float32),
@@ -206,7 +213,7 @@ def _finish(r: _Recorder, policy: str, scenario: str, config, terminated: bool, 
         volume=volume, height=float(info["height"][i]), time=float(info["time"][i]),
         total_reward=float(info["total_reward"][i]),
         done=done, failed=terminated and not done, truncated=truncated,
-        volume_first=r.volume_first, height_first=r.height_first,
+        volume_first=r.volume_first, height_first=r.height_first, to_grade=float(info["to_grade"][i]),
         maps=None if r.maps is None else np.array(r.maps, np.float32),
         target_zone=r.zone)
 

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-from .snp import Geometry, SnPConfig, detect_piles, soil_map
+from .snp import Geometry, SnPConfig, detect_piles, nearest_pile_pixel
 
 
 class RandomPolicy:
@@ -39,16 +37,5 @@ class GreedyPolicy:
         g = self.geometry
         labels, n = detect_piles(obs, g, self.config)
         here = g.index(*g.dozer_pixel)
-        if n == 0:
-            return max(here - g.cols, 0), here
-        dh, _ = soil_map(obs, g)
-        weight = np.clip(dh, 0, None)
-        rows, cols = np.mgrid[0 : g.rows, 0 : g.cols] + 0.5
-        best, best_d = here, math.inf
-        for k in range(1, n + 1):
-            w = np.where(labels == k, weight, 0.0)
-            r, c = (rows * w).sum() / w.sum(), (cols * w).sum() / w.sum()
-            d = math.hypot(r - g.dozer[0], c - g.dozer[1])
-            if d < best_d:
-                best, best_d = g.index(min(int(r), g.rows - 1), min(int(c), g.cols - 1)), d
-        return best, here
+        nearest = nearest_pile_pixel(labels, n, obs, g)
+        return (max(here - g.cols, 0) if nearest is None else nearest), here

@@ -137,6 +137,24 @@ class Push:
     rows: np.ndarray
 
 
+def nearest_pile_pixel(labels: np.ndarray, n: int, obs: np.ndarray, geometry: Geometry) -> int | None:
+    """The pixel of the soil-weighted centre of the detected pile nearest the reference point, None with no
+    pile: the greedy baseline's push destination, and SnP's when its own plan finds nothing to place."""
+    if n == 0:
+        return None
+    g = geometry
+    weight = np.clip(soil_map(obs, g)[0], 0, None)
+    rows, cols = np.mgrid[0 : g.rows, 0 : g.cols] + 0.5
+    best, best_d = None, math.inf
+    for k in range(1, n + 1):
+        w = np.where(labels == k, weight, 0.0)
+        r, c = (rows * w).sum() / w.sum(), (cols * w).sum() / w.sum()
+        d = math.hypot(r - g.dozer[0], c - g.dozer[1])
+        if d < best_d:
+            best, best_d = g.index(min(int(r), g.rows - 1), min(int(c), g.cols - 1)), d
+    return best
+
+
 class SnPPolicy:
     """The rule-based expert; ``act(obs)`` takes a batch (B, C, rows, cols) and returns actions (B, 2).
 
@@ -157,7 +175,7 @@ class SnPPolicy:
 
     def act_one(self, obs: np.ndarray) -> tuple[int, int]:
         g = self.geometry
-        labels, _ = detect_piles(obs, g, self.config)
+        labels, n = detect_piles(obs, g, self.config)
         dh, inside = soil_map(obs, g)
         soil = np.where(labels > 0, np.clip(dh, 0, None), 0.0) * g.pixel_m**2
         room = np.where(inside, np.clip(-dh, 0, None), 0.0) * g.pixel_m**2
@@ -167,8 +185,9 @@ class SnPPolicy:
         here = [rotate_point(*g.dozer, k, g.rows) for k in range(4)]
         push = self.best_push([self.push(maps, k, (r, c + side)) for k, (r, c) in enumerate(here)
                                for side in (-0.5, 0.5)])
-        if push is None:  # nothing to place from here: the shortest push, in the site
-            return self.stay_pixel(inside), self.plan_start(maps, explore=True)
+        if push is None:  # nothing this plan can place from here: push into the nearest pile, as greedy does
+            nearest = nearest_pile_pixel(labels, n, obs, g)
+            return (self.stay_pixel(inside) if nearest is None else nearest), self.plan_start(maps, explore=True)
         p = self.pixel_of(push, push.stop_row + g.blade_ahead)
         soil, room = self.after(push, soil, room)
         return p, self.plan_start((soil, room, inside))

@@ -14,8 +14,7 @@ Scales:
 Each (scale, backend, scenario) gets one ``GradingEnv`` (single env, ``arch`` cpu by default); one reset and
 one action warm it up (Taichi compiles its kernels there) before the timed episodes, seeded 0 .. episodes - 1.
 With several scenarios, an "all" row sums them per (scale, backend): the rate of a dataset that draws its
-episodes evenly from them. Episodes differ a lot between scenarios (at the small scale about half the random
-scenario's sites start within ``reward.done_volume`` and end after one action), so compare like with like. The
+episodes evenly from them. Episodes differ a lot between scenarios (their lengths vary several-fold), so compare like with like. The
 wall time of the timed episodes is split by wrapping, with ``time.perf_counter`` accumulators:
 - detection: ``policies.snp.detect_piles``;
 - planning: the rest of ``SnPPolicy.act``, plus ``planner.plan_action`` (the six legs, called by the env);
@@ -89,8 +88,7 @@ def run_episode(env: GradingEnv, policy: SnPPolicy, seed: int) -> dict:
         obs, _, terminated, truncated, info = env.step(action)
         actions += 1
         if terminated or truncated:
-            return {"seed": seed, "actions": actions, "done": bool(info["volume"] <= env.config.reward.done_volume),
-                    "failed": bool(terminated and info["volume"] > env.config.reward.done_volume),
+            return {"seed": seed, "actions": actions, "done": info["done"], "failed": info["failed"],
                     "volume": info["volume"], "time": info["time"], "reward": info["total_reward"]}
 
 

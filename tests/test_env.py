@@ -49,7 +49,7 @@ def test_rewards_sum_to_the_terminal_formula():
         _, reward, terminated, truncated, info = env.step(env.action_space.sample())
         total += reward
     rc = env.config.reward
-    done = info["volume"] <= rc.done_volume
+    done = info["done"]
     failed = terminated and not done
     expected = rc.episode_return(info0["volume"], info["volume"], info0["height"], info["height"], info["time"],
                                  done, failed)

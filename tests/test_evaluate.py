@@ -192,7 +192,7 @@ def test_run_episodes_match_single_env_rollouts_and_fill_every_field():
         assert (ep.volume, ep.height, ep.time, ep.total_reward) == (info["volume"], info["height"], info["time"],
                                                                     info["total_reward"])
         assert (ep.volume_first, ep.height_first) == (info0["volume"], info0["height"])
-        assert ep.done == (terminated and ep.volume <= rc.done_volume)
+        assert ep.done == (terminated and ep.volume <= rc.done_fraction * ep.to_grade)
         assert ep.failed == (terminated and not ep.done) and ep.truncated == truncated
 
 

@@ -61,5 +61,7 @@ def test_rewards_of_an_episode_sum_to_the_terminal_formula():
 def test_bad_reward_config():
     with pytest.raises(ValueError, match="reward.time"):
         RewardConfig(time=-1.0)
-    with pytest.raises(ValueError, match="reward.done_volume"):
-        RewardConfig(done_volume=0.0)
+    with pytest.raises(ValueError, match="reward.done_fraction"):
+        RewardConfig(done_fraction=0.0)
+    with pytest.raises(ValueError, match="reward.grade_tolerance"):
+        RewardConfig(grade_tolerance=-0.01)
