@@ -85,11 +85,8 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
     policy's draws repeat too."""
     from . import __version__
     from .env import EnvConfig
-    from .kernels import STORAGES
-    from .kernels.runtime import ARCHS
     from .policies import POLICIES
     from .scenarios import SCENARIOS
-    from .sim import BACKENDS
 
     policy_names = _names(policies, POLICIES, "policies")
     scenario_names = _names(scenarios, SCENARIOS, "scenarios")
@@ -97,12 +94,7 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
     if not (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool)):
         raise ValueError(f"seed must be an integer, got {seed!r}")
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    if storage not in STORAGES:
-        raise ValueError(f"storage must be one of {STORAGES}, got {storage!r}")
-    if arch not in ARCHS:
-        raise ValueError(f"arch must be one of {ARCHS}, got {arch!r}")
+    # backend, storage and arch are checked by the first simulator, before any episode runs.
     config = EnvConfig() if config is None else config
     if not isinstance(config, EnvConfig):
         raise ValueError(f"config must be an EnvConfig or None, got {type(config).__name__}")

@@ -201,7 +201,7 @@ def test_collect_small_light(tmp_path):
     d = load_dataset(out, config)
     assert d.policy == "snp" and d.scenarios == ["random", "edge"] and d.episodes() == 2
     assert d.episode_seed.tolist() == [5, 1005] and d.episode_scenario.tolist() == [0, 1]
-    assert 1 <= len(d) <= 6 and d.observations.shape[1:] == config.observation.shape
+    assert 2 <= len(d) <= 6 and d.observations.shape[1:] == config.observation.shape  # 1-3 actions each
     assert d.user_meta["collect"]["backend"] == "light"
     again = run_episodes("snp", "edge", 1, seed=1005, config=config, backend="light", arch="cpu")[0]
     rows = d.episode_rows(1)
