@@ -7,16 +7,19 @@ pixel (R, C) is the down-sampled block of the view, row 0 the farthest ahead; th
 view coordinates ``ObservationConfig.dozer_view`` and its blade's cutting edge ``blade_offset`` ahead.
 
 1. Detection (OpenCV): dH per pixel is channel 0 times ``dh_range``; pixels above ``threshold`` are soil to
-   move; a morphological closing joins a pile's pixels, connected components (8-connected) are the piles, and a
-   component with less than ``min_volume`` of soil above the target is noise.
-2. The push p (``plan_push``): the lane is the blade's width straight ahead. Walking forward from the blade,
-   the soil above the target in the lane is carried and the room below the target fills; the push ends one
-   pixel past the last soil of the lane where the room passed since the first soil holds ``fill_margin`` times
-   the soil carried (or at the last pixel inside the site). A lane with no soil gets the shortest push.
-3. The next start s (``plan_start``): the soil of the pushed lane is taken as moved to where the push ends;
-   among the lanes (one per pixel column whose blade stays in the site), the one with the most soil left in
-   its piles wins (ties: the nearest), and s puts the blade's edge one pixel short of that soil. With no soil
-   left, s is the dozer's own pixel.
+   move; a closing joins a pile's pixels, connected components (8-connected) are the piles, and a component
+   with less than ``min_volume`` of soil above the target is noise.
+2. The push p (``push``, ``best_push``): along any of the view's four axes (a map turned by k quarter turns
+   makes each a push "up"), in a lane of the blade's width. The load takes the lane's soil and fills the room
+   below the target it passes (at 1 / ``fill_margin``); the push ends past the lane's last soil once the load
+   is spent, or at the lane's last pixel in the site. The push that places the most soil wins.
+3. The next start s (``plan_start``): with the maps as the push will leave them (``after``), the start of the
+   push that would place the most soil, its blade's edge one pixel short of the lane's nearest soil; soil just
+   behind the machine draws it back; with nothing to place, s explores or stays (``stay_pixel``).
+4. With nothing this plan can place from where the machine stands, p is the nearest pile's centre (the greedy
+   rule, ``nearest_pile_pixel``).
+
+See docs/snp.md for the choices and the measured results.
 """
 
 from __future__ import annotations
@@ -42,10 +45,11 @@ class SnPConfig:
     min_volume: float = 0.002
     """Soil above the target (m^3) that makes a detected component a pile."""
     fill_margin: float = 1.25
-    """The push goes on until the room below the target it passed is this many times the soil it carries."""
+    """The load fills only 1 / fill_margin of the room below the target it passes (the rest of the lane's
+    room is missed: the load is narrower than the lane, and some of it spills); > 0."""
 
     def __post_init__(self) -> None:
-        for name, low in (("threshold", _MIN_THRESHOLD), ("min_volume", 0.0), ("fill_margin", 0.0)):
+        for name, low in (("threshold", _MIN_THRESHOLD), ("min_volume", 0.0), ("fill_margin", 1e-3)):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= low):
                 raise ValueError(f"snp.{name} must be a finite number >= {low:g}, got {value!r}")
@@ -208,9 +212,8 @@ class SnPPolicy:
 
     def push(self, maps, k: int, start: tuple[float, float]) -> Push | None:
         """The push "up" from ``start`` in the maps turned by k quarter turns, or None when it places nothing:
-        walking ahead of the blade's edge, it carries the lane's soil and fills the room it passes (from the
-        first soil on), and stops one pixel past the last soil where the room passed holds ``fill_margin``
-        times the soil carried, or at the lane's last pixel in the site."""
+        walking ahead of the blade's edge, the load takes the lane's soil and fills the room it passes, and the
+        push stops past the lane's last soil once the load is spent, or at the lane's last pixel in the site."""
         g = self.geometry
         soil, room, inside = (np.rot90(m, k) for m in maps)
         ref_row, centre = start
