@@ -8,10 +8,12 @@
 - Reward: the paper's R = l_v f_v - l_t f_t + l_h f_h + l_d 1[done] - l_f 1[failed] (``agpnet_taichi.reward``).
 - Termination: done when the volume above the target is at most ``reward.done_fraction`` of the soil to grade
   (``to_grade``: the volume above the target at the start plus what the dumper has dropped) and the dumper has
-  dropped all its loads; failed when p or s lies outside the site (the action is not run). Truncation: at ``max_actions`` actions or ``max_time`` seconds.
+  dropped all its loads; failed when p or s lies outside the site (the action is not run). Truncation: at
+  ``max_actions`` actions or ``max_time`` seconds. The volume and height left are measured above H_des plus
+  ``reward.grade_tolerance``.
 - ``info``: the paper's four metrics (``volume`` left above the target in m^3, mean ``height`` left in m,
   ``time`` in s, ``total_reward``), plus ``legs`` (name, start, end, blade) and ``trajectory`` (the poses the
-  legs passed through) of the last action.
+  legs passed through) of the last action, and ``done``, ``failed``, ``to_grade``.
 
 Randomness comes only from ``self.np_random`` (seeded by ``reset(seed=...)``).
 """

@@ -32,8 +32,8 @@ the dozer spreads to build the platform. Heights and target are exact multiples 
   dumper adds rows as in Init. The dozer pushes them forward and extends the platform.
 - ``edge`` (Fig. 2c): the platform covers ``edge_graded_fraction`` of the site's length; the final row of piles
   is dumped at its edge (centres at the edge), and ``edge_leftovers`` small leftover bumps lie on the platform
-  ahead of the blade (never under the dozer). No dumper: the dozer pushes the last row over the edge (a decline) into the strip still
-  at natural ground, and smooths the leftovers.
+  ahead of the blade (never under the dozer). No dumper: the dozer pushes the last row over the edge (a
+  decline) into the strip still at natural ground, and smooths the leftovers.
 
 ``Scenario.graded`` marks the graded surface at the start: the cells whose natural ground (``base``) already
 stands at a target of H_des > 0, regardless of the piles deposited on top of it. (A pile's flank may cross
