@@ -15,7 +15,8 @@ Each (scale, backend, scenario) gets one ``GradingEnv`` (single env, ``arch`` cp
 one action warm it up (Taichi compiles its kernels there) before the timed episodes, seeded 0 .. episodes - 1.
 With several scenarios, an "all" row sums them per (scale, backend): the rate of a dataset that draws its
 episodes evenly from them. Episodes differ a lot between scenarios (their lengths vary several-fold), so
-compare like with like. The wall time of the timed episodes is split by wrapping, with ``time.perf_counter`` accumulators:
+compare like with like. The wall time of the timed episodes is split by wrapping, with ``time.perf_counter``
+accumulators:
 - detection: ``policies.snp.detect_piles``;
 - planning: the rest of ``SnPPolicy.act``, plus ``planner.plan_action`` (the six legs, called by the env);
 - simulation: the rest of ``GradingEnv.step`` (the legs on the soil, the dumper, the metrics, the observation);
