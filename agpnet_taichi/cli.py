@@ -108,6 +108,15 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _policy(text: str) -> str:
+    """A policy name or the path of a checkpoint file (``make_policy`` reads the checkpoint itself)."""
+    from .policies import POLICIES, is_checkpoint_path
+
+    if text not in POLICIES and not is_checkpoint_path(text):
+        raise argparse.ArgumentTypeError(f"must be one of {POLICIES} or the path of a checkpoint file, got {text!r}")
+    return text
+
+
 def _run_options(parser, num_envs: bool = True) -> None:
     """The simulator options the evaluate, render and collect commands share."""
     from .kernels import STORAGES
@@ -155,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     paper = ["init", "continuous", "edge"]
     ev = sub.add_parser("evaluate", help="every policy on every scenario over the same seeded episodes; print the "
                                          "table, write JSON, CSV and figures")
-    ev.add_argument("--policy", nargs="+", choices=POLICIES, default=list(POLICIES))
+    ev.add_argument("--policy", nargs="+", type=_policy, default=list(POLICIES),
+                    help=f"names from {POLICIES} or checkpoint files")
     ev.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=paper)
     ev.add_argument("--episodes", type=_positive_int, default=50, help="episodes per policy and scenario (default 50)")
     ev.add_argument("--seed", type=int, default=0, help="episode k is reset with seed + k (default 0)")

@@ -50,11 +50,16 @@ class Evaluation:
         return {**self.table, "meta": self.meta}
 
 
-def _names(value, known: Sequence[str], parameter: str) -> list[str]:
-    """A name or a list of distinct names out of ``known``, as a list."""
+def _names(value, known: Sequence[str], parameter: str, paths: bool = False) -> list[str]:
+    """A name or a list of distinct names out of ``known`` (or, with ``paths``, checkpoint file paths), as a
+    list."""
+    from .policies import is_checkpoint_path
+
     names = [value] if isinstance(value, str) else list(value) if isinstance(value, Sequence) else None
-    if not names or len(set(names)) != len(names) or any(not isinstance(n, str) or n not in known for n in names):
-        raise ValueError(f"{parameter} must be one or more distinct names from {tuple(known)}, got {value!r}")
+    if not names or len(set(names)) != len(names) or any(
+            not isinstance(n, str) or (n not in known and not (paths and is_checkpoint_path(n))) for n in names):
+        raise ValueError(f"{parameter} must be one or more distinct names from {tuple(known)}"
+                         f"{' or checkpoint file paths' if paths else ''}, got {value!r}")
     return names
 
 
@@ -88,7 +93,7 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
     from .policies import POLICIES
     from .scenarios import SCENARIOS
 
-    policy_names = _names(policies, POLICIES, "policies")
+    policy_names = _names(policies, POLICIES, "policies", paths=True)
     scenario_names = _names(scenarios, SCENARIOS, "scenarios")
     if not (isinstance(episodes, (int, np.integer)) and not isinstance(episodes, bool) and episodes >= 1):
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")

@@ -1,10 +1,14 @@
-"""Grading policies: SnP, the rule-based expert, and the sanity baselines; the learners follow (issue 5).
+"""Grading policies: SnP, the rule-based expert, the sanity baselines, and trained networks (issue 5).
 
 A policy has a ``name`` and ``act(obs)``: a batch of observations (B, C, rows, cols) in, actions (B, 2) int64
-out, one (p, s) per env. ``make_policy`` builds one by name.
+out, one (p, s) per env. ``make_policy`` builds one by name, or from a checkpoint file. The networks, BC and
+checkpoints (``networks``, ``bc``, ``checkpoint``) need torch, imported only when they are used.
 """
 
 from __future__ import annotations
+
+import os
+from pathlib import Path
 
 from .baselines import GreedyPolicy, RandomPolicy
 from .snp import SnPConfig, SnPPolicy
@@ -12,16 +16,28 @@ from .snp import SnPConfig, SnPPolicy
 POLICIES = ("snp", "random", "greedy")
 
 
-def make_policy(name: str, env_config, seed: int = 0):
-    """The policy called ``name`` (one of ``POLICIES``) for environments built with ``env_config``; ``seed``
-    seeds the random policy."""
+def is_checkpoint_path(name) -> bool:
+    """Whether ``name`` would be read as a checkpoint by ``make_policy``: a path (str or os.PathLike) to an
+    existing file that is not one of the ``POLICIES`` names."""
+    return isinstance(name, (str, os.PathLike)) and name not in POLICIES and Path(name).is_file()
+
+
+def make_policy(name, env_config, seed: int = 0):
+    """The policy for environments built with ``env_config``: ``name`` is one of ``POLICIES`` (``seed`` seeds
+    the random policy) or the path of a checkpoint file (``checkpoint.save_checkpoint``) of a ``PolicyNet``
+    made for ``env_config``, which acts by the argmax of its heads (``checkpoint.NetworkPolicy``, named after
+    the file's stem)."""
     if name == "snp":
         return SnPPolicy(env_config)
     if name == "random":
         return RandomPolicy(env_config, seed)
     if name == "greedy":
         return GreedyPolicy(env_config)
-    raise ValueError(f"policy must be one of {POLICIES}, got {name!r}")
+    if is_checkpoint_path(name):
+        from .checkpoint import NetworkPolicy
+        return NetworkPolicy.from_checkpoint(name, env_config)
+    raise ValueError(f"policy must be one of {POLICIES} or the path of a checkpoint file, got {name!r}"
+                     + (" (no such file)" if isinstance(name, (str, os.PathLike)) else ""))
 
 
-__all__ = ["POLICIES", "GreedyPolicy", "RandomPolicy", "SnPConfig", "SnPPolicy", "make_policy"]
+__all__ = ["POLICIES", "GreedyPolicy", "RandomPolicy", "SnPConfig", "SnPPolicy", "is_checkpoint_path", "make_policy"]

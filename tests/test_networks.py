@@ -1,0 +1,173 @@
+"""The learners' networks: shapes of every policy/value pairing, the Gaussian prior, the init, the size bound,
+and the action-distribution helpers."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from agpnet_taichi.env import EnvConfig
+from agpnet_taichi.observation import ObservationConfig, world_to_pixel
+from agpnet_taichi.policies.networks import (VARIANTS, GaussianPrior, PolicyNet, ValueNet, dozer_pixels, entropy,
+                                             log_prob, mode, parameter_count, sample)
+
+CFG = EnvConfig()
+OBS = CFG.observation.shape  # (2, 24, 24)
+P = CFG.observation.pixels
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """Small convs gain nothing from a second thread, and on a busy 2-core machine torch's spinning threads
+    make them many times slower; the previous setting is restored after the module."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _obs(b=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand((b, *OBS), generator=g) * 2 - 1
+
+
+@pytest.mark.parametrize("pv", [(p, v) for p in VARIANTS for v in VARIANTS])
+def test_shapes_of_every_pairing(pv):
+    pol, val = PolicyNet.for_config(CFG, pv[0]), ValueNet.for_config(CFG, pv[1])
+    assert OBS == (2, 24, 24) and P == 576
+    x = _obs(4)
+    lp, ls = pol(x)
+    v = val(x)
+    assert lp.shape == ls.shape == (4, P) and lp.dtype == torch.float32 and v.shape == (4,)
+    assert torch.isfinite(lp).all() and torch.isfinite(ls).all() and torch.isfinite(v).all()
+    (lp.logsumexp(-1).sum() + ls.logsumexp(-1).sum() + v.sum()).backward()  # gradients flow through both
+    assert all(p.grad is not None for p in pol.parameters()) and all(p.grad is not None for p in val.parameters())
+    assert pol(x[:1])[0].shape == (1, P)  # a single observation: eval-style batch of one
+    with pytest.raises(ValueError, match=r"obs must be a float32 tensor of shape \(B, \*\(2, 24, 24\)\)"):
+        pol(torch.zeros(1, 2, 16, 16))
+
+
+def test_parameter_counts_are_modest():
+    counts = {v: parameter_count(PolicyNet.for_config(CFG, v)) for v in VARIANTS}
+    assert counts["yolo"] < 500_000  # measured 393,728: a checkpoint of about 1.6 MB
+    assert counts["resnet"] < 1_100_000  # measured 996,224
+    assert parameter_count(ValueNet.for_config(CFG, "yolo")) < parameter_count(ValueNet.for_config(CFG, "resnet"))
+
+
+def test_prior_peaks_at_the_dozer_and_narrows_with_lambda():
+    obs_cfg = CFG.observation
+    dozer = dozer_pixels(obs_cfg)
+    assert dozer == (18.0, 12.0)  # 0.75 * 24 rows, the centre column: a pixel corner
+    # the dozer's own pixel, as the env's geometry puts it (world_to_pixel at the pose itself)
+    pose = np.array([[3.0, 3.0, 0.3]])
+    own = int(world_to_pixel(pose, pose[:, :2], obs_cfg, CFG.sim.cell_size)[0])
+    drops = []
+    for lam in (1, 2, 3, 4):
+        prior = GaussianPrior(obs_cfg.pixel_grid, dozer, lam)
+        lp = prior.log_prior
+        assert lp.shape == (P,) and math.isclose(float(lp.exp().sum()), 1.0, rel_tol=1e-5)
+        peak = torch.flatten(torch.nonzero(lp >= lp.max() - 1e-6))
+        assert own in peak.tolist() and sorted(peak.tolist()) == [17 * 24 + 11, 17 * 24 + 12, 18 * 24 + 11, own]
+        # log-prior difference between a pixel at distance d and the peak: -(d^2 - d0^2) / (2 sigma^2)
+        sigma = 0.5 * math.hypot(24, 24) / lam
+        assert math.isclose(prior.sigma, sigma)
+        far = 2 * 24 + 12  # row 2, column 12: 15.5 rows ahead of the dozer, 0.5 across
+        expected = -((15.5 ** 2 + 0.5 ** 2) - (0.5 ** 2 + 0.5 ** 2)) / (2 * sigma ** 2)
+        assert math.isclose(float(lp[far] - lp[own]), expected, rel_tol=1e-5)
+        drops.append(float(lp[own] - lp[far]))
+    # the width (sigma) scales with 1 / lambda, so the log-prior's fall-off between two pixels with lambda^2
+    assert all(math.isclose(drops[k] / drops[0], (k + 1) ** 2, rel_tol=1e-5) for k in range(4))
+
+
+def test_prior_is_in_forward_and_the_same_in_train_and_eval():
+    torch.manual_seed(0)
+    net = PolicyNet.for_config(CFG, "yolo", lambda_sigma=3)
+    x = _obs(8)
+    prior = net.prior.log_prior
+    # with the heads near zero at init, the logits are the prior plus a small term
+    lp, ls = net(x)
+    assert float((lp - prior).abs().max().detach()) < 1.0 and float((ls - prior).abs().max().detach()) < 1.0
+    # the prior's contribution is identical in both modes: remove it, compare with the heads' raw outputs
+    for training in (True, False):
+        net.train(training)
+        with torch.no_grad():
+            h = net.hidden(net.encoder(x))
+            raw_p, raw_s = net.head_p(h), net.head_s(h)
+            lp, ls = net(x)
+        assert torch.allclose(lp - raw_p, prior.expand_as(lp), atol=1e-6)
+        assert torch.allclose(ls - raw_s, prior.expand_as(ls), atol=1e-6)
+    assert "prior.log_prior" not in net.state_dict()  # rebuilt from the arguments, never loaded stale
+    # group norm: the whole forward is the same in train and eval mode
+    gnet = PolicyNet.for_config(CFG, "resnet", norm="group")
+    gnet.train()
+    a = gnet(x)[0].detach()
+    gnet.eval()
+    assert torch.allclose(a, gnet(x)[0].detach(), atol=1e-6)
+
+
+def test_orthogonal_init_gains():
+    torch.manual_seed(1)
+    net, val = PolicyNet.for_config(CFG, "yolo"), ValueNet.for_config(CFG, "resnet")
+
+    def gain(w):  # an orthogonal matrix times g has every singular value equal to g
+        s = torch.linalg.svdvals(w.detach().flatten(1))
+        assert float(s.max() / s.min()) < 1 + 1e-4
+        return float(s.mean())
+
+    assert math.isclose(gain(net.head_p.weight), 0.01, rel_tol=1e-4)
+    assert math.isclose(gain(net.head_s.weight), 0.01, rel_tol=1e-4)
+    assert math.isclose(gain(val.head.weight), 1.0, rel_tol=1e-4)
+    assert math.isclose(gain(net.hidden[0].weight), math.sqrt(2), rel_tol=1e-4)
+    assert math.isclose(gain(net.encoder.embed[0].weight), math.sqrt(2), rel_tol=1e-4)
+    assert math.isclose(gain(val.encoder.stack[2].conv1.weight), math.sqrt(2), rel_tol=1e-4)
+    assert not net.head_p.bias.detach().any() and not val.head.bias.detach().any()
+
+
+def test_bad_arguments_are_refused():
+    for lam in (0.5, 4.5, float("nan"), True, "3"):
+        with pytest.raises(ValueError, match=r"lambda_sigma must be a number in \[1, 4\]"):
+            PolicyNet.for_config(CFG, "yolo", lambda_sigma=lam)
+        with pytest.raises(ValueError, match=r"lambda_sigma must be a number in \[1, 4\]"):
+            GaussianPrior((24, 24), (18, 12), lam)
+    with pytest.raises(ValueError, match="variant must be one of"):
+        PolicyNet(OBS, P, "vgg")
+    with pytest.raises(ValueError, match="variant must be one of"):
+        ValueNet(OBS, "vgg")
+    with pytest.raises(ValueError, match=r"pixels must be rows \* cols"):
+        PolicyNet(OBS, 100)
+    with pytest.raises(ValueError, match="obs_shape must be three integers"):
+        PolicyNet((24, 24), 576)
+    with pytest.raises(ValueError, match="norm must be one of"):
+        ValueNet(OBS, "yolo", norm="layer")
+    with pytest.raises(ValueError, match="dozer must be two numbers"):
+        GaussianPrior((24, 24), (30, 12), 3)
+
+
+def test_other_views_and_dozer_rows():
+    cfg = ObservationConfig(view=(128, 64), downsample_log2=3, dozer_row=0.5)
+    net = PolicyNet(cfg.shape, cfg.pixels, "resnet", 2, dozer_pixels(cfg))
+    assert net(torch.zeros(2, *cfg.shape))[0].shape == (2, 128)
+    assert dozer_pixels(cfg) == (8.0, 4.0) and int(net.prior.log_prior.argmax()) == 7 * 8 + 3
+
+
+def test_distribution_helpers():
+    torch.manual_seed(0)
+    lp, ls = torch.randn(5, P), torch.randn(5, P)
+    a = sample(lp, ls, torch.Generator().manual_seed(3))
+    assert a.shape == (5, 2) and a.dtype == torch.int64
+    assert torch.equal(a, sample(lp, ls, torch.Generator().manual_seed(3)))
+    expected = torch.distributions.Categorical(logits=lp).log_prob(a[:, 0]) \
+        + torch.distributions.Categorical(logits=ls).log_prob(a[:, 1])
+    assert torch.allclose(log_prob(lp, ls, a), expected, atol=1e-5)
+    h = torch.distributions.Categorical(logits=lp).entropy() + torch.distributions.Categorical(logits=ls).entropy()
+    assert torch.allclose(entropy(lp, ls), h, atol=1e-5)
+    assert torch.equal(mode(lp, ls), torch.stack([lp.argmax(1), ls.argmax(1)], 1))
+    # draws follow the distribution: a peaked head is sampled at its peak
+    peaked = torch.full((2, P), -30.0)
+    peaked[:, 7] = 0
+    assert (sample(peaked, peaked)[:, 0] == 7).all()
+    with pytest.raises(ValueError, match=r"actions must be pixel indices in \[0, 576\)"):
+        log_prob(lp, ls, torch.full((5, 2), P))
+    with pytest.raises(ValueError, match="logits_p and logits_s must be tensors of the same shape"):
+        entropy(lp, ls[:, :10])
