@@ -1,0 +1,158 @@
+"""CURL (policies/curl.py): the augmentation's shapes, seeding and outside marking, the momentum update, no
+gradient into the key encoder, and a loss that falls on a fixed batch."""
+
+import pytest
+
+torch = pytest.importorskip("torch", reason="CURL needs torch")
+
+from agpnet_taichi.policies.curl import CURL, HeightMapAugment
+from agpnet_taichi.policies.networks import Encoder
+
+OBS_SHAPE = (2, 8, 8)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _batch(b=8, seed=0):
+    """Observations like the env's: dH in [-1, 1] inside, a border column outside (channel 1 = 1, dH 0)."""
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.zeros(b, *OBS_SHAPE)
+    obs[:, 0] = torch.rand(b, 8, 8, generator=g) * 2 - 1
+    obs[:, 0, :, -1] = 0.0
+    obs[:, 1, :, -1] = 1.0
+    return obs
+
+
+def _curl(seed=0, **kw):
+    torch.manual_seed(seed)
+    return CURL(Encoder(OBS_SHAPE, "yolo", "group"), feature_dim=16, augment=HeightMapAugment(pad=2, seed=seed),
+                **kw)
+
+
+def test_augment_shapes_seeding_and_outside():
+    obs = _batch()
+    a, b = HeightMapAugment(pad=2, height_noise=0.05, seed=3), HeightMapAugment(pad=2, height_noise=0.05, seed=3)
+    x, y = a(obs), b(obs)
+    assert x.shape == obs.shape and x.dtype == obs.dtype
+    assert torch.equal(x, y)
+    assert not torch.equal(a(obs), x)  # the generator moves on
+    assert not torch.equal(HeightMapAugment(pad=2, seed=4)(obs), HeightMapAugment(pad=2, seed=3)(obs))
+    # Every pixel is the input shifted, or padding marked outside (channel 0 = 0, channel 1 = 1).
+    outside = x[:, 1] == 1
+    assert torch.all(x[:, 0][outside] == 0)
+    assert torch.all(x.min() >= -1) and torch.all(x.max() <= 1)
+    assert outside.sum() > (obs[:, 1] == 1).sum()  # some views shifted in padding
+
+
+def test_augment_is_a_pure_shift_without_noise():
+    obs = _batch(4)
+    aug = HeightMapAugment(pad=3, seed=0)
+    state = aug.generator.get_state()
+    out = aug(obs)
+    aug.generator.set_state(state)
+    dy, dx = (torch.randint(0, 7, (4,), generator=aug.generator) for _ in range(2))
+    for i in range(4):
+        sy, sx = int(dy[i]) - 3, int(dx[i]) - 3  # the view moved by (sy, sx): out[r, c] = obs[r + sy, c + sx]
+        for r in range(8):
+            for c in range(8):
+                rr, cc = r + sy, c + sx
+                want = obs[i, :, rr, cc] if 0 <= rr < 8 and 0 <= cc < 8 else torch.tensor([0.0, 1.0])
+                assert torch.equal(out[i, :, r, c], want)
+    assert torch.equal(HeightMapAugment(pad=0)(obs), obs)
+
+
+def test_height_noise_only_inside():
+    obs = _batch(4)
+    out = HeightMapAugment(pad=0, height_noise=0.1, seed=1)(obs)
+    inside = obs[:, 1] == 0
+    assert torch.equal(out[:, 1], obs[:, 1])
+    assert torch.equal(out[:, 0][~inside], obs[:, 0][~inside])
+    assert not torch.equal(out[:, 0][inside], obs[:, 0][inside])
+    delta = (out[:, 0] - obs[:, 0])[inside & (obs[:, 0].abs() < 0.5)]
+    assert delta.abs().max() < 0.5
+
+
+def test_update_key_is_exact_ema():
+    curl = _curl(momentum=0.9)
+    with torch.no_grad():
+        for p in curl.encoder.parameters():
+            p.add_(0.1)
+    keys = [p.clone() for key, _ in curl.pairs() for p in key.parameters()]
+    queries = [p.clone() for _, query in curl.pairs() for p in query.parameters()]
+    curl.update_key()
+    after = [p for key, _ in curl.pairs() for p in key.parameters()]
+    assert len(after) == len(keys) > 0
+    for k0, q, k1 in zip(keys, queries, after):
+        assert torch.equal(k1, 0.9 * k0 + (1 - 0.9) * q)
+
+
+def test_key_gets_no_gradient_and_query_does():
+    curl = _curl()
+    curl.loss(_batch()).backward()
+    for key, query in curl.pairs():
+        assert all(not p.requires_grad and p.grad is None for p in key.parameters())
+        assert all(p.grad is not None for p in query.parameters())
+    assert curl.W.grad is not None and curl.W.grad.abs().sum() > 0
+
+
+def _piles(b, seed, n=16):
+    """Smooth piles at random places (three each) on an n x n view with its last column outside."""
+    g = torch.Generator().manual_seed(seed)
+    r, c = torch.meshgrid(torch.arange(n * 1.0), torch.arange(n * 1.0), indexing="ij")
+    obs = torch.zeros(b, 2, n, n)
+    for i in range(b):
+        for _ in range(3):
+            y, x = torch.rand(2, generator=g) * n
+            obs[i, 0] += 0.8 * torch.exp(-((r - y) ** 2 + (c - x) ** 2) / 4)
+    obs[:, 0] -= 0.1
+    obs[:, 0, :, -1], obs[:, 1, :, -1] = 0.0, 1.0
+    return obs.clamp(-1, 1)
+
+
+def test_loss_falls_on_a_fixed_batch():
+    """50 Adam steps on 16 fixed 16 x 16 observations, new views each step: the positives win."""
+    torch.manual_seed(1)
+    curl = CURL(Encoder((2, 16, 16), "yolo", "group"), feature_dim=16, augment=HeightMapAugment(pad=1, seed=1))
+    obs = _piles(16, seed=1)
+    optimizer = torch.optim.Adam(curl.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(50):
+        loss = curl.loss(obs)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        curl.update_key()
+        losses.append(loss.item())
+    first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
+    assert first > 2.0  # about log(16) = 2.77 or above at first
+    assert last < 0.5 * first, losses
+
+
+@pytest.mark.parametrize("kwargs, name", [({"pad": -1}, "pad"), ({"pad": 1.5}, "pad"),
+                                          ({"height_noise": -0.1}, "height_noise"), ({"seed": -1}, "seed")])
+def test_augment_validation(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        HeightMapAugment(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs, name", [({"momentum": 1.0}, "momentum"), ({"momentum": -0.1}, "momentum"),
+                                          ({"feature_dim": 0}, "feature_dim"), ({"augment": "crop"}, "augment")])
+def test_curl_validation(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        CURL(Encoder(OBS_SHAPE, "yolo", "group"), **kwargs)
+    with pytest.raises(ValueError, match="encoder"):
+        CURL(torch.nn.Linear(2, 2))
+
+
+def test_loss_validation():
+    curl = _curl()
+    with pytest.raises(ValueError, match="obs"):
+        curl.loss(_batch(1))
+    with pytest.raises(ValueError, match="obs"):
+        curl.loss(_batch().double())
