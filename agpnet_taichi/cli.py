@@ -101,6 +101,26 @@ def _collect(args) -> int:
     return 0
 
 
+def _train(args) -> int:
+    from .policies.train import TrainConfig, check_config, train
+
+    fields = {f: getattr(args, f) for f in ("algo", "out", "total_steps", "scenario", "dataset", "seed", "backend",
+                                            "storage", "arch", "num_envs", "num_steps", "num_minibatches",
+                                            "update_epochs", "max_actions", "policy_net", "value_net",
+                                            "lambda_sigma", "lr", "bc_coef", "batch_size", "holdout",
+                                            "checkpoint_every")}
+    config = TrainConfig(**fields)
+    try:
+        prepared = check_config(config, args.resume)
+    except ValueError as err:
+        args.parser.error(str(err))
+    summary = train(config, resume=args.resume, progress=True, stop_after=args.stop_after, prepared=prepared)
+    state = "complete" if summary["complete"] else "stopped (continue with --resume)"
+    print(f"train {args.algo}: {summary['out']}: update {summary['update']} of {summary['total_updates']}, {state}")
+    print(f"checkpoint: {Path(args.out) / 'checkpoint.pt'}")
+    return 0
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -189,6 +209,35 @@ def main(argv: list[str] | None = None) -> int:
     collect.add_argument("--out", required=True, help="dataset file (.npz) to write")
     _run_options(collect)
     collect.set_defaults(run=_collect)
+    tr = sub.add_parser("train", help="train a learner (bc, rl, rl+bc) into a run folder: TensorBoard logs, "
+                                      "checkpoints, --resume")
+    tr.add_argument("--algo", required=True, help="bc, rl or rl+bc")
+    tr.add_argument("--scenario", choices=SCENARIOS, default="random", help="training scenario (default random)")
+    tr.add_argument("--total-steps", type=int, required=True,
+                    help="bc: gradient steps; rl, rl+bc: env steps (at least num-envs * num-steps)")
+    tr.add_argument("--out", required=True, help="run folder (runs/NAME)")
+    tr.add_argument("--dataset", help="expert dataset (.npz, agpnet collect); required for bc and rl+bc")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--num-envs", type=_positive_int, default=8, help="rl: sites stepped together (default 8)")
+    tr.add_argument("--num-steps", type=_positive_int, default=64, help="rl: steps per env and rollout (default 64)")
+    tr.add_argument("--num-minibatches", type=_positive_int, default=4, help="rl: minibatches per epoch (default 4)")
+    tr.add_argument("--update-epochs", type=_positive_int, default=4, help="rl: epochs per batch (default 4)")
+    tr.add_argument("--policy-net", choices=("yolo", "resnet"), default="yolo", help="policy encoder (default yolo)")
+    tr.add_argument("--value-net", choices=("yolo", "resnet"), default="resnet", help="rl: value encoder "
+                                                                                     "(default resnet)")
+    tr.add_argument("--lambda-sigma", type=float, default=3.0, help="Gaussian prior's sigma factor in [1, 4] "
+                                                                   "(default 3)")
+    tr.add_argument("--lr", type=float, default=None, help="learning rate (default: bc 1e-3, rl 2.5e-4)")
+    tr.add_argument("--bc-coef", type=float, default=1.0, help="rl+bc: weight l_b of the BC loss (default 1)")
+    tr.add_argument("--batch-size", type=_positive_int, default=64, help="bc: steps per gradient step (default 64)")
+    tr.add_argument("--holdout", type=float, default=0.2, help="bc: share of episodes held out (default 0.2)")
+    tr.add_argument("--checkpoint-every", type=_positive_int, default=10,
+                    help="write the checkpoint and training state every K updates (default 10)")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out from its training state")
+    tr.add_argument("--stop-after", type=_positive_int, default=None,
+                    help="stop (with a checkpoint) once the update counter reaches this; --resume continues")
+    _run_options(tr, num_envs=False)
+    tr.set_defaults(run=_train, parser=tr)
     args = parser.parse_args(argv)
     if args.command == "demo" and Path(args.out).exists() and not Path(args.out).is_dir():
         parser.error(f"--out must be a folder (or not exist yet), got the file {args.out}")

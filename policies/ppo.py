@@ -335,7 +335,8 @@ def _check_expert(expert_data, obs_shape: tuple, pixels: int) -> tuple[np.ndarra
 
 def train_ppo(config: PPOConfig, env_config: EnvConfig | None, policy_net: nn.Module, value_net: nn.Module,
               expert_data=None, progress: bool = False,
-              log: Callable[[int, dict], None] | None = None) -> list[dict]:
+              log: Callable[[int, dict], None] | None = None, resume: dict | None = None,
+              on_update: Callable[[int, Callable[[], dict]], bool | None] | None = None) -> list[dict]:
     """Train ``policy_net`` and ``value_net`` in place with PPO on ``config.scenario`` under ``env_config``
     (``EnvConfig()`` for None); returns the metrics of every update (docs/ppo.md), also passed to
     ``log(step, metrics)`` as they come, ``step`` being the env steps taken so far.
@@ -344,7 +345,14 @@ def train_ppo(config: PPOConfig, env_config: EnvConfig | None, policy_net: nn.Mo
     ``config.bc_coef`` times the behaviour-cloning loss (``policies.bc.bc_loss``) on a minibatch of it to every
     PPO minibatch's loss; it is required when bc_coef > 0 and unused otherwise. Two runs with the same config
     give the same history (SPS and time aside) and the same weights when the nets were built alike, e.g. after
-    the same ``torch.manual_seed``. ``progress`` shows a progress bar of updates on stderr."""
+    the same ``torch.manual_seed``. ``progress`` shows a progress bar of updates on stderr.
+
+    Checkpoint and resume (``policies.train``): ``on_update(iteration, snapshot)`` is called after every update;
+    ``snapshot()`` returns the training state (``iteration``, ``global_step``, the optimizer's, the sampling
+    generator's and torch's RNG states, the vector env's ``save_state()`` and the current observations), and a
+    truthy return value stops the run there. ``resume``, such a state (with the nets' weights restored by the
+    caller), continues the run from the update after it, as if it had never stopped; the history returned then
+    holds the remaining updates only."""
     if not isinstance(config, PPOConfig):
         raise ValueError(f"config must be a PPOConfig, got {type(config).__name__}")
     env_config = EnvConfig() if env_config is None else env_config
@@ -352,6 +360,10 @@ def train_ppo(config: PPOConfig, env_config: EnvConfig | None, policy_net: nn.Mo
         raise ValueError(f"env_config must be an EnvConfig or None, got {type(env_config).__name__}")
     if log is not None and not callable(log):
         raise ValueError(f"log must be None or a callable log(step, metrics), got {log!r}")
+    if on_update is not None and not callable(on_update):
+        raise ValueError(f"on_update must be None or a callable on_update(iteration, snapshot), got {on_update!r}")
+    if resume is not None and not (isinstance(resume, dict) and _RESUME_KEYS <= set(resume)):
+        raise ValueError(f"resume must be None or a training state with the keys {sorted(_RESUME_KEYS)}")
     obs_shape, pixels = env_config.observation.shape, env_config.observation.pixels
     _check_nets(policy_net, value_net, obs_shape, pixels)
     expert = bc_loss = None
@@ -369,14 +381,17 @@ def train_ppo(config: PPOConfig, env_config: EnvConfig | None, policy_net: nn.Mo
     envs = GradingVectorEnv(config.num_envs, config.scenario, env_config, backend=config.backend, arch=config.arch,
                             storage=config.storage)
     try:
-        return _train(config, envs, policy_net, value_net, expert, bc_loss, progress, log)
+        return _train(config, envs, policy_net, value_net, expert, bc_loss, progress, log, resume, on_update)
     finally:
         envs.close()
         torch.use_deterministic_algorithms(deterministic[0], warn_only=deterministic[1])
 
 
+_RESUME_KEYS = frozenset({"iteration", "global_step", "optimizer", "generator", "torch_rng", "env", "obs"})
+
+
 def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, value_net: nn.Module, expert,
-           bc_loss, progress: bool, log) -> list[dict]:
+           bc_loss, progress: bool, log, resume: dict | None = None, on_update=None) -> list[dict]:
     """The loop of ``train_ppo``, on a built vector env and checked inputs; ``expert`` is None or the checked
     (observations, actions) arrays, with ``bc_loss``."""
     from ..rollout import _ProgressBar
@@ -396,9 +411,17 @@ def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, val
 
     obs_np, _ = envs.reset(seed=config.seed)
     obs = torch.as_tensor(obs_np, device=device)
-    history, global_step, start = [], 0, time.perf_counter()
-    with _ProgressBar(progress, f"ppo / {config.scenario}", config.num_iterations) as advance:
-        for iteration in range(1, config.num_iterations + 1):
+    first, global_step = 1, 0
+    if resume is not None:
+        envs.restore_state(resume["env"])
+        obs = torch.as_tensor(resume["obs"], device=device)
+        optimizer.load_state_dict(resume["optimizer"])
+        generator.set_state(resume["generator"])
+        torch.set_rng_state(resume["torch_rng"])
+        first, global_step = int(resume["iteration"]) + 1, int(resume["global_step"])
+    history, start, start_step = [], time.perf_counter(), global_step
+    with _ProgressBar(progress, f"ppo / {config.scenario}", config.num_iterations - first + 1) as advance:
+        for iteration in range(first, config.num_iterations + 1):
             lr = config.lr * (1.0 - (iteration - 1.0) / config.num_iterations) if config.anneal_lr else config.lr
             for group in optimizer.param_groups:
                 group["lr"] = lr
@@ -475,10 +498,17 @@ def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, val
                 "episodes": len(episode_returns),
                 "episode_return": float(np.mean(episode_returns)) if episode_returns else math.nan,
                 "episode_length": float(np.mean(episode_lengths)) if episode_lengths else math.nan,
-                "SPS": global_step / elapsed, "time": elapsed,
+                "SPS": (global_step - start_step) / elapsed, "time": elapsed,
             })
             history.append(metrics)
             if log is not None:
                 log(global_step, metrics)
             advance()
+            if on_update is not None:
+                def snapshot(iteration=iteration, global_step=global_step, obs=obs) -> dict:
+                    return {"iteration": iteration, "global_step": global_step, "optimizer": optimizer.state_dict(),
+                            "generator": generator.get_state(), "torch_rng": torch.get_rng_state(),
+                            "env": envs.save_state(), "obs": obs.detach().cpu().clone()}
+                if on_update(iteration, snapshot):
+                    break
     return history

@@ -1,0 +1,386 @@
+"""``agpnet train``: one training run of a learner (issue 5, item 3) in a run folder, with TensorBoard logs,
+atomic checkpoints and ``--resume``.
+
+Algorithms: ``bc`` (behaviour cloning on an expert dataset; its steps are gradient steps), ``rl`` (PPO,
+``policies.ppo``; its steps are env steps) and ``rl+bc`` (PPO plus ``bc_coef`` times the BC loss on the dataset).
+The run folder ``out`` holds:
+
+- ``config.json``: the full ``TrainConfig``, the ``EnvConfig`` trained on and the PPO settings (atomic);
+- ``checkpoint.pt``: the policy (``checkpoint.save_checkpoint``; ``agpnet evaluate --policy`` reads it), and for
+  RL ``value.pt``, the value net, in the same format;
+- ``training_state.pt``: what ``--resume`` needs (nets, optimizer, update counter, RNG states, the vector env's
+  ``save_state()``); a torch pickle of our own writing, read with ``weights_only=False``;
+- ``tb/``: TensorBoard event files, CleanRL's metric names.
+
+Every ``checkpoint_every`` updates (and at the end, and at ``stop_after``) the checkpoint, then the training
+state, are written atomically; a killed run resumed with ``resume=True`` continues from the last training state
+and ends with the weights an uninterrupted run would have (on the CPU, same versions). See docs/training.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ALGOS = ("bc", "rl", "rl+bc")
+STATE_FORMAT = "agpnet-training-state"
+STATE_VERSION = 1
+CONFIG_FILE, CHECKPOINT_FILE, VALUE_FILE, STATE_FILE, TB_DIR = ("config.json", "checkpoint.pt", "value.pt",
+                                                               "training_state.pt", "tb")
+
+
+def _int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every setting of ``agpnet train``; ``check_config`` validates it (field by field and together)."""
+
+    algo: str
+    """One of ``ALGOS``."""
+    out: str
+    """The run folder."""
+    total_steps: int
+    """bc: gradient steps; rl and rl+bc: env steps (actions over all envs), at least one PPO batch."""
+    scenario: str = "random"
+    dataset: str | None = None
+    """The expert dataset (.npz, ``agpnet collect``); required for bc and rl+bc, refused for rl."""
+    seed: int = 0
+    backend: str = "taichi"
+    storage: str = "ndarray"
+    arch: str = "auto"
+    num_envs: int = 8
+    num_steps: int = 64
+    num_minibatches: int = 4
+    update_epochs: int = 4
+    max_actions: int | None = None
+    """Episode length limit; None: EnvConfig's for rl, the dataset's for bc and rl+bc."""
+    policy_net: str = "yolo"
+    value_net: str = "resnet"
+    lambda_sigma: float = 3.0
+    lr: float | None = None
+    """None: 1e-3 for bc (AdamW, as ``BCConfig``), 2.5e-4 for rl (Adam, as ``PPOConfig``)."""
+    bc_coef: float = 1.0
+    """l_b of rl+bc (``PPOConfig.bc_coef``)."""
+    batch_size: int = 64
+    """bc: steps per gradient step."""
+    holdout: float = 0.2
+    """bc: share of the dataset's episodes held out for the eval/ metrics."""
+    checkpoint_every: int = 10
+    """Write the checkpoint and the training state every this many updates (bc: gradient steps)."""
+
+
+def total_updates(config: TrainConfig) -> int:
+    """Updates of the run: gradient steps for bc, PPO iterations (total_steps // batch) for rl."""
+    return config.total_steps if config.algo == "bc" else config.total_steps // (config.num_envs * config.num_steps)
+
+
+def _env_config(config: TrainConfig, dataset):
+    from agpnet_taichi.env import EnvConfig
+
+    env_config = dataset.env_config() if dataset is not None else EnvConfig()
+    if config.max_actions is not None:
+        env_config = dataclasses.replace(env_config, max_actions=config.max_actions)
+    return env_config
+
+
+def _ppo_config(config: TrainConfig):
+    from .ppo import PPOConfig
+
+    return PPOConfig(num_envs=config.num_envs, num_steps=config.num_steps, total_steps=config.total_steps,
+                     lr=2.5e-4 if config.lr is None else config.lr, num_minibatches=config.num_minibatches,
+                     update_epochs=config.update_epochs, seed=config.seed,
+                     bc_coef=config.bc_coef if config.algo == "rl+bc" else 0.0, scenario=config.scenario,
+                     backend=config.backend, storage=config.storage, arch=config.arch)
+
+
+def full_config(config: TrainConfig, env_config) -> dict:
+    """What ``config.json`` holds: the train config, the env config and (rl) the PPO config."""
+    from agpnet_taichi.dataset import _jsonable, config_dict
+
+    out = {"format": "agpnet-train-config", "train": dataclasses.asdict(config), "env": config_dict(env_config)}
+    if config.algo != "bc":
+        out["ppo"] = dataclasses.asdict(_ppo_config(config))
+    return _jsonable(out, "config")
+
+
+@dataclass
+class Prepared:
+    config: TrainConfig
+    env_config: object
+    dataset: object
+    ppo_config: object
+    full: dict
+    resume_state: dict | None
+
+
+def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
+    """Validate everything before anything is written; every problem is a ValueError with a clear message."""
+    from agpnet_taichi.kernels import STORAGES
+    from agpnet_taichi.scenarios import SCENARIOS
+    from agpnet_taichi.sim import ARCHS, BACKENDS
+
+    from .networks import VARIANTS, check_lambda_sigma
+
+    if not isinstance(config, TrainConfig):
+        raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
+    if config.algo not in ALGOS:
+        raise ValueError(f"algo must be one of {ALGOS}, got {config.algo!r}")
+    if not (_int(config.total_steps) and config.total_steps >= 1):
+        raise ValueError(f"total_steps must be an integer >= 1, got {config.total_steps!r}")
+    for name, accepted in (("scenario", SCENARIOS), ("backend", BACKENDS), ("storage", STORAGES), ("arch", ARCHS),
+                           ("policy_net", VARIANTS), ("value_net", VARIANTS)):
+        if getattr(config, name) not in accepted:
+            raise ValueError(f"{name} must be one of {tuple(accepted)}, got {getattr(config, name)!r}")
+    for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "batch_size", "checkpoint_every"):
+        if not (_int(getattr(config, name)) and getattr(config, name) >= 1):
+            raise ValueError(f"{name} must be an integer >= 1, got {getattr(config, name)!r}")
+    if not (_int(config.seed) and 0 <= config.seed < 2**63):
+        raise ValueError(f"seed must be an integer in [0, 2^63), got {config.seed!r}")
+    if config.max_actions is not None and not (_int(config.max_actions) and config.max_actions >= 1):
+        raise ValueError(f"max_actions must be None or an integer >= 1, got {config.max_actions!r}")
+    check_lambda_sigma(config.lambda_sigma)
+    if config.lr is not None and not (isinstance(config.lr, (int, float)) and math.isfinite(config.lr)
+                                      and config.lr > 0):
+        raise ValueError(f"lr must be None or a finite number > 0, got {config.lr!r}")
+    if not (isinstance(config.holdout, (int, float)) and 0 <= config.holdout < 1):
+        raise ValueError(f"holdout must be a number in [0, 1), got {config.holdout!r}")
+
+    dataset = None
+    if config.algo in ("bc", "rl+bc"):
+        if config.dataset is None:
+            raise ValueError(f"--dataset is required for algo {config.algo!r} (the expert's dataset, agpnet collect)")
+        if not Path(config.dataset).is_file():
+            raise ValueError(f"dataset {config.dataset}: no such file")
+        from agpnet_taichi.dataset import load_dataset
+
+        dataset = load_dataset(config.dataset)
+    elif config.dataset is not None:
+        raise ValueError("--dataset is only used by bc and rl+bc; rl trains without expert data")
+    env_config = _env_config(config, dataset)
+    ppo_config = _ppo_config(config) if config.algo != "bc" else None  # validates the PPO settings together
+    if config.algo == "bc" and config.holdout > 0 and dataset.episodes() < 2:
+        raise ValueError(f"holdout > 0 needs at least 2 episodes in the dataset, got {dataset.episodes()}")
+    full = full_config(config, env_config)
+
+    out = Path(config.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out must be a folder (or not exist yet), got the file {out}")
+    stored_path = out / CONFIG_FILE
+    resume_state = None
+    if resume:
+        if not stored_path.is_file() or not (out / STATE_FILE).is_file():
+            raise ValueError(f"--resume: {out} holds no run to resume ({CONFIG_FILE} and {STATE_FILE} needed)")
+        from agpnet_taichi.dataset import config_difference
+
+        stored = json.loads(stored_path.read_text())
+        diff = config_difference(stored, full)
+        if diff:
+            raise ValueError(f"--resume: {out} holds a run with another config ({diff}); resume it with the same "
+                             f"arguments")
+        resume_state = torch.load(out / STATE_FILE, map_location="cpu", weights_only=False)
+        if not (isinstance(resume_state, dict) and resume_state.get("format") == STATE_FORMAT
+                and resume_state.get("format_version") == STATE_VERSION):
+            raise ValueError(f"{out / STATE_FILE}: not an {STATE_FORMAT} file of version {STATE_VERSION}")
+    elif stored_path.exists():
+        raise ValueError(f"out {out} already holds a run ({CONFIG_FILE}); pass --resume to continue it, or choose "
+                         f"another folder")
+    return Prepared(config, env_config, dataset, ppo_config, full, resume_state)
+
+
+def _build_nets(config: TrainConfig, env_config):
+    from .networks import PolicyNet, ValueNet
+
+    torch.manual_seed(config.seed)
+    norm = "batch" if config.algo == "bc" else "group"  # PPO refuses batch norms
+    policy = PolicyNet.for_config(env_config, config.policy_net, config.lambda_sigma, norm=norm)
+    value = ValueNet.for_config(env_config, config.value_net, norm=norm) if config.algo != "bc" else None
+    return policy, value
+
+
+class _Run:
+    """The run folder's writers: TensorBoard, checkpoints, training state."""
+
+    def __init__(self, prep: Prepared, policy, value, purge_step: int | None):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.prep, self.out = prep, Path(prep.config.out)
+        self.policy, self.value = policy, value
+        self.writer = SummaryWriter(str(self.out / TB_DIR), purge_step=purge_step)
+
+    def scalars(self, step: int, values: dict) -> None:
+        for key, value in values.items():
+            if value is not None and math.isfinite(float(value)):
+                self.writer.add_scalar(key, float(value), step)
+
+    def save(self, update: int, algo_state: dict) -> None:
+        from agpnet_taichi.io import atomic_write
+
+        from .checkpoint import save_checkpoint
+
+        cfg, total = self.prep.config, total_updates(self.prep.config)
+        meta = {"algo": cfg.algo, "update": update, "total_updates": total, "complete": update >= total,
+                "train": self.prep.full["train"]}
+        save_checkpoint(self.out / CHECKPOINT_FILE, self.policy, meta, config=self.prep.env_config)
+        if self.value is not None:
+            save_checkpoint(self.out / VALUE_FILE, self.value, meta, config=self.prep.env_config)
+        state = {"format": STATE_FORMAT, "format_version": STATE_VERSION, "algo": cfg.algo, "update": update,
+                 "total_updates": total, "policy": self.policy.state_dict(),
+                 "value": self.value.state_dict() if self.value is not None else None,
+                 "numpy_rng": np.random.get_state(), "torch_rng": torch.get_rng_state(), **algo_state}
+        atomic_write(self.out / STATE_FILE, lambda tmp: torch.save(state, tmp))
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+def train(config: TrainConfig, resume: bool = False, progress: bool = False, stop_after: int | None = None,
+          prepared: Prepared | None = None) -> dict:
+    """Run (or, with ``resume``, continue) the training ``config`` describes; ``stop_after`` stops once the update
+    counter reaches it (writing the checkpoint and the training state there), as a kill after a checkpoint
+    would. Returns a summary: ``out``, ``update``, ``total_updates``, ``complete`` and the last metrics.
+    ``prepared``: what ``check_config(config, resume)`` returned (so the dataset is not read twice)."""
+    prep = prepared if prepared is not None and prepared.config == config else check_config(config, resume)
+    if stop_after is not None and not (_int(stop_after) and stop_after >= 1):
+        raise ValueError(f"stop_after must be None or an integer >= 1, got {stop_after!r}")
+    from agpnet_taichi.io import atomic_write
+
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        atomic_write(out / CONFIG_FILE, lambda tmp: Path(tmp).write_text(json.dumps(prep.full, indent=2) + "\n"))
+    policy, value = _build_nets(config, prep.env_config)
+    state = prep.resume_state
+    done = 0
+    if state is not None:
+        policy.load_state_dict(state["policy"])
+        if value is not None:
+            value.load_state_dict(state["value"])
+        np.random.set_state(state["numpy_rng"])
+        torch.set_rng_state(state["torch_rng"])
+        done = int(state["update"])
+    total = total_updates(config)
+    if done >= total:
+        return {"out": str(out), "update": done, "total_updates": total, "complete": True, "metrics": {}}
+    run = _Run(prep, policy, value, purge_step=None if state is None else _step_of(config, done) + 1)
+    threads = torch.get_num_threads()
+    try:
+        if config.algo == "bc":
+            summary = _train_bc(prep, run, state, progress, stop_after)
+        else:
+            summary = _train_rl(prep, run, state, progress, stop_after)
+    finally:
+        run.close()
+        torch.set_num_threads(threads)
+    return {"out": str(out), "total_updates": total, **summary}
+
+
+def _step_of(config: TrainConfig, update: int) -> int:
+    """The TensorBoard step of an update: gradient steps for bc, env steps for rl."""
+    return update if config.algo == "bc" else update * config.num_envs * config.num_steps
+
+
+def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, stop_after: int | None) -> dict:
+    from .ppo import train_ppo
+
+    config, every, total = prep.config, prep.config.checkpoint_every, total_updates(prep.config)
+    expert = (prep.dataset.observations, prep.dataset.actions) if config.algo == "rl+bc" else None
+    last: dict = {}
+    names = {"learning_rate": "charts/learning_rate", "value_loss": "losses/value_loss",
+             "policy_loss": "losses/policy_loss", "entropy": "losses/entropy", "old_approx_kl": "losses/old_approx_kl",
+             "approx_kl": "losses/approx_kl", "clipfrac": "losses/clipfrac",
+             "explained_variance": "losses/explained_variance", "SPS": "charts/SPS",
+             "episode_return": "charts/episodic_return", "episode_length": "charts/episodic_length",
+             "bc_loss": "losses/bc_loss", "epochs": "charts/epochs"}
+
+    def log(step: int, metrics: dict) -> None:
+        last.clear()
+        last.update(metrics)
+        run.scalars(step, {tb: metrics.get(key) for key, tb in names.items()})
+
+    def on_update(iteration: int, snapshot) -> bool:
+        stop = stop_after is not None and iteration >= stop_after
+        if iteration % every == 0 or iteration == total or stop:
+            run.save(iteration, {"ppo": snapshot()})
+        last["iteration"] = iteration
+        return stop
+
+    train_ppo(prep.ppo_config, prep.env_config, run.policy, run.value, expert_data=expert, progress=progress,
+              log=log, resume=None if state is None else state["ppo"], on_update=on_update)
+    update = int(last.get("iteration", state["update"] if state else 0))
+    return {"update": update, "complete": update >= total, "metrics": dict(last)}
+
+
+def _train_bc(prep: Prepared, run: _Run, state: dict | None, progress: bool, stop_after: int | None) -> dict:
+    from agpnet_taichi.rollout import _ProgressBar
+
+    from .bc import _predict, action_agreement, bc_loss, split_episodes
+
+    config, data, net = prep.config, prep.dataset, run.policy
+    total, every = total_updates(config), config.checkpoint_every
+    lr = 1e-3 if config.lr is None else config.lr
+    rng = np.random.default_rng(config.seed)
+    train_eps, hold_eps = split_episodes(data.episodes(), config.holdout, rng)
+    obs = torch.from_numpy(np.ascontiguousarray(data.observations))
+    actions = torch.from_numpy(np.ascontiguousarray(data.actions))
+    train_rows = np.flatnonzero(np.isin(data.episode, train_eps))
+    hold_rows = np.flatnonzero(np.isin(data.episode, hold_eps))
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    order, pos, step = train_rows[rng.permutation(len(train_rows))], 0, 0
+    if state is not None:
+        bc = state["bc"]
+        opt.load_state_dict(bc["optimizer"])
+        rng.bit_generator.state = bc["rng"]
+        order, pos, step = np.asarray(bc["order"]), int(bc["pos"]), int(state["update"])
+
+    def evaluate() -> dict:
+        if not len(hold_rows):
+            return {}
+        loss, chosen = _predict(net, obs[hold_rows], actions[hold_rows], max(config.batch_size, 256))
+        net.train()
+        agree = action_agreement(chosen, actions[hold_rows].numpy(), prep.env_config.observation.pixel_grid)
+        return {"eval/holdout_loss": loss, **{f"eval/{k}": v for k, v in agree.items()}}
+
+    metrics: dict = {}
+    start, first = time.perf_counter(), step
+    with _ProgressBar(progress, f"bc / {Path(config.dataset).name}", total - step) as advance:
+        while step < total:
+            net.train()
+            if pos >= len(order):
+                order, pos = train_rows[rng.permutation(len(train_rows))], 0
+            rows = torch.from_numpy(order[pos:pos + config.batch_size])
+            pos += config.batch_size
+            lp, ls = net(obs[rows])
+            loss = bc_loss(lp, ls, actions[rows])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            metrics = {"losses/bc_loss": float(loss.detach()), "charts/learning_rate": lr,
+                       "charts/SPS": (step - first) / max(time.perf_counter() - start, 1e-9)}
+            stop = stop_after is not None and step >= stop_after
+            if step % every == 0 or step == total or stop:
+                metrics.update(evaluate())
+                run.scalars(step, metrics)
+                run.save(step, {"bc": {"optimizer": opt.state_dict(), "rng": rng.bit_generator.state,
+                                       "order": order.copy(), "pos": pos}})
+            else:
+                run.scalars(step, metrics)
+            advance()
+            if stop:
+                break
+    net.eval()
+    return {"update": step, "complete": step >= total, "metrics": metrics}
+
+
+__all__ = ["ALGOS", "TrainConfig", "check_config", "full_config", "total_updates", "train"]
