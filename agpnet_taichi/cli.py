@@ -108,7 +108,7 @@ def _train(args) -> int:
                                             "storage", "arch", "num_envs", "num_steps", "num_minibatches",
                                             "update_epochs", "max_actions", "policy_net", "value_net",
                                             "lambda_sigma", "lr", "bc_coef", "batch_size", "holdout",
-                                            "checkpoint_every")}
+                                            "checkpoint_every", "cl_every", "cl_coef")}
     config = TrainConfig(**fields)
     try:
         prepared = check_config(config, args.resume)
@@ -209,9 +209,10 @@ def main(argv: list[str] | None = None) -> int:
     collect.add_argument("--out", required=True, help="dataset file (.npz) to write")
     _run_options(collect)
     collect.set_defaults(run=_collect)
-    tr = sub.add_parser("train", help="train a learner (bc, rl, rl+bc) into a run folder: TensorBoard logs, "
+    tr = sub.add_parser("train", help="train a learner (bc, rl, their hybrids) into a run folder: TensorBoard logs, "
                                       "checkpoints, --resume")
-    tr.add_argument("--algo", required=True, help="bc, rl or rl+bc")
+    tr.add_argument("--algo", required=True, help="bc, bc+cl, rl, rl+bc, rl+bc+cl, rl+bc+cl+res, rl+bc+res, rl+cl or "
+                                                  "rl+res")
     tr.add_argument("--scenario", choices=SCENARIOS, default="random", help="training scenario (default random)")
     tr.add_argument("--total-steps", type=int, required=True,
                     help="bc: gradient steps; rl, rl+bc: env steps (at least num-envs * num-steps)")
@@ -229,6 +230,9 @@ def main(argv: list[str] | None = None) -> int:
                                                                    "(default 3)")
     tr.add_argument("--lr", type=float, default=None, help="learning rate (default: bc 1e-3, rl 2.5e-4)")
     tr.add_argument("--bc-coef", type=float, default=1.0, help="rl+bc: weight l_b of the BC loss (default 1)")
+    tr.add_argument("--cl-every", type=int, default=None,
+                    help="+cl: add the CURL loss every K updates, from the first (default 1)")
+    tr.add_argument("--cl-coef", type=float, default=None, help="+cl: weight of the CURL loss (default 1)")
     tr.add_argument("--batch-size", type=_positive_int, default=64, help="bc: steps per gradient step (default 64)")
     tr.add_argument("--holdout", type=float, default=0.2, help="bc: share of episodes held out (default 0.2)")
     tr.add_argument("--checkpoint-every", type=_positive_int, default=10,

@@ -9,7 +9,8 @@ the positive of each row.
 
 The augmentation (``HeightMapAugment``) fits height maps: a random translation of the observation padded with
 the "outside" marking, and optionally a small offset of the heights. The paper skipped cropping (its agent
-already sees a crop of the site); ``pad=0`` gives that setting. Standalone: not yet wired into ``agpnet train``.
+already sees a crop of the site); ``pad=0`` gives that setting. ``agpnet train`` adds it as ``+cl``
+(``policies.train``).
 """
 
 from __future__ import annotations

@@ -336,7 +336,10 @@ def _check_expert(expert_data, obs_shape: tuple, pixels: int) -> tuple[np.ndarra
 def train_ppo(config: PPOConfig, env_config: EnvConfig | None, policy_net: nn.Module, value_net: nn.Module,
               expert_data=None, progress: bool = False,
               log: Callable[[int, dict], None] | None = None, resume: dict | None = None,
-              on_update: Callable[[int, Callable[[], dict]], bool | None] | None = None) -> list[dict]:
+              on_update: Callable[[int, Callable[[], dict]], bool | None] | None = None,
+              wrap_env: Callable[[GradingVectorEnv], object] | None = None,
+              extra_loss: Callable[[int, torch.Tensor], dict | None] | None = None, extra_params=(),
+              after_step: Callable[[], None] | None = None) -> list[dict]:
     """Train ``policy_net`` and ``value_net`` in place with PPO on ``config.scenario`` under ``env_config``
     (``EnvConfig()`` for None); returns the metrics of every update (docs/ppo.md), also passed to
     ``log(step, metrics)`` as they come, ``step`` being the env steps taken so far.
@@ -352,7 +355,14 @@ def train_ppo(config: PPOConfig, env_config: EnvConfig | None, policy_net: nn.Mo
     generator's and torch's RNG states, the vector env's ``save_state()`` and the current observations), and a
     truthy return value stops the run there. ``resume``, such a state (with the nets' weights restored by the
     caller), continues the run from the update after it, as if it had never stopped; the history returned then
-    holds the remaining updates only."""
+    holds the remaining updates only.
+
+    Hooks of the hybrids (``policies.train``): ``wrap_env(venv)`` returns the env actually stepped (e.g. a
+    ``policies.residual.ResidualReward`` around it, with the same ``reset``/``step``/``save_state``/
+    ``restore_state``/``close``). ``extra_loss(iteration, obs_minibatch)`` returns None or a dict of scalar
+    tensors: its ``"loss"`` is added to the minibatch's loss, its other entries are averaged into the metrics;
+    ``extra_params`` (the extra loss's own parameters) join the optimizer, and ``after_step()`` runs after each
+    optimizer step at which the extra loss ran (e.g. CURL's momentum update)."""
     if not isinstance(config, PPOConfig):
         raise ValueError(f"config must be a PPOConfig, got {type(config).__name__}")
     env_config = EnvConfig() if env_config is None else env_config
@@ -362,6 +372,12 @@ def train_ppo(config: PPOConfig, env_config: EnvConfig | None, policy_net: nn.Mo
         raise ValueError(f"log must be None or a callable log(step, metrics), got {log!r}")
     if on_update is not None and not callable(on_update):
         raise ValueError(f"on_update must be None or a callable on_update(iteration, snapshot), got {on_update!r}")
+    for name, hook in (("wrap_env", wrap_env), ("extra_loss", extra_loss), ("after_step", after_step)):
+        if hook is not None and not callable(hook):
+            raise ValueError(f"{name} must be None or a callable, got {hook!r}")
+    extra_params = list(extra_params)
+    if extra_params and extra_loss is None:
+        raise ValueError("extra_params are only used with an extra_loss")
     if resume is not None and not (isinstance(resume, dict) and _RESUME_KEYS <= set(resume)):
         raise ValueError(f"resume must be None or a training state with the keys {sorted(_RESUME_KEYS)}")
     obs_shape, pixels = env_config.observation.shape, env_config.observation.pixels
@@ -381,7 +397,10 @@ def train_ppo(config: PPOConfig, env_config: EnvConfig | None, policy_net: nn.Mo
     envs = GradingVectorEnv(config.num_envs, config.scenario, env_config, backend=config.backend, arch=config.arch,
                             storage=config.storage)
     try:
-        return _train(config, envs, policy_net, value_net, expert, bc_loss, progress, log, resume, on_update)
+        if wrap_env is not None:
+            envs = wrap_env(envs)
+        return _train(config, envs, policy_net, value_net, expert, bc_loss, progress, log, resume, on_update,
+                      extra_loss, extra_params, after_step)
     finally:
         envs.close()
         torch.use_deterministic_algorithms(deterministic[0], warn_only=deterministic[1])
@@ -391,14 +410,16 @@ _RESUME_KEYS = frozenset({"iteration", "global_step", "optimizer", "generator", 
 
 
 def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, value_net: nn.Module, expert,
-           bc_loss, progress: bool, log, resume: dict | None = None, on_update=None) -> list[dict]:
+           bc_loss, progress: bool, log, resume: dict | None = None, on_update=None, extra_loss=None,
+           extra_params=(), after_step=None) -> list[dict]:
     """The loop of ``train_ppo``, on a built vector env and checked inputs; ``expert`` is None or the checked
     (observations, actions) arrays, with ``bc_loss``."""
     from ..rollout import _ProgressBar
 
     device = next(policy_net.parameters()).device
     generator = torch.Generator().manual_seed(config.seed)
-    params = list({id(p): p for net in (policy_net, value_net) for p in net.parameters()}.values())
+    params = list({id(p): p for p in [*(p for net in (policy_net, value_net) for p in net.parameters()),
+                                      *extra_params]}.values())
     optimizer = torch.optim.Adam(params, lr=config.lr, eps=1e-5)
     if expert is not None:
         expert_obs, expert_actions = (torch.as_tensor(a, device=device) for a in expert)
@@ -479,10 +500,16 @@ def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, val
                         idx = torch.randint(len(expert_obs), (config.minibatch_size,), generator=generator).to(device)
                         losses["bc_loss"] = bc_loss(*policy_net(expert_obs[idx]), expert_actions[idx])
                         loss = loss + config.bc_coef * losses["bc_loss"]
+                    extra = extra_loss(iteration, b_obs[mb]) if extra_loss is not None else None
+                    if extra is not None:
+                        loss = loss + extra["loss"]
+                        losses.update((k, v) for k, v in extra.items() if k != "loss")
                     optimizer.zero_grad()
                     loss.backward()
                     nn.utils.clip_grad_norm_(params, config.max_grad_norm)
                     optimizer.step()
+                    if extra is not None and after_step is not None:
+                        after_step()
                     for key, value in losses.items():
                         sums[key] = sums.get(key, 0.0) + value.item()
                     minibatches += 1

@@ -4,7 +4,7 @@ At every step the expert's action is tried first from the same state, its reward
 exactly (soil, particles, poses, counters, scenarios, generators, frozen envs); then the agent's action runs.
 The learner is rewarded for doing better than the expert would have from where it stands, and the expert's
 knowledge enters an on-policy learner without a data set. The cost: one extra action simulated per step (about
-twice the simulation time), plus the expert's planning. Standalone: not yet wired into ``agpnet train``.
+twice the simulation time), plus the expert's planning. ``agpnet train`` uses it as ``+res`` (``policies.train``).
 """
 
 from __future__ import annotations

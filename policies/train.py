@@ -1,8 +1,11 @@
 """``agpnet train``: one training run of a learner (issue 5, item 3) in a run folder, with TensorBoard logs,
 atomic checkpoints and ``--resume``.
 
-Algorithms: ``bc`` (behaviour cloning on an expert dataset; its steps are gradient steps), ``rl`` (PPO,
-``policies.ppo``; its steps are env steps) and ``rl+bc`` (PPO plus ``bc_coef`` times the BC loss on the dataset).
+Algorithms (``ALGOS``) compose from parts, each loss in its one place: ``bc`` (behaviour cloning on an expert
+dataset; without ``rl`` its steps are gradient steps), ``rl`` (PPO, ``policies.ppo``; its steps are env steps;
+with ``bc``, plus ``bc_coef`` times the BC loss on the dataset), ``cl`` (``cl_coef`` times CURL's loss on the
+policy's encoder, ``policies.curl``, every ``cl_every`` updates) and ``res`` (PPO on the residual reward against
+SnP, ``policies.residual``).
 The run folder ``out`` holds:
 
 - ``config.json``: the full ``TrainConfig``, the ``EnvConfig`` trained on and the PPO settings (atomic);
@@ -30,11 +33,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ALGOS = ("bc", "rl", "rl+bc")
+ALGOS = ("bc", "bc+cl", "rl", "rl+bc", "rl+bc+cl", "rl+bc+cl+res", "rl+bc+res", "rl+cl", "rl+res")
 STATE_FORMAT = "agpnet-training-state"
 STATE_VERSION = 1
 CONFIG_FILE, CHECKPOINT_FILE, VALUE_FILE, STATE_FILE, TB_DIR = ("config.json", "checkpoint.pt", "value.pt",
                                                                "training_state.pt", "tb")
+
+
+def parts(algo: str) -> frozenset:
+    """The parts of an algo: ``"rl+bc+cl"`` -> {"rl", "bc", "cl"}."""
+    return frozenset(algo.split("+"))
+
+
+def is_rl(algo: str) -> bool:
+    return "rl" in parts(algo)
 
 
 def _int(v) -> bool:
@@ -50,10 +62,10 @@ class TrainConfig:
     out: str
     """The run folder."""
     total_steps: int
-    """bc: gradient steps; rl and rl+bc: env steps (actions over all envs), at least one PPO batch."""
+    """bc, bc+cl: gradient steps; rl*: env steps (actions over all envs), at least one PPO batch."""
     scenario: str = "random"
     dataset: str | None = None
-    """The expert dataset (.npz, ``agpnet collect``); required for bc and rl+bc, refused for rl."""
+    """The expert dataset (.npz, ``agpnet collect``); required for the algos with bc, refused for the others."""
     seed: int = 0
     backend: str = "taichi"
     storage: str = "ndarray"
@@ -77,11 +89,24 @@ class TrainConfig:
     """bc: share of the dataset's episodes held out for the eval/ metrics."""
     checkpoint_every: int = 10
     """Write the checkpoint and the training state every this many updates (bc: gradient steps)."""
+    cl_every: int | None = None
+    """+cl: add the CURL loss at updates 1, 1 + k, 1 + 2k, ... (all of such an update's minibatches); None: 1.
+    Refused for algos without cl."""
+    cl_coef: float | None = None
+    """+cl: the CURL loss's weight; None: 1. Refused for algos without cl."""
+
+    @property
+    def cl_period(self) -> int:
+        return 1 if self.cl_every is None else self.cl_every
+
+    @property
+    def cl_weight(self) -> float:
+        return 1.0 if self.cl_coef is None else float(self.cl_coef)
 
 
 def total_updates(config: TrainConfig) -> int:
     """Updates of the run: gradient steps for bc, PPO iterations (total_steps // batch) for rl."""
-    return config.total_steps if config.algo == "bc" else config.total_steps // (config.num_envs * config.num_steps)
+    return config.total_steps if not is_rl(config.algo) else config.total_steps // (config.num_envs * config.num_steps)
 
 
 def _env_config(config: TrainConfig, dataset):
@@ -99,7 +124,7 @@ def _ppo_config(config: TrainConfig):
     return PPOConfig(num_envs=config.num_envs, num_steps=config.num_steps, total_steps=config.total_steps,
                      lr=2.5e-4 if config.lr is None else config.lr, num_minibatches=config.num_minibatches,
                      update_epochs=config.update_epochs, seed=config.seed,
-                     bc_coef=config.bc_coef if config.algo == "rl+bc" else 0.0, scenario=config.scenario,
+                     bc_coef=config.bc_coef if "bc" in parts(config.algo) else 0.0, scenario=config.scenario,
                      backend=config.backend, storage=config.storage, arch=config.arch)
 
 
@@ -108,7 +133,7 @@ def full_config(config: TrainConfig, env_config) -> dict:
     from agpnet_taichi.dataset import _jsonable, config_dict
 
     out = {"format": "agpnet-train-config", "train": dataclasses.asdict(config), "env": config_dict(env_config)}
-    if config.algo != "bc":
+    if is_rl(config.algo):
         out["ppo"] = dataclasses.asdict(_ppo_config(config))
     return _jsonable(out, "config")
 
@@ -156,7 +181,22 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
         raise ValueError(f"holdout must be a number in [0, 1), got {config.holdout!r}")
 
     dataset = None
-    if config.algo in ("bc", "rl+bc"):
+    if config.cl_every is not None and not (_int(config.cl_every) and config.cl_every >= 1):
+        raise ValueError(f"cl_every must be None or an integer >= 1, got {config.cl_every!r}")
+    if config.cl_coef is not None and not (isinstance(config.cl_coef, (int, float)) and math.isfinite(config.cl_coef)
+                                           and config.cl_coef > 0):
+        raise ValueError(f"cl_coef must be None or a finite number > 0, got {config.cl_coef!r}")
+    if "cl" not in parts(config.algo) and (config.cl_every is not None or config.cl_coef is not None):
+        raise ValueError(f"--cl-every and --cl-coef are only used by the algos with +cl, not {config.algo!r}")
+    if "cl" in parts(config.algo):
+        small = config.batch_size if not is_rl(config.algo) else config.num_envs * config.num_steps // max(
+            config.num_minibatches, 1)
+        if small < 2:
+            raise ValueError(f"+cl needs batches of at least 2 observations (CURL's negatives), got {small} "
+                             f"({'--batch-size' if not is_rl(config.algo) else 'the PPO minibatch'})")
+
+    dataset = None
+    if "bc" in parts(config.algo):
         if config.dataset is None:
             raise ValueError(f"--dataset is required for algo {config.algo!r} (the expert's dataset, agpnet collect)")
         if not Path(config.dataset).is_file():
@@ -165,10 +205,10 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
 
         dataset = load_dataset(config.dataset)
     elif config.dataset is not None:
-        raise ValueError("--dataset is only used by bc and rl+bc; rl trains without expert data")
+        raise ValueError(f"--dataset is only used by the algos with bc; {config.algo} trains without expert data")
     env_config = _env_config(config, dataset)
-    ppo_config = _ppo_config(config) if config.algo != "bc" else None  # validates the PPO settings together
-    if config.algo == "bc" and config.holdout > 0 and dataset.episodes() < 2:
+    ppo_config = _ppo_config(config) if is_rl(config.algo) else None  # validates the PPO settings together
+    if not is_rl(config.algo) and config.holdout > 0 and dataset.episodes() < 2:
         raise ValueError(f"holdout > 0 needs at least 2 episodes in the dataset, got {dataset.episodes()}")
     full = full_config(config, env_config)
 
@@ -201,20 +241,26 @@ def _build_nets(config: TrainConfig, env_config):
     from .networks import PolicyNet, ValueNet
 
     torch.manual_seed(config.seed)
-    norm = "batch" if config.algo == "bc" else "group"  # PPO refuses batch norms
+    rl = is_rl(config.algo)
+    norm = "group" if rl else "batch"  # PPO refuses batch norms
     policy = PolicyNet.for_config(env_config, config.policy_net, config.lambda_sigma, norm=norm)
-    value = ValueNet.for_config(env_config, config.value_net, norm=norm) if config.algo != "bc" else None
-    return policy, value
+    value = ValueNet.for_config(env_config, config.value_net, norm=norm) if rl else None
+    curl = None
+    if "cl" in parts(config.algo):  # built here, from the seeded global RNG, before any state is restored
+        from .curl import CURL, HeightMapAugment
+
+        curl = CURL(policy.encoder, augment=HeightMapAugment(seed=config.seed))
+    return policy, value, curl
 
 
 class _Run:
     """The run folder's writers: TensorBoard, checkpoints, training state."""
 
-    def __init__(self, prep: Prepared, policy, value, purge_step: int | None):
+    def __init__(self, prep: Prepared, policy, value, purge_step: int | None, curl=None):
         from torch.utils.tensorboard import SummaryWriter
 
         self.prep, self.out = prep, Path(prep.config.out)
-        self.policy, self.value = policy, value
+        self.policy, self.value, self.curl = policy, value, curl
         self.writer = SummaryWriter(str(self.out / TB_DIR), purge_step=purge_step)
 
     def scalars(self, step: int, values: dict) -> None:
@@ -236,6 +282,8 @@ class _Run:
         state = {"format": STATE_FORMAT, "format_version": STATE_VERSION, "algo": cfg.algo, "update": update,
                  "total_updates": total, "policy": self.policy.state_dict(),
                  "value": self.value.state_dict() if self.value is not None else None,
+                 "curl": None if self.curl is None else {"module": self.curl.state_dict(),
+                                                         "augment_rng": self.curl.augment.generator.get_state()},
                  "numpy_rng": np.random.get_state(), "torch_rng": torch.get_rng_state(), **algo_state}
         atomic_write(self.out / STATE_FILE, lambda tmp: torch.save(state, tmp))
         self.writer.flush()
@@ -259,23 +307,26 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = False, sto
     out.mkdir(parents=True, exist_ok=True)
     if not resume:
         atomic_write(out / CONFIG_FILE, lambda tmp: Path(tmp).write_text(json.dumps(prep.full, indent=2) + "\n"))
-    policy, value = _build_nets(config, prep.env_config)
+    policy, value, curl = _build_nets(config, prep.env_config)
     state = prep.resume_state
     done = 0
     if state is not None:
         policy.load_state_dict(state["policy"])
         if value is not None:
             value.load_state_dict(state["value"])
+        if curl is not None:
+            curl.load_state_dict(state["curl"]["module"])
+            curl.augment.generator.set_state(state["curl"]["augment_rng"])
         np.random.set_state(state["numpy_rng"])
         torch.set_rng_state(state["torch_rng"])
         done = int(state["update"])
     total = total_updates(config)
     if done >= total:
         return {"out": str(out), "update": done, "total_updates": total, "complete": True, "metrics": {}}
-    run = _Run(prep, policy, value, purge_step=None if state is None else _step_of(config, done) + 1)
+    run = _Run(prep, policy, value, purge_step=None if state is None else _step_of(config, done) + 1, curl=curl)
     threads = torch.get_num_threads()
     try:
-        if config.algo == "bc":
+        if not is_rl(config.algo):
             summary = _train_bc(prep, run, state, progress, stop_after)
         else:
             summary = _train_rl(prep, run, state, progress, stop_after)
@@ -287,23 +338,64 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = False, sto
 
 def _step_of(config: TrainConfig, update: int) -> int:
     """The TensorBoard step of an update: gradient steps for bc, env steps for rl."""
-    return update if config.algo == "bc" else update * config.num_envs * config.num_steps
+    return update if not is_rl(config.algo) else update * config.num_envs * config.num_steps
 
 
 def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, stop_after: int | None) -> dict:
     from .ppo import train_ppo
 
     config, every, total = prep.config, prep.config.checkpoint_every, total_updates(prep.config)
-    expert = (prep.dataset.observations, prep.dataset.actions) if config.algo == "rl+bc" else None
+    expert = (prep.dataset.observations, prep.dataset.actions) if "bc" in parts(config.algo) else None
     last: dict = {}
     names = {"learning_rate": "charts/learning_rate", "value_loss": "losses/value_loss",
              "policy_loss": "losses/policy_loss", "entropy": "losses/entropy", "old_approx_kl": "losses/old_approx_kl",
              "approx_kl": "losses/approx_kl", "clipfrac": "losses/clipfrac",
              "explained_variance": "losses/explained_variance", "SPS": "charts/SPS",
              "episode_return": "charts/episodic_return", "episode_length": "charts/episodic_length",
-             "bc_loss": "losses/bc_loss", "epochs": "charts/epochs"}
+             "bc_loss": "losses/bc_loss", "epochs": "charts/epochs", "curl_loss": "losses/curl_loss",
+             "env_reward": "charts/env_reward", "expert_reward": "charts/expert_reward"}
+    hooks, residual = {}, []
+    if run.curl is not None:
+        curl, period, weight = run.curl, config.cl_period, config.cl_weight
+
+        def extra_loss(iteration: int, obs: torch.Tensor) -> dict | None:
+            if (iteration - 1) % period:
+                return None
+            cl = curl.loss(obs)
+            return {"loss": weight * cl, "curl_loss": cl.detach()}
+
+        hooks = {"extra_loss": extra_loss, "extra_params": curl.own_parameters(), "after_step": curl.update_key}
+    if "res" in parts(config.algo):
+        from .residual import ResidualReward
+        from .snp import SnPPolicy
+
+        class Recording(ResidualReward):
+            """The residual reward, summing the env's and the expert's rewards of its steps for the charts."""
+
+            sums = (0.0, 0.0, 0)
+
+            def step(self, actions):
+                out = super().step(actions)
+                env, expert, n = self.sums
+                self.sums = (env + float(np.sum(out[4]["env_reward"])),
+                             expert + float(np.sum(out[4]["expert_reward"])), n + len(out[4]["env_reward"]))
+                return out
+
+            def drain(self) -> dict:
+                """The mean env and expert reward per env step since the last drain."""
+                (env, expert, n), self.sums = self.sums, (0.0, 0.0, 0)
+                return {"env_reward": env / n, "expert_reward": expert / n} if n else {}
+
+        def wrap_env(venv):
+            env = Recording(venv, SnPPolicy(prep.env_config))
+            residual.append(env)
+            return env
+
+        hooks["wrap_env"] = wrap_env
 
     def log(step: int, metrics: dict) -> None:
+        if residual:
+            metrics = {**metrics, **residual[0].drain()}
         last.clear()
         last.update(metrics)
         run.scalars(step, {tb: metrics.get(key) for key, tb in names.items()})
@@ -316,7 +408,7 @@ def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
         return stop
 
     train_ppo(prep.ppo_config, prep.env_config, run.policy, run.value, expert_data=expert, progress=progress,
-              log=log, resume=None if state is None else state["ppo"], on_update=on_update)
+              log=log, resume=None if state is None else state["ppo"], on_update=on_update, **hooks)
     update = int(last.get("iteration", state["update"] if state else 0))
     return {"update": update, "complete": update >= total, "metrics": dict(last)}
 
@@ -335,7 +427,9 @@ def _train_bc(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
     actions = torch.from_numpy(np.ascontiguousarray(data.actions))
     train_rows = np.flatnonzero(np.isin(data.episode, train_eps))
     hold_rows = np.flatnonzero(np.isin(data.episode, hold_eps))
-    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    curl = run.curl
+    opt = torch.optim.AdamW([*net.parameters(), *(curl.own_parameters() if curl is not None else ())], lr=lr,
+                            weight_decay=1e-4)
     order, pos, step = train_rows[rng.permutation(len(train_rows))], 0, 0
     if state is not None:
         bc = state["bc"]
@@ -362,12 +456,21 @@ def _train_bc(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
             pos += config.batch_size
             lp, ls = net(obs[rows])
             loss = bc_loss(lp, ls, actions[rows])
+            metrics = {"losses/bc_loss": float(loss.detach())}
+            # CL at updates 1, 1 + k, ...; not on an epoch's last batch if it holds one step (no negatives)
+            cl = curl is not None and step % config.cl_period == 0 and len(rows) >= 2
+            if cl:
+                curl_loss = curl.loss(obs[rows])
+                metrics["losses/curl_loss"] = float(curl_loss.detach())
+                loss = loss + config.cl_weight * curl_loss
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if cl:
+                curl.update_key()
             step += 1
-            metrics = {"losses/bc_loss": float(loss.detach()), "charts/learning_rate": lr,
-                       "charts/SPS": (step - first) / max(time.perf_counter() - start, 1e-9)}
+            metrics.update({"charts/learning_rate": lr,
+                            "charts/SPS": (step - first) / max(time.perf_counter() - start, 1e-9)})
             stop = stop_after is not None and step >= stop_after
             if step % every == 0 or step == total or stop:
                 metrics.update(evaluate())

@@ -1,5 +1,5 @@
-"""``agpnet train`` end to end on the light backend with tiny configs: bc, rl and rl+bc write a run folder whose
-checkpoint evaluates; a stopped run resumed ends with the weights of an uninterrupted one; bad input is refused
+"""``agpnet train`` end to end on the light backend with tiny configs: every algo (bc, rl and their hybrids with bc,
+cl and res) writes a run folder whose checkpoint evaluates; a stopped run resumed ends with the weights of an uninterrupted one; bad input is refused
 before anything is written."""
 
 import json
@@ -49,7 +49,7 @@ def _check_run(out, algo, tags):
 
     config = json.loads((out / "config.json").read_text())
     assert config["train"]["algo"] == algo and config["env"]["max_actions"] == MAX_ACTIONS
-    assert ("ppo" in config) == (algo != "bc")
+    assert ("ppo" in config) == algo.startswith("rl")
     net, meta = load_checkpoint(out / "checkpoint.pt", CFG)
     assert meta["user"]["algo"] == algo and meta["user"]["complete"]
     assert (out / "training_state.pt").is_file()
@@ -87,11 +87,33 @@ def test_train_rl_bc_end_to_end(tmp_path, dataset):
     _check_run(out, "rl+bc", ["losses/bc_loss", "losses/policy_loss", "charts/SPS"])
 
 
-@pytest.mark.parametrize("algo", ["rl", "bc"])
+@pytest.mark.parametrize("algo", ["bc+cl", "rl+bc+cl", "rl+bc+cl+res", "rl+bc+res", "rl+cl", "rl+res"])
+def test_hybrid_end_to_end(tmp_path, dataset, algo):
+    out, rl = tmp_path / "run", algo.startswith("rl")
+    extra = list(RL) if rl else ["--batch-size", "8", "--holdout", "0.25", *LIGHT]
+    extra += ["--dataset", dataset] if "bc" in algo else []
+    extra += ["--cl-every", "2", "--cl-coef", "0.5"] if "cl" in algo else []
+    assert _train(out, algo, 16 if rl else 4, *extra) == 0  # rl: 2 updates, cl at the first; bc: 4 steps
+    tags = ["losses/policy_loss", "charts/SPS"] if rl else ["losses/bc_loss", "eval/p_within1"]
+    tags += ["losses/bc_loss"] if "bc" in algo else []
+    tags += ["losses/curl_loss"] if "cl" in algo else []
+    tags += ["charts/env_reward", "charts/expert_reward", "charts/episodic_return"] if "res" in algo else []
+    _check_run(out, algo, tags)
+    state = torch.load(out / "training_state.pt", weights_only=False)
+    assert (state["curl"] is not None) == ("cl" in algo)
+    if "cl" in algo:
+        assert {"W", "projection.0.weight", "key_encoder.embed.0.weight", "key_projection.0.weight"} <= set(
+            state["curl"]["module"])
+    assert (out / "value.pt").exists() == rl
+
+
+@pytest.mark.parametrize("algo", ["rl", "bc", "bc+cl", "rl+cl", "rl+res"])
 def test_resume_matches_an_uninterrupted_run(tmp_path, dataset, algo):
-    extra = (["--dataset", dataset, "--batch-size", "4", *LIGHT] if algo == "bc" else RL) + ["--checkpoint-every", "3"]
-    steps = 6 if algo == "bc" else 32  # bc: 6 gradient steps; rl: 4 updates
-    half = "3" if algo == "bc" else "2"
+    bc = not algo.startswith("rl")
+    extra = (["--dataset", dataset, "--batch-size", "4", *LIGHT] if bc else RL) + ["--checkpoint-every", "3"]
+    extra += ["--cl-every", "2"] if "cl" in algo else []  # CL at updates 1, 3, (5): one of them after the resume
+    steps = 6 if bc else 32  # bc: 6 gradient steps; rl: 4 updates
+    half = "3" if bc else "2"
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
     assert _train(straight, algo, steps, *extra) == 0
     assert _train(resumed, algo, steps, *extra, "--stop-after", half) == 0
@@ -114,6 +136,14 @@ def test_resume_matches_an_uninterrupted_run(tmp_path, dataset, algo):
     (["--algo", "rl", "--total-steps", "4"], "total_steps must be at least one batch"),
     (["--algo", "rl", "--total-steps", "8", "--lambda-sigma", "9"], "lambda_sigma"),
     (["--algo", "rl", "--total-steps", "8", "--resume"], "holds no run to resume"),
+    (["--algo", "rl+cl", "--total-steps", "8", "--cl-every", "0"], "cl_every must be None or an integer >= 1"),
+    (["--algo", "rl+cl", "--total-steps", "8", "--cl-coef", "-1"], "cl_coef must be None or a finite number > 0"),
+    (["--algo", "rl", "--total-steps", "8", "--cl-every", "2"], "only used by the algos with +cl"),
+    (["--algo", "rl+res", "--total-steps", "8", "--cl-coef", "2"], "only used by the algos with +cl"),
+    (["--algo", "bc+cl", "--total-steps", "8", "--batch-size", "1"], "+cl needs batches of at least 2"),
+    (["--algo", "rl+bc+cl", "--total-steps", "8"], "--dataset is required"),
+    (["--algo", "rl+res", "--total-steps", "8", "--dataset", "x.npz"], "--dataset is only used by the algos with bc"),
+    (["--algo", "rl+res+cl", "--total-steps", "8"], "algo must be one of"),
 ])
 def test_bad_input_is_refused_before_anything_is_written(tmp_path, capsys, args, message):
     out = tmp_path / "run"
