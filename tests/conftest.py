@@ -19,3 +19,15 @@ def small_config(**kw) -> SimConfig:
 @pytest.fixture
 def rng():
     return np.random.default_rng(int(os.environ.get("AGPNET_TEST_SEED", "0")))
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Torch on one thread for a test module: small nets gain nothing from a second thread, and on a busy
+    2-core machine torch's spinning threads make every op many times slower. The setting is restored after."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

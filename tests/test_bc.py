@@ -26,14 +26,7 @@ EPISODES = 8
 """Per scenario: 24 episodes, 192 steps."""
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """Small convs gain nothing from a second thread, and on a busy 2-core machine torch's spinning threads
-    make them many times slower; the previous setting is restored after the module."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -11,12 +11,7 @@ from agpnet_taichi.policies.networks import Encoder
 OBS_SHAPE = (2, 8, 8)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _batch(b=8, seed=0):

@@ -17,14 +17,7 @@ OBS = CFG.observation.shape  # (2, 24, 24)
 P = CFG.observation.pixels
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """Small convs gain nothing from a second thread, and on a busy 2-core machine torch's spinning threads
-    make them many times slower; the previous setting is restored after the module."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _obs(b=3, seed=0):

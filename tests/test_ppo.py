@@ -36,13 +36,7 @@ wider than the site (4.8 m against 3.2 m), so that about a third of its pixels l
 action fails (-10, terminated)."""
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """Tiny nets run fastest on one thread; two OpenMP threads on a busy two-core machine spin at every op."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _ortho(layer, gain):

@@ -20,12 +20,7 @@ RL = ["--num-envs", "2", "--num-steps", "4", "--num-minibatches", "2", "--update
 """One PPO update is 8 env steps."""
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
