@@ -31,7 +31,7 @@ import numpy as np
 
 from . import __version__
 from .env import EnvConfig
-from .io import atomic_write
+from .io import atomic_write, check_format
 from .rollout import Episode
 
 FORMAT = "agpnet-dataset"
@@ -360,12 +360,7 @@ def load_dataset(path, config: EnvConfig | None = None) -> Dataset:
         raise bad(f"the meta entry is not UTF-8 JSON: {err}") from err
     if not isinstance(meta, dict):
         raise bad(f"the meta entry must be a JSON object, got {type(meta).__name__}")
-    if meta.get("format") != FORMAT:
-        raise bad(f"format must be {FORMAT!r}, got {meta.get('format')!r}")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise bad(f"format_version {meta.get('format_version')!r} is not supported (this reader knows "
-                  f"{FORMAT_VERSION}); read it with the agpnet-taichi version that wrote it "
-                  f"({meta.get('agpnet_version')!r})")
+    check_format(meta, FORMAT, FORMAT_VERSION, bad)
     for key, kind in (("policy", str), ("scenarios", list), ("config", dict), ("sha256", dict), ("counts", dict),
                       ("user", dict)):
         if not isinstance(meta.get(key), kind):

@@ -25,3 +25,14 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
         if os.path.exists(tmp):
             os.remove(tmp)
     return path
+
+
+def check_format(header: dict, name: str, version: int, bad) -> None:
+    """Refuse a file of another format, or of a format version this reader does not know; ``bad(message)``
+    builds the error (naming the file)."""
+    if header.get("format") != name:
+        raise bad(f"format must be {name!r}, got {header.get('format')!r}")
+    if header.get("format_version") != version:
+        raise bad(f"format_version {header.get('format_version')!r} is not supported (this reader knows "
+                  f"{version}); read it with the agpnet-taichi version that wrote it "
+                  f"({header.get('agpnet_version')!r})")

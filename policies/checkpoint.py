@@ -87,6 +87,7 @@ def load_checkpoint(path, config=None) -> tuple[nn.Module, dict]:
     the net and the header: every entry but ``state_dict`` (``meta["user"]`` is what ``save_checkpoint`` was
     given). Every problem is a ValueError naming the file."""
     from agpnet_taichi.dataset import config_dict, config_difference
+    from agpnet_taichi.io import check_format
     from agpnet_taichi.env import EnvConfig
 
     if config is not None and not isinstance(config, EnvConfig):
@@ -108,12 +109,7 @@ def load_checkpoint(path, config=None) -> tuple[nn.Module, dict]:
         raise bad(f"not a readable checkpoint (truncated or corrupted?): {type(err).__name__}: {reason}") from err
     if not isinstance(blob, dict):
         raise bad(f"not an {FORMAT} file: a {type(blob).__name__}, not a dict")
-    if blob.get("format") != FORMAT:
-        raise bad(f"format must be {FORMAT!r}, got {blob.get('format')!r}")
-    if blob.get("format_version") != FORMAT_VERSION:
-        raise bad(f"format_version {blob.get('format_version')!r} is not supported (this reader knows "
-                  f"{FORMAT_VERSION}); read it with the agpnet-taichi version that wrote it "
-                  f"({blob.get('agpnet_version')!r})")
+    check_format(blob, FORMAT, FORMAT_VERSION, bad)
     for key, kind in KEYS.items():
         if not isinstance(blob.get(key), kind):
             raise bad(f"entry {key!r} must be a {kind.__name__}, got {type(blob.get(key)).__name__}")
