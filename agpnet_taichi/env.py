@@ -117,8 +117,8 @@ class GradingCore:
 
     def _metrics(self, i=slice(None)):
         """Volume and mean height left above the target (plus the grade tolerance)."""
-        tol = self.config.reward.grade_tolerance
-        return self.sim.volume_above(tolerance=tol)[i], self.sim.mean_height_above(tolerance=tol)[i]
+        volume, height = self.sim.left_above(tolerance=self.config.reward.grade_tolerance)
+        return volume[i], height[i]
 
     def believed_pose(self) -> np.ndarray:
         """The poses the agent believes in, kept inside the site (where the view can be cropped)."""

@@ -280,13 +280,17 @@ class SoilSim:
     def volume_above(self, target=None, tolerance: float = 0.0) -> np.ndarray:
         """Volume (m^3) per env of the soil more than ``tolerance`` (m) above ``target`` (m, default the
         simulator's target grade): sum of max(H - target - tolerance, 0) over the cells."""
-        total, _ = self._sum_above(target, tolerance)
-        return total * self.config.quantum_volume
+        return self.left_above(target, tolerance)[0]
 
     def mean_height_above(self, target=None, tolerance: float = 0.0) -> np.ndarray:
         """Mean height (m) above ``target`` + ``tolerance`` over the cells that are above it (0 where none is)."""
+        return self.left_above(target, tolerance)[1]
+
+    def left_above(self, target=None, tolerance: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """(``volume_above``, ``mean_height_above``) from one reduction: the grading metrics of every step."""
         total, cells = self._sum_above(target, tolerance)
-        return np.where(cells > 0, total / np.maximum(cells, 1), 0.0) * self.config.quantum
+        mean = np.where(cells > 0, total / np.maximum(cells, 1), 0.0) * self.config.quantum
+        return total * self.config.quantum_volume, mean
 
     def max_slope(self) -> np.ndarray:
         """Steepest slope (deg) per env between 8-neighbours."""
