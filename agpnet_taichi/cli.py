@@ -81,7 +81,7 @@ def _render(args) -> int:
     print(f"{args.policy} on {args.scenario}, seed {args.seed}: {episode.length} actions, volume "
           f"{episode.volume:.3f} m^3, height {episode.height:.4f} m, time {episode.time:.1f} s, reward "
           f"{episode.total_reward:.2f}, {'done' if episode.done else 'failed' if episode.failed else 'truncated'}")
-    prefix = f"{args.policy}_{args.scenario}_seed{args.seed}"
+    prefix = f"{Path(args.policy).stem}_{args.scenario}_seed{args.seed}"  # a checkpoint's file stem
     for path in write_episode_figures(episode, config, Path(args.out), prefix):
         print(f"figure: {path}")
     return 0
@@ -93,7 +93,7 @@ def _collect(args) -> int:
     config = _config(args)
     path = collect_dataset(args.policy, args.scenario, args.episodes, seed=args.seed, config=config,
                            backend=args.backend, storage=args.storage, arch=args.arch, num_envs=args.num_envs,
-                           out=args.out, progress=True)
+                           out=args.out, progress=True, label=args.label)
     data = load_dataset(path, config)
     print(f"dataset: {path}: {data.episodes()} episodes, {len(data)} steps "
           f"({int(data.episode_done.sum())} done, {int(data.episode_failed.sum())} failed, "
@@ -108,7 +108,9 @@ def _train(args) -> int:
                                             "storage", "arch", "num_envs", "num_steps", "num_minibatches",
                                             "update_epochs", "max_actions", "policy_net", "value_net",
                                             "lambda_sigma", "lr", "bc_coef", "batch_size", "holdout",
-                                            "checkpoint_every", "cl_every", "cl_coef")}
+                                            "checkpoint_every", "cl_every", "cl_coef", "norm", "init")}
+    if fields["dataset"] is not None:
+        fields["dataset"] = fields["dataset"][0] if len(fields["dataset"]) == 1 else tuple(fields["dataset"])
     config = TrainConfig(**fields)
     try:
         prepared = check_config(config, args.resume)
@@ -195,14 +197,18 @@ def main(argv: list[str] | None = None) -> int:
     _run_options(ev)
     ev.set_defaults(run=_evaluate)
     render = sub.add_parser("render", help="run one episode and write its figures")
-    render.add_argument("--policy", choices=POLICIES, default="snp")
+    render.add_argument("--policy", type=_policy, default="snp", help=f"a name from {POLICIES} or a checkpoint file")
     render.add_argument("--scenario", choices=SCENARIOS, default="init")
     render.add_argument("--seed", type=int, default=0)
     render.add_argument("--out", required=True, help="folder for the figures")
     _run_options(render, num_envs=False)
     render.set_defaults(run=_render)
     collect = sub.add_parser("collect", help="run a policy (the SnP expert) and write its episodes as a dataset")
-    collect.add_argument("--policy", choices=POLICIES, default="snp")
+    collect.add_argument("--policy", type=_policy, default="snp",
+                         help=f"the acting policy: a name from {POLICIES} or a checkpoint file (default snp)")
+    collect.add_argument("--label", type=_policy, default=None,
+                         help="record this policy's actions (the expert's, e.g. snp) on the states --policy "
+                              "visits: DAgger's aggregation step (default: --policy's own actions)")
     collect.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=paper)
     collect.add_argument("--episodes", type=_positive_int, default=150, help="episodes per scenario (default 150)")
     collect.add_argument("--seed", type=int, default=0)
@@ -217,7 +223,12 @@ def main(argv: list[str] | None = None) -> int:
     tr.add_argument("--total-steps", type=int, required=True,
                     help="bc: gradient steps; rl, rl+bc: env steps (at least num-envs * num-steps)")
     tr.add_argument("--out", required=True, help="run folder (runs/NAME)")
-    tr.add_argument("--dataset", help="expert dataset (.npz, agpnet collect); required for bc and rl+bc")
+    tr.add_argument("--dataset", nargs="+", help="expert dataset (.npz, agpnet collect), or several to train on "
+                                                 "together (DAgger's aggregate); required for the algos with bc")
+    tr.add_argument("--norm", choices=("batch", "group"), default=None,
+                    help="networks' normalization (default: batch for bc, group for rl; rl refuses batch)")
+    tr.add_argument("--init", default=None, help="policy checkpoint whose weights start the policy (e.g. a bc run's "
+                                                 "trained with --norm group, to fine-tune with rl+bc)")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--num-envs", type=_positive_int, default=8, help="rl: sites stepped together (default 8)")
     tr.add_argument("--num-steps", type=_positive_int, default=64, help="rl: steps per env and rollout (default 64)")

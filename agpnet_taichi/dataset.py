@@ -426,12 +426,32 @@ def _check_tables(a: dict[str, np.ndarray], meta: dict, bad) -> None:
 # Collecting
 
 
+def relabel(episodes: Sequence[Episode], labeller, name: str) -> list[Episode]:
+    """The episodes with their actions replaced by what ``labeller`` (an object with ``act``: the expert)
+    chooses from the same observations, and ``policy`` set to ``name``: DAgger's aggregation step (Ross,
+    Gordon and Bagnell 2011), which labels the states a learner visits with the expert's actions. Rewards and
+    the episode table stay the acting policy's."""
+    out = []
+    for ep in episodes:
+        actions = np.asarray(labeller.act(np.asarray(ep.observations)), np.int64)
+        if actions.shape != np.asarray(ep.actions).shape:
+            raise ValueError(f"the labeller's act must return one (p, s) per observation, shape "
+                             f"{np.asarray(ep.actions).shape}, got {actions.shape}")
+        out.append(dataclasses.replace(ep, actions=actions, policy=name))
+    return out
+
+
 def collect_dataset(policy, scenarios, episodes: int, seed: int = 0, config: EnvConfig | None = None,
                     backend: str = "taichi", storage: str = "ndarray", arch: str = "auto",
-                    num_envs: int | None = None, *, out, progress: bool = False) -> Path:
+                    num_envs: int | None = None, *, out, progress: bool = False, label=None) -> Path:
     """Run ``policy`` for ``episodes`` episodes on each of ``scenarios`` (a name or a list of names) and write
     them to ``out``. Scenario i (in the order given) uses seeds ``seed + 1000 i + k``, k = 0 .. episodes - 1, so
-    adding a scenario or more episodes (up to 1000) keeps the others' episodes as they were."""
+    adding a scenario or more episodes (up to 1000) keeps the others' episodes as they were.
+
+    ``label`` (a policy name or checkpoint path for ``policies.make_policy``, or None): record that policy's
+    actions on the states ``policy`` visits instead of ``policy``'s own (``relabel``; DAgger with ``policy`` a
+    learner and ``label`` the expert). The file's policy is then ``"POLICY>LABEL"``."""
+    from .policies import make_policy
     from .rollout import run_episodes
     from .scenarios import SCENARIOS
 
@@ -447,14 +467,46 @@ def collect_dataset(policy, scenarios, episodes: int, seed: int = 0, config: Env
         raise ValueError(f"config must be an EnvConfig or None, got {type(config).__name__}")
     if not isinstance(out, (str, os.PathLike)) or Path(out).is_dir():  # known before the episodes run
         raise ValueError(f"out must be a file path (str or os.PathLike, not a folder), got {out!r}")
+    labeller = None if label is None else make_policy(label, config, seed)  # refused before any episode runs
     collected: list[Episode] = []
     for i, name in enumerate(names):
         collected += run_episodes(policy, name, episodes, seed=seed + 1000 * i, config=config, backend=backend,
                                   storage=storage, arch=arch, num_envs=num_envs, progress=progress)
     meta = {"collect": {"seed": seed, "episodes_per_scenario": episodes, "backend": backend, "storage": storage,
                         "arch": arch, "num_envs": num_envs, "seed_rule": "seed + 1000 * scenario index + k"}}
+    if labeller is not None:
+        actor = collected[0].policy
+        collected = relabel(collected, labeller, f"{actor}>{getattr(labeller, 'name', label)}")
+        meta["collect"].update({"actor": actor, "label": str(label)})
     return write_dataset(out, collected, config, meta)
 
 
-__all__ = ["ARRAYS", "FORMAT", "FORMAT_VERSION", "Dataset", "collect_dataset", "config_dict", "config_difference",
-           "load_dataset", "write_dataset"]
+def concat_datasets(datasets: Sequence[Dataset]) -> Dataset:
+    """One dataset holding the episodes of ``datasets`` in order (DAgger's aggregate), in memory: the episode
+    rows are renumbered, the scenario names merged, and ``policy`` is the policies joined by ``"+"``. All must
+    have run under the same config (the first field that differs is named)."""
+    if isinstance(datasets, Dataset) or not isinstance(datasets, Sequence) or not datasets \
+            or not all(isinstance(d, Dataset) for d in datasets):
+        raise ValueError("datasets must be a non-empty list of Dataset (load_dataset)")
+    first = datasets[0]
+    if len(datasets) == 1:
+        return first
+    for d in datasets[1:]:
+        diff = config_difference(d.config_dict, first.config_dict)
+        if diff:
+            raise ValueError(f"{d.path}: the episodes ran under another config than {first.path}'s: {diff}")
+    scenarios: list[str] = []
+    for d in datasets:
+        scenarios += [s for s in d.scenarios if s not in scenarios]
+    arrays = {name: np.concatenate([getattr(d, name) for d in datasets]) for name in ARRAYS}
+    arrays["episode"] = np.repeat(np.arange(sum(d.episodes() for d in datasets)), arrays["episode_length"])
+    arrays["episode_scenario"] = np.concatenate([np.array([scenarios.index(d.scenarios[i]) for i in
+                                                           d.episode_scenario], np.int64) for d in datasets])
+    policy = "+".join(dict.fromkeys(d.policy for d in datasets))
+    meta = {**first.meta, "policy": policy, "scenarios": scenarios, "sources": [str(d.path) for d in datasets],
+            "counts": {"steps": len(arrays["actions"]), "episodes": len(arrays["episode_seed"])}}
+    return Dataset(path=first.path, **arrays, meta=meta, config_dict=first.config_dict)
+
+
+__all__ = ["ARRAYS", "FORMAT", "FORMAT_VERSION", "Dataset", "collect_dataset", "concat_datasets", "config_dict",
+           "config_difference", "load_dataset", "relabel", "write_dataset"]

@@ -64,8 +64,9 @@ class TrainConfig:
     total_steps: int
     """bc, bc+cl: gradient steps; rl*: env steps (actions over all envs), at least one PPO batch."""
     scenario: str = "random"
-    dataset: str | None = None
-    """The expert dataset (.npz, ``agpnet collect``); required for the algos with bc, refused for the others."""
+    dataset: str | tuple[str, ...] | None = None
+    """The expert dataset (.npz, ``agpnet collect``), or several (concatenated: DAgger's aggregate, all under one
+    config); required for the algos with bc, refused for the others."""
     seed: int = 0
     backend: str = "taichi"
     storage: str = "ndarray"
@@ -94,6 +95,23 @@ class TrainConfig:
     Refused for algos without cl."""
     cl_coef: float | None = None
     """+cl: the CURL loss's weight; None: 1. Refused for algos without cl."""
+    norm: str | None = None
+    """The networks' normalization (``networks.NORMS``); None: "batch" for bc, "group" for rl (PPO refuses batch
+    norm). Train bc with "group" to fine-tune its checkpoint with rl (``init``)."""
+    init: str | None = None
+    """A policy checkpoint (``checkpoint.save_checkpoint``, e.g. a bc run's) whose weights start the policy: it
+    must be a PolicyNet made for the same EnvConfig with the same policy_net, lambda_sigma and norm."""
+
+    @property
+    def datasets(self) -> tuple[str, ...]:
+        """``dataset`` as a tuple of paths (empty when None)."""
+        if self.dataset is None:
+            return ()
+        return (self.dataset,) if isinstance(self.dataset, (str, os.PathLike)) else tuple(self.dataset)
+
+    @property
+    def norm_used(self) -> str:
+        return self.norm if self.norm is not None else ("group" if is_rl(self.algo) else "batch")
 
     @property
     def cl_period(self) -> int:
@@ -195,18 +213,30 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
             raise ValueError(f"+cl needs batches of at least 2 observations (CURL's negatives), got {small} "
                              f"({'--batch-size' if not is_rl(config.algo) else 'the PPO minibatch'})")
 
+    from .networks import NORMS
+
+    if config.norm is not None and config.norm not in NORMS:
+        raise ValueError(f"norm must be None or one of {NORMS}, got {config.norm!r}")
+    if is_rl(config.algo) and config.norm_used == "batch":
+        raise ValueError("norm 'batch' cannot train with rl: batch norm gives one action two log-probabilities "
+                         "(rollout and update); use 'group'")
     dataset = None
     if "bc" in parts(config.algo):
         if config.dataset is None:
             raise ValueError(f"--dataset is required for algo {config.algo!r} (the expert's dataset, agpnet collect)")
-        if not Path(config.dataset).is_file():
-            raise ValueError(f"dataset {config.dataset}: no such file")
-        from agpnet_taichi.dataset import load_dataset
+        if not all(isinstance(d, (str, os.PathLike)) for d in config.datasets) or not config.datasets:
+            raise ValueError(f"dataset must be a path or a list of paths, got {config.dataset!r}")
+        for path in config.datasets:
+            if not Path(path).is_file():
+                raise ValueError(f"dataset {path}: no such file")
+        from agpnet_taichi.dataset import concat_datasets, load_dataset
 
-        dataset = load_dataset(config.dataset)
+        dataset = concat_datasets([load_dataset(path) for path in config.datasets])
     elif config.dataset is not None:
         raise ValueError(f"--dataset is only used by the algos with bc; {config.algo} trains without expert data")
     env_config = _env_config(config, dataset)
+    if config.init is not None:
+        _init_weights(config, env_config)  # refused here, before anything is written
     ppo_config = _ppo_config(config) if is_rl(config.algo) else None  # validates the PPO settings together
     if not is_rl(config.algo) and config.holdout > 0 and dataset.episodes() < 2:
         raise ValueError(f"holdout > 0 needs at least 2 episodes in the dataset, got {dataset.episodes()}")
@@ -237,13 +267,31 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
     return Prepared(config, env_config, dataset, ppo_config, full, resume_state)
 
 
+def _init_weights(config: TrainConfig, env_config) -> dict:
+    """The state dict of the ``init`` checkpoint, checked against the policy this run builds."""
+    from .checkpoint import load_checkpoint
+    from .networks import PolicyNet
+
+    if not isinstance(config.init, (str, os.PathLike)):
+        raise ValueError(f"init must be None or the path of a policy checkpoint, got {config.init!r}")
+    net, _ = load_checkpoint(config.init, config=env_config)
+    with torch.random.fork_rng(devices=[]):  # the probe net must not move the seeded RNG the run builds from
+        want = PolicyNet.for_config(env_config, config.policy_net, config.lambda_sigma, norm=config.norm_used)
+    if not isinstance(net, PolicyNet) or net.constructor_args() != want.constructor_args():
+        got = net.constructor_args() if isinstance(net, PolicyNet) else type(net).__name__
+        raise ValueError(f"init {config.init}: a policy made as {got}, but this run builds "
+                         f"{want.constructor_args()} (policy_net, lambda_sigma and norm must match)")
+    return net.state_dict()
+
+
 def _build_nets(config: TrainConfig, env_config):
     from .networks import PolicyNet, ValueNet
 
     torch.manual_seed(config.seed)
-    rl = is_rl(config.algo)
-    norm = "group" if rl else "batch"  # PPO refuses batch norms
+    rl, norm = is_rl(config.algo), config.norm_used
     policy = PolicyNet.for_config(env_config, config.policy_net, config.lambda_sigma, norm=norm)
+    if config.init is not None:
+        policy.load_state_dict(_init_weights(config, env_config))
     value = ValueNet.for_config(env_config, config.value_net, norm=norm) if rl else None
     curl = None
     if "cl" in parts(config.algo):  # built here, from the seeded global RNG, before any state is restored
@@ -447,7 +495,7 @@ def _train_bc(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
 
     metrics: dict = {}
     start, first = time.perf_counter(), step
-    with _ProgressBar(progress, f"bc / {Path(config.dataset).name}", total - step) as advance:
+    with _ProgressBar(progress, f"bc / {' + '.join(Path(d).name for d in config.datasets)}", total - step) as advance:
         while step < total:
             net.train()
             if pos >= len(order):
