@@ -108,7 +108,8 @@ def _train(args) -> int:
                                             "storage", "arch", "num_envs", "num_steps", "num_minibatches",
                                             "update_epochs", "max_actions", "policy_net", "value_net",
                                             "lambda_sigma", "lr", "bc_coef", "batch_size", "holdout",
-                                            "checkpoint_every", "cl_every", "cl_coef", "norm", "init")}
+                                            "checkpoint_every", "cl_every", "cl_coef", "cl_scope", "cl_pad",
+                                            "cl_noise", "cl_momentum", "norm", "init")}
     if fields["dataset"] is not None:
         fields["dataset"] = fields["dataset"][0] if len(fields["dataset"]) == 1 else tuple(fields["dataset"])
     config = TrainConfig(**fields)
@@ -123,6 +124,31 @@ def _train(args) -> int:
     return 0
 
 
+def _reproduce(args) -> int:
+    from . import reproduce
+
+    options = {f: getattr(args, f) for f in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "backend",
+                                             "storage", "arch", "seed", "max_actions", "policy_net", "value_net",
+                                             "lambda_sigma")}
+    options["scenario"] = args.scenario_train
+    common = dict(scenarios=args.scenario, episodes=args.episodes, seed_eval=args.seed_eval,
+                  dataset_episodes=args.dataset_episodes, bc_steps=args.bc_steps, rl_steps=args.rl_steps,
+                  options=options)
+    try:
+        if args.reproduce == "table":
+            plan = reproduce.plan_table(args.out, algos=args.algos, dataset=args.dataset, **common)
+        else:
+            plan = reproduce.plan_ablations(args.out, algo=args.algo, tables=args.tables, **common)
+    except ValueError as err:
+        args.parser.error(str(err))
+    run = reproduce.run_table if args.reproduce == "table" else reproduce.run_ablations
+    report = run(plan, progress=True)
+    print(report.markdown)
+    for path in report.paths:
+        print(f"wrote: {path}")
+    return 0
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -132,10 +158,10 @@ def _positive_int(text: str) -> int:
 
 def _policy(text: str) -> str:
     """A policy name or the path of a checkpoint file (``make_policy`` reads the checkpoint itself)."""
-    from .policies import POLICIES, is_checkpoint_path
+    from .policies import NAMES, is_checkpoint_path
 
-    if text not in POLICIES and not is_checkpoint_path(text):
-        raise argparse.ArgumentTypeError(f"must be one of {POLICIES} or the path of a checkpoint file, got {text!r}")
+    if text not in NAMES and not is_checkpoint_path(text):
+        raise argparse.ArgumentTypeError(f"must be one of {NAMES} or the path of a checkpoint file, got {text!r}")
     return text
 
 
@@ -157,7 +183,7 @@ def _run_options(parser, num_envs: bool = True) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     from .kernels.runtime import ARCHS
-    from .policies import POLICIES
+    from .policies import NAMES, POLICIES
     from .scenarios import SCENARIOS
     from .sim import BACKENDS
 
@@ -187,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     ev = sub.add_parser("evaluate", help="every policy on every scenario over the same seeded episodes; print the "
                                          "table, write JSON, CSV and figures")
     ev.add_argument("--policy", nargs="+", type=_policy, default=list(POLICIES),
-                    help=f"names from {POLICIES} or checkpoint files")
+                    help=f"names from {NAMES} or checkpoint files")
     ev.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=paper)
     ev.add_argument("--episodes", type=_positive_int, default=50, help="episodes per policy and scenario (default 50)")
     ev.add_argument("--seed", type=int, default=0, help="episode k is reset with seed + k (default 0)")
@@ -197,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     _run_options(ev)
     ev.set_defaults(run=_evaluate)
     render = sub.add_parser("render", help="run one episode and write its figures")
-    render.add_argument("--policy", type=_policy, default="snp", help=f"a name from {POLICIES} or a checkpoint file")
+    render.add_argument("--policy", type=_policy, default="snp", help=f"a name from {NAMES} or a checkpoint file")
     render.add_argument("--scenario", choices=SCENARIOS, default="init")
     render.add_argument("--seed", type=int, default=0)
     render.add_argument("--out", required=True, help="folder for the figures")
@@ -205,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     render.set_defaults(run=_render)
     collect = sub.add_parser("collect", help="run a policy (the SnP expert) and write its episodes as a dataset")
     collect.add_argument("--policy", type=_policy, default="snp",
-                         help=f"the acting policy: a name from {POLICIES} or a checkpoint file (default snp)")
+                         help=f"the acting policy: a name from {NAMES} or a checkpoint file (default snp)")
     collect.add_argument("--label", type=_policy, default=None,
                          help="record this policy's actions (the expert's, e.g. snp) on the states --policy "
                               "visits: DAgger's aggregation step (default: --policy's own actions)")
@@ -244,6 +270,15 @@ def main(argv: list[str] | None = None) -> int:
     tr.add_argument("--cl-every", type=int, default=None,
                     help="+cl: add the CURL loss every K updates, from the first (default 1)")
     tr.add_argument("--cl-coef", type=float, default=None, help="+cl: weight of the CURL loss (default 1)")
+    tr.add_argument("--cl-scope", choices=("embedding", "encoder"), default=None,
+                    help="+cl: what the CURL loss trains: the embedding layer (the paper's) or the whole policy "
+                         "encoder (default embedding)")
+    tr.add_argument("--cl-pad", type=int, default=None,
+                    help="+cl: the augmentation's shift, pixels each way (default 2; 0: no shift)")
+    tr.add_argument("--cl-noise", type=float, default=None,
+                    help="+cl: the augmentation's height-offset standard deviation, channel-0 units (default 0)")
+    tr.add_argument("--cl-momentum", type=float, default=None,
+                    help="+cl: the key encoder's momentum, in [0, 1) (default 0.95)")
     tr.add_argument("--batch-size", type=_positive_int, default=64, help="bc: steps per gradient step (default 64)")
     tr.add_argument("--holdout", type=float, default=0.2, help="bc: share of episodes held out (default 0.2)")
     tr.add_argument("--checkpoint-every", type=_positive_int, default=10,
@@ -253,6 +288,50 @@ def main(argv: list[str] | None = None) -> int:
                     help="stop (with a checkpoint) once the update counter reaches this; --resume continues")
     _run_options(tr, num_envs=False)
     tr.set_defaults(run=_train, parser=tr)
+    from .reproduce import BC_STEPS, RL_STEPS, SEED_EVAL, TABLES
+
+    rep = sub.add_parser("reproduce", help="the paper's runs and tables end to end: train, evaluate, write Table I "
+                                           "or the ablations")
+    rep_sub = rep.add_subparsers(dest="reproduce", required=True)
+    rep_table = rep_sub.add_parser("table", help="train every algo, evaluate them and SnP, write table1.md/.json/.csv")
+    rep_table.add_argument("--algos", nargs="+", default=None,
+                           help="algos to train (default all: bc, bc+cl, rl, rl+bc, rl+bc+cl, rl+bc+cl+res, "
+                                "rl+bc+res, rl+cl, rl+res)")
+    rep_table.add_argument("--dataset", default=None,
+                           help="expert dataset (agpnet collect); default OUT/snp_dataset.npz, collected if absent")
+    rep_abl = rep_sub.add_parser("ablations", help="train one algo over the paper's ablations, write "
+                                                   "ablations.md/.json")
+    rep_abl.add_argument("--algo", default="rl+bc+cl", help="the algo ablated (default rl+bc+cl, as the paper)")
+    rep_abl.add_argument("--tables", nargs="+", choices=TABLES, default=list(TABLES),
+                         help="which ablations (default all three)")
+    for p, episodes, dataset_episodes in ((rep_table, 50, 150), (rep_abl, 20, 50)):
+        p.add_argument("--out", required=True, help="folder for the runs, the evaluations and the tables")
+        p.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=paper,
+                       help="evaluation scenarios (default init continuous edge)")
+        p.add_argument("--episodes", type=_positive_int, default=episodes,
+                       help=f"evaluation episodes per policy and scenario (default {episodes})")
+        p.add_argument("--seed-eval", type=int, default=SEED_EVAL,
+                       help=f"evaluation episode k is reset with this + k (default {SEED_EVAL}, apart from the expert "
+                            f"data)")
+        p.add_argument("--dataset-episodes", type=_positive_int, default=dataset_episodes,
+                       help=f"SnP episodes per scenario of the expert data collected (default {dataset_episodes})")
+        p.add_argument("--bc-steps", type=_positive_int, default=BC_STEPS,
+                       help=f"bc, bc+cl: gradient steps (default {BC_STEPS})")
+        p.add_argument("--rl-steps", type=_positive_int, default=RL_STEPS, help=f"rl*: env steps (default {RL_STEPS})")
+        p.add_argument("--num-envs", type=_positive_int, default=8, help="rl: sites stepped together (default 8)")
+        p.add_argument("--num-steps", type=_positive_int, default=64, help="rl: steps per env and rollout (default 64)")
+        p.add_argument("--num-minibatches", type=_positive_int, default=4, help="rl: minibatches (default 4)")
+        p.add_argument("--update-epochs", type=_positive_int, default=4, help="rl: epochs per batch (default 4)")
+        p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+        p.add_argument("--scenario-train", choices=SCENARIOS, default="random", help="rl: training scenario "
+                                                                                     "(default random)")
+        p.add_argument("--policy-net", choices=("yolo", "resnet"), default="yolo", help="policy encoder (default yolo)")
+        p.add_argument("--value-net", choices=("yolo", "resnet"), default="resnet", help="value encoder (default "
+                                                                                          "resnet)")
+        p.add_argument("--lambda-sigma", type=float, default=3.0, help="Gaussian prior's sigma factor in [1, 4] "
+                                                                       "(default 3)")
+        _run_options(p, num_envs=False)
+        p.set_defaults(run=_reproduce, parser=p)
     args = parser.parse_args(argv)
     if args.command == "demo" and Path(args.out).exists() and not Path(args.out).is_dir():
         parser.error(f"--out must be a folder (or not exist yet), got the file {args.out}")

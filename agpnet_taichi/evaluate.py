@@ -84,16 +84,16 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
              storage: str = "ndarray", arch: str = "auto", num_envs: int | None = None, progress: bool = False,
              record_maps=()) -> Evaluation:
     """Run ``episodes`` episodes (seeds ``seed + k``) of every policy in ``policies`` (names from
-    ``policies.POLICIES``) on every scenario in ``scenarios`` (names from ``scenarios.SCENARIOS``) and summarize
-    them. ``record_maps`` (False, True or episode indices) keeps those episodes' dH maps in every cell, for the
-    figures. Each (policy, scenario) gets a fresh policy from ``make_policy(name, config, seed)``, so the random
-    policy's draws repeat too."""
+    ``policies.NAMES``, or checkpoint paths) on every scenario in ``scenarios`` (names from
+    ``scenarios.SCENARIOS``) and summarize them. ``record_maps`` (False, True or episode indices) keeps those
+    episodes' dH maps in every cell, for the figures. Each (policy, scenario) gets a fresh policy from
+    ``make_policy(name, config, seed)``, so the random policy's draws repeat too."""
     from . import __version__
     from .env import EnvConfig
-    from .policies import POLICIES
+    from .policies import NAMES
     from .scenarios import SCENARIOS
 
-    policy_names = _names(policies, POLICIES, "policies", paths=True)
+    policy_names = _names(policies, NAMES, "policies", paths=True)
     scenario_names = _names(scenarios, SCENARIOS, "scenarios")
     if not (isinstance(episodes, (int, np.integer)) and not isinstance(episodes, bool) and episodes >= 1):
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")

@@ -113,7 +113,7 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
     vector env. ``record_maps`` (False, True, or a collection of episode indices) says whose dH maps and target
     zone are kept. ``progress`` shows a rich progress bar of finished episodes on stderr."""
     from .env import EnvConfig, GradingVectorEnv
-    from .policies import POLICIES, is_checkpoint_path, make_policy
+    from .policies import NAMES, is_checkpoint_path, make_policy
     from .scenarios import SCENARIOS
 
     config = EnvConfig() if config is None else config
@@ -127,9 +127,9 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
         raise ValueError(f"seed must be an integer, got {seed!r}")
     if num_envs is not None and not (_is_int(num_envs) and 1 <= num_envs <= 4096):
         raise ValueError(f"num_envs must be None or an integer in [1, 4096], got {num_envs!r}")
-    if (policy not in POLICIES and not is_checkpoint_path(policy)) if isinstance(policy, str) \
+    if (policy not in NAMES and not is_checkpoint_path(policy)) if isinstance(policy, str) \
             else not callable(getattr(policy, "act", None)):
-        raise ValueError(f"policy must be one of {POLICIES}, the path of a checkpoint file or an object with "
+        raise ValueError(f"policy must be one of {NAMES}, the path of a checkpoint file or an object with "
                          f"act(obs), got {policy!r}")
     recorded = _recorded(record_maps, episodes)
     if isinstance(policy, str):

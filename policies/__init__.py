@@ -14,17 +14,23 @@ from .baselines import GreedyPolicy, RandomPolicy
 from .snp import SnPConfig, SnPPolicy
 
 POLICIES = ("snp", "random", "greedy")
+"""The rule-based policies."""
+SHIPPED = {"agpnet": Path(__file__).with_name("agpnet.pt")}
+"""Trained policies that ship with the package, by name: checkpoints made for ``EnvConfig()`` (see
+docs/agpnet_policy.md for how each was trained and how it compares with SnP)."""
+NAMES = POLICIES + tuple(SHIPPED)
+"""Every policy name ``make_policy`` knows."""
 
 
 def is_checkpoint_path(name) -> bool:
     """Whether ``name`` would be read as a checkpoint by ``make_policy``: a path (str or os.PathLike) to an
-    existing file that is not one of the ``POLICIES`` names."""
-    return isinstance(name, (str, os.PathLike)) and name not in POLICIES and Path(name).is_file()
+    existing file that is not one of the ``NAMES``."""
+    return isinstance(name, (str, os.PathLike)) and name not in NAMES and Path(name).is_file()
 
 
 def make_policy(name, env_config, seed: int = 0):
-    """The policy for environments built with ``env_config``: ``name`` is one of ``POLICIES`` (``seed`` seeds
-    the random policy) or the path of a checkpoint file (``checkpoint.save_checkpoint``) of a ``PolicyNet``
+    """The policy for environments built with ``env_config``: ``name`` is one of ``NAMES`` (``seed`` seeds
+    the random policy; a ``SHIPPED`` name loads its checkpoint) or the path of a checkpoint file (``checkpoint.save_checkpoint``) of a ``PolicyNet``
     made for ``env_config``, which acts by the argmax of its heads (``checkpoint.NetworkPolicy``, named after
     the file's stem)."""
     if name == "snp":
@@ -33,11 +39,13 @@ def make_policy(name, env_config, seed: int = 0):
         return RandomPolicy(env_config, seed)
     if name == "greedy":
         return GreedyPolicy(env_config)
-    if is_checkpoint_path(name):
+    if name in SHIPPED or is_checkpoint_path(name):
         from .checkpoint import NetworkPolicy
+        if name in SHIPPED:
+            return NetworkPolicy.from_checkpoint(SHIPPED[name], env_config, name=name)
         return NetworkPolicy.from_checkpoint(name, env_config)
-    raise ValueError(f"policy must be one of {POLICIES} or the path of a checkpoint file, got {name!r}"
+    raise ValueError(f"policy must be one of {NAMES} or the path of a checkpoint file, got {name!r}"
                      + (" (no such file)" if isinstance(name, (str, os.PathLike)) else ""))
 
 
-__all__ = ["POLICIES", "GreedyPolicy", "RandomPolicy", "SnPConfig", "SnPPolicy", "is_checkpoint_path", "make_policy"]
+__all__ = ["NAMES", "POLICIES", "SHIPPED", "GreedyPolicy", "RandomPolicy", "SnPConfig", "SnPPolicy", "is_checkpoint_path", "make_policy"]

@@ -1,11 +1,12 @@
 """CURL (Laskin, Srinivas and Abbeel 2020), the paper's RL+CL: a contrastive loss on the policy's encoder.
 
 Two augmented views of the same observation must match each other better than any other observation of the
-batch. The query view goes through the policy's own encoder (shared: the loss trains it), the key view
-through a momentum copy of it (no gradient, an exponential moving average of the query's weights, so that the
-targets change slowly). A projection maps both to ``feature_dim`` units and a learned bilinear similarity
-scores every pair, logits = q W k^T; InfoNCE is the cross-entropy with the diagonal (the same observation) as
-the positive of each row.
+batch. The query view goes through the policy's own encoder (shared: the loss trains its embedding layer, the
+paper's setting, or with ``scope="encoder"`` all of it), the key view through a momentum copy of the whole
+encoder (no gradient, an exponential moving average of the query's weights, so that the targets change
+slowly). A projection maps both to ``feature_dim`` units and a learned bilinear similarity scores every pair,
+logits = q W k^T; InfoNCE is the cross-entropy with the diagonal (the same observation) as the positive of
+each row.
 
 The augmentation (``HeightMapAugment``) fits height maps: a random translation of the observation padded with
 the "outside" marking, and optionally a small offset of the heights. The paper skipped cropping (its agent
@@ -21,10 +22,13 @@ import math
 import numpy as np
 import torch
 from torch import nn
+from torch.func import functional_call
 from torch.nn import functional as F
 
 MAX_PAD = 64
 """Most pixels a view may shift (each way)."""
+SCOPES = ("embedding", "encoder")
+"""What of the encoder the CURL loss trains: ``encoder.embed`` only (the paper's), or the whole encoder."""
 
 
 def _is_int(v) -> bool:
@@ -97,17 +101,22 @@ class HeightMapAugment:
 class CURL(nn.Module):
     """The contrastive loss on ``encoder`` (the policy's, shared: ``loss`` back-propagates into it).
 
-    ``encoder`` maps (B, C, rows, cols) to (B, ``encoder.features``) (``networks.Encoder``). The key encoder
-    and the key projection are momentum copies (``update_key``: key <- m key + (1 - m) query, parameters;
+    ``encoder`` maps (B, C, rows, cols) to (B, ``encoder.features``) (``networks.Encoder``). ``scope`` is what
+    of it the loss trains: ``"embedding"`` (the paper's: "the embedding layer") back-propagates through the
+    conv stack's activations into ``encoder.embed`` only, the stack's parameters taking part in the query pass
+    as constants (no gradient from this loss; the policy's own losses still train them); ``"encoder"`` trains
+    the whole encoder. Either way the key encoder copies the whole encoder. The key encoder and the key
+    projection are momentum copies (``update_key``: key <- m key + (1 - m) query, parameters;
     buffers such as batch-norm statistics are copied); they never get a gradient. ``momentum`` in [0, 1):
     0.95 follows CURL's 0.05 update rate for the encoder. The projection is a linear layer and a LayerNorm to
     ``feature_dim`` units; ``W`` is the bilinear similarity (CURL's), learned.
 
     ``parameters()`` holds the shared encoder; an optimizer that already holds the policy should add only
-    ``own_parameters()`` (the projection and W)."""
+    ``own_parameters()`` (the projection and W). ``scope="embedding"`` needs an encoder with ``embed`` and
+    ``stack`` modules whose forward is ``stack(embed(obs)).flatten(1)``, as ``networks.Encoder``."""
 
     def __init__(self, encoder: nn.Module, feature_dim: int = 50, momentum: float = 0.95,
-                 augment: HeightMapAugment | None = None):
+                 augment: HeightMapAugment | None = None, scope: str = "embedding"):
         super().__init__()
         features = getattr(encoder, "features", None)
         if not (isinstance(encoder, nn.Module) and _is_int(features) and features >= 1):
@@ -119,7 +128,13 @@ class CURL(nn.Module):
             raise ValueError(f"momentum must be a number in [0, 1), got {momentum!r}")
         if augment is not None and not isinstance(augment, HeightMapAugment):
             raise ValueError(f"augment must be a HeightMapAugment or None, got {type(augment).__name__}")
-        self.feature_dim, self.momentum = int(feature_dim), float(momentum)
+        if not (isinstance(scope, str) and scope in SCOPES):
+            raise ValueError(f"scope must be one of {SCOPES}, got {scope!r}")
+        if scope == "embedding" and not all(isinstance(getattr(encoder, name, None), nn.Module)
+                                            for name in ("embed", "stack")):
+            raise ValueError(f"scope 'embedding' needs an encoder with .embed and .stack modules (networks.Encoder), "
+                             f"got {type(encoder).__name__}; use scope 'encoder'")
+        self.feature_dim, self.momentum, self.scope = int(feature_dim), float(momentum), scope
         self.augment = HeightMapAugment() if augment is None else augment
         self.encoder = encoder
         self.projection = nn.Sequential(nn.Linear(int(features), self.feature_dim), nn.LayerNorm(self.feature_dim))
@@ -145,9 +160,18 @@ class CURL(nn.Module):
             for k, q in zip(key.buffers(), query.buffers()):
                 k.copy_(q)
 
+    def query_features(self, anchor: torch.Tensor) -> torch.Tensor:
+        """(B, features): the encoder on ``anchor``; with scope "embedding" the stack's parameters enter detached,
+        so the gradient passes through the stack's activations into ``encoder.embed`` alone."""
+        if self.scope == "encoder":
+            return self.encoder(anchor)
+        stack = self.encoder.stack
+        frozen = {name: p.detach() for name, p in stack.named_parameters()}  # buffers: the module's own (BN stats)
+        return functional_call(stack, frozen, (self.encoder.embed(anchor),)).flatten(1)
+
     def logits(self, anchor: torch.Tensor, positive: torch.Tensor) -> torch.Tensor:
         """(B, B) scores q_i W k_j^T, each row less its maximum (the softmax is the same, exp cannot overflow)."""
-        q = self.projection(self.encoder(anchor))
+        q = self.projection(self.query_features(anchor))
         with torch.no_grad():
             self.key_encoder.train(self.training)
             self.key_projection.train(self.training)
@@ -157,11 +181,11 @@ class CURL(nn.Module):
 
     def loss(self, obs: torch.Tensor) -> torch.Tensor:
         """InfoNCE on two augmented views of each observation of ``obs`` (B >= 2): a scalar tensor whose
-        gradient reaches the encoder, the projection and W."""
+        gradient reaches the projection, W and the encoder (scope "embedding": its ``embed`` only)."""
         _check_obs(obs, min_batch=2)
         anchor, positive = self.augment(obs), self.augment(obs)
         logits = self.logits(anchor, positive)
         return F.cross_entropy(logits, torch.arange(len(obs), device=obs.device))
 
 
-__all__ = ["CURL", "HeightMapAugment"]
+__all__ = ["CURL", "SCOPES", "HeightMapAugment"]

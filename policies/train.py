@@ -4,8 +4,8 @@ atomic checkpoints and ``--resume``.
 Algorithms (``ALGOS``) compose from parts, each loss in its one place: ``bc`` (behaviour cloning on an expert
 dataset; without ``rl`` its steps are gradient steps), ``rl`` (PPO, ``policies.ppo``; its steps are env steps;
 with ``bc``, plus ``bc_coef`` times the BC loss on the dataset), ``cl`` (``cl_coef`` times CURL's loss on the
-policy's encoder, ``policies.curl``, every ``cl_every`` updates) and ``res`` (PPO on the residual reward against
-SnP, ``policies.residual``).
+policy's encoder, ``policies.curl``, every ``cl_every`` updates; by default it trains the embedding layer only)
+and ``res`` (PPO on the residual reward against SnP, ``policies.residual``).
 The run folder ``out`` holds:
 
 - ``config.json``: the full ``TrainConfig``, the ``EnvConfig`` trained on and the PPO settings (atomic);
@@ -53,6 +53,10 @@ def _int(v) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
 
 
+def _number(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Every setting of ``agpnet train``; ``check_config`` validates it (field by field and together)."""
@@ -95,6 +99,15 @@ class TrainConfig:
     Refused for algos without cl."""
     cl_coef: float | None = None
     """+cl: the CURL loss's weight; None: 1. Refused for algos without cl."""
+    cl_scope: str | None = None
+    """+cl: what the CURL loss trains (``curl.SCOPES``); None: "embedding" (the paper's: ``encoder.embed`` only),
+    "encoder": the whole policy encoder. Refused for algos without cl."""
+    cl_pad: int | None = None
+    """+cl: ``HeightMapAugment``'s pad (the views' shift, pixels each way); None: 2. Refused for algos without cl."""
+    cl_noise: float | None = None
+    """+cl: ``HeightMapAugment``'s height_noise (channel-0 units); None: 0. Refused for algos without cl."""
+    cl_momentum: float | None = None
+    """+cl: the key encoder's momentum m, in [0, 1); None: 0.95. Refused for algos without cl."""
     norm: str | None = None
     """The networks' normalization (``networks.NORMS``); None: "batch" for bc, "group" for rl (PPO refuses batch
     norm). Train bc with "group" to fine-tune its checkpoint with rl (``init``)."""
@@ -120,6 +133,14 @@ class TrainConfig:
     @property
     def cl_weight(self) -> float:
         return 1.0 if self.cl_coef is None else float(self.cl_coef)
+
+    @property
+    def cl_settings(self) -> dict:
+        """The CURL settings used: ``scope``, ``pad``, ``height_noise``, ``momentum`` (the defaults filled in)."""
+        return {"scope": "embedding" if self.cl_scope is None else self.cl_scope,
+                "pad": 2 if self.cl_pad is None else int(self.cl_pad),
+                "height_noise": 0.0 if self.cl_noise is None else float(self.cl_noise),
+                "momentum": 0.95 if self.cl_momentum is None else float(self.cl_momentum)}
 
 
 def total_updates(config: TrainConfig) -> int:
@@ -204,8 +225,22 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
     if config.cl_coef is not None and not (isinstance(config.cl_coef, (int, float)) and math.isfinite(config.cl_coef)
                                            and config.cl_coef > 0):
         raise ValueError(f"cl_coef must be None or a finite number > 0, got {config.cl_coef!r}")
-    if "cl" not in parts(config.algo) and (config.cl_every is not None or config.cl_coef is not None):
-        raise ValueError(f"--cl-every and --cl-coef are only used by the algos with +cl, not {config.algo!r}")
+    from .curl import MAX_PAD, SCOPES
+
+    if config.cl_scope is not None and config.cl_scope not in SCOPES:
+        raise ValueError(f"cl_scope must be None or one of {SCOPES}, got {config.cl_scope!r}")
+    if config.cl_pad is not None and not (_int(config.cl_pad) and 0 <= config.cl_pad <= MAX_PAD):
+        raise ValueError(f"cl_pad must be None or an integer in [0, {MAX_PAD}] (pixels), got {config.cl_pad!r}")
+    if config.cl_noise is not None and not (_number(config.cl_noise) and 0 <= config.cl_noise <= 1):
+        raise ValueError(f"cl_noise must be None or a number in [0, 1] (channel-0 units), got {config.cl_noise!r}")
+    if config.cl_momentum is not None and not (_number(config.cl_momentum) and 0 <= config.cl_momentum < 1):
+        raise ValueError(f"cl_momentum must be None or a number in [0, 1), got {config.cl_momentum!r}")
+    given = [flag for flag, value in (("--cl-every", config.cl_every), ("--cl-coef", config.cl_coef),
+                                      ("--cl-scope", config.cl_scope), ("--cl-pad", config.cl_pad),
+                                      ("--cl-noise", config.cl_noise), ("--cl-momentum", config.cl_momentum))
+             if value is not None]
+    if "cl" not in parts(config.algo) and given:
+        raise ValueError(f"{', '.join(given)}: only used by the algos with +cl, not {config.algo!r}")
     if "cl" in parts(config.algo):
         small = config.batch_size if not is_rl(config.algo) else config.num_envs * config.num_steps // max(
             config.num_minibatches, 1)
@@ -297,7 +332,9 @@ def _build_nets(config: TrainConfig, env_config):
     if "cl" in parts(config.algo):  # built here, from the seeded global RNG, before any state is restored
         from .curl import CURL, HeightMapAugment
 
-        curl = CURL(policy.encoder, augment=HeightMapAugment(seed=config.seed))
+        cl = config.cl_settings
+        curl = CURL(policy.encoder, momentum=cl["momentum"], scope=cl["scope"],
+                    augment=HeightMapAugment(pad=cl["pad"], height_noise=cl["height_noise"], seed=config.seed))
     return policy, value, curl
 
 

@@ -1,5 +1,6 @@
 """CURL (policies/curl.py): the augmentation's shapes, seeding and outside marking, the momentum update, no
-gradient into the key encoder, and a loss that falls on a fixed batch."""
+gradient into the key encoder, the scope of the gradient (the embedding layer or the whole encoder), and a loss
+that falls on a fixed batch."""
 
 import pytest
 
@@ -87,13 +88,40 @@ def test_update_key_is_exact_ema():
         assert torch.equal(k1, 0.9 * k0 + (1 - 0.9) * q)
 
 
-def test_key_gets_no_gradient_and_query_does():
-    curl = _curl()
+@pytest.mark.parametrize("scope", ["embedding", "encoder"])
+def test_key_gets_no_gradient_and_query_does(scope):
+    curl = _curl(scope=scope)
     curl.loss(_batch()).backward()
     for key, query in curl.pairs():
         assert all(not p.requires_grad and p.grad is None for p in key.parameters())
-        assert all(p.grad is not None for p in query.parameters())
+    for p in [*curl.projection.parameters(), *curl.encoder.embed.parameters()]:
+        assert p.grad is not None and p.grad.abs().sum() > 0
     assert curl.W.grad is not None and curl.W.grad.abs().sum() > 0
+    stack = list(curl.encoder.stack.parameters())
+    assert stack
+    if scope == "embedding":  # the stack is in the query pass, but this loss leaves it alone
+        assert all(p.grad is None for p in stack)
+    else:
+        assert all(p.grad is not None for p in stack) and sum(p.grad.abs().sum() for p in stack) > 0
+
+
+def test_embedding_scope_has_the_encoders_forward():
+    """The query pass with the stack's parameters detached computes what the encoder computes."""
+    curl, obs = _curl(), _batch()
+    assert curl.scope == "embedding"
+    torch.testing.assert_close(curl.query_features(obs), curl.encoder(obs), rtol=0, atol=0)
+
+
+def test_embedding_scope_gradient_equals_the_full_one_on_the_embedding():
+    """Detaching the stack's parameters changes no gradient of the embedding's (only the stack's are cut)."""
+    grads = {}
+    for scope in ("embedding", "encoder"):
+        curl = _curl(seed=5, scope=scope)
+        curl.augment.generator.manual_seed(9)
+        curl.loss(_batch()).backward()
+        grads[scope] = [p.grad for p in curl.encoder.embed.parameters()]
+    for a, b in zip(grads["embedding"], grads["encoder"]):
+        torch.testing.assert_close(a, b)
 
 
 def _piles(b, seed, n=16):
@@ -110,10 +138,15 @@ def _piles(b, seed, n=16):
     return obs.clamp(-1, 1)
 
 
-def test_loss_falls_on_a_fixed_batch():
-    """50 Adam steps on 16 fixed 16 x 16 observations, new views each step: the positives win."""
+@pytest.mark.parametrize("scope, ratio", [("encoder", 0.5), ("embedding", 0.6)])
+def test_loss_falls_on_a_fixed_batch(scope, ratio):
+    """50 Adam steps on 16 fixed 16 x 16 observations, new views each step: the positives win. Measured (torch
+    2.13, CPU): 3.32 -> 0.90 training the whole encoder, 3.30 -> 1.44 training the embedding alone (0.57 after
+    100 steps)."""
     torch.manual_seed(1)
-    curl = CURL(Encoder((2, 16, 16), "yolo", "group"), feature_dim=16, augment=HeightMapAugment(pad=1, seed=1))
+    curl = CURL(Encoder((2, 16, 16), "yolo", "group"), feature_dim=16, augment=HeightMapAugment(pad=1, seed=1),
+                scope=scope)
+    stack = [p.detach().clone() for p in curl.encoder.stack.parameters()]
     obs = _piles(16, seed=1)
     optimizer = torch.optim.Adam(curl.parameters(), lr=1e-3)
     losses = []
@@ -126,7 +159,9 @@ def test_loss_falls_on_a_fixed_batch():
         losses.append(loss.item())
     first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
     assert first > 2.0  # about log(16) = 2.77 or above at first
-    assert last < 0.5 * first, losses
+    assert last < ratio * first, losses
+    unchanged = [torch.equal(a, b) for a, b in zip(stack, curl.encoder.stack.parameters())]
+    assert all(unchanged) if scope == "embedding" else not any(unchanged)
 
 
 @pytest.mark.parametrize("kwargs, name", [({"pad": -1}, "pad"), ({"pad": 1.5}, "pad"),
@@ -137,12 +172,32 @@ def test_augment_validation(kwargs, name):
 
 
 @pytest.mark.parametrize("kwargs, name", [({"momentum": 1.0}, "momentum"), ({"momentum": -0.1}, "momentum"),
-                                          ({"feature_dim": 0}, "feature_dim"), ({"augment": "crop"}, "augment")])
+                                          ({"feature_dim": 0}, "feature_dim"), ({"augment": "crop"}, "augment"),
+                                          ({"scope": "stack"}, "scope must be one of"),
+                                          ({"scope": None}, "scope must be one of")])
 def test_curl_validation(kwargs, name):
     with pytest.raises(ValueError, match=name):
         CURL(Encoder(OBS_SHAPE, "yolo", "group"), **kwargs)
     with pytest.raises(ValueError, match="encoder"):
         CURL(torch.nn.Linear(2, 2))
+
+
+def test_embedding_scope_needs_embed_and_stack():
+    class Flat(torch.nn.Module):
+        features = 8
+
+        def __init__(self):
+            super().__init__()
+            self.net = torch.nn.Sequential(torch.nn.Flatten(), torch.nn.Linear(2 * 8 * 8, 8))
+
+        def forward(self, obs):
+            return self.net(obs)
+
+    with pytest.raises(ValueError, match="embed and .stack"):
+        CURL(Flat())
+    curl = CURL(Flat(), feature_dim=4, scope="encoder")
+    curl.loss(_batch()).backward()
+    assert all(p.grad is not None for p in curl.encoder.parameters())
 
 
 def test_loss_validation():

@@ -1,6 +1,7 @@
 """``agpnet train`` end to end on the light backend with tiny configs: every algo (bc, rl and their hybrids with bc,
-cl and res) writes a run folder whose checkpoint evaluates; a stopped run resumed ends with the weights of an uninterrupted one; bad input is refused
-before anything is written."""
+cl and res) writes a run folder whose checkpoint evaluates; a stopped run resumed ends with the weights of an
+uninterrupted one (every hybrid, an rl+bc fine-tuning from --init, and rl on the Taichi backend); the CURL flags
+reach the CURL built; bad input is refused before anything is written."""
 
 import json
 
@@ -102,15 +103,32 @@ def test_hybrid_end_to_end(tmp_path, dataset, algo):
     assert (out / "value.pt").exists() == rl
 
 
-@pytest.mark.parametrize("algo", ["rl", "bc", "bc+cl", "rl+cl", "rl+res"])
-def test_resume_matches_an_uninterrupted_run(tmp_path, dataset, algo):
-    bc = not algo.startswith("rl")
+TAICHI = ["--backend", "taichi", "--arch", "cpu"]
+
+
+@pytest.mark.parametrize("algo, flags", [
+    ("rl", []), ("bc", []), ("bc+cl", []), ("rl+cl", []), ("rl+res", []), ("rl+bc+cl", []), ("rl+bc+res", []),
+    ("rl+bc+cl+res", ["--cl-scope", "encoder", "--cl-pad", "1", "--cl-noise", "0.05", "--cl-momentum", "0.9"]),
+    ("rl+bc", ["--init"]),
+    ("rl", TAICHI),
+], ids=["rl", "bc", "bc+cl", "rl+cl", "rl+res", "rl+bc+cl", "rl+bc+res", "rl+bc+cl+res-flags", "rl+bc-init",
+        "rl-taichi"])
+def test_resume_matches_an_uninterrupted_run(tmp_path, dataset, algo, flags):
+    bc, taichi = not algo.startswith("rl"), flags == TAICHI
     extra = (["--dataset", dataset, "--batch-size", "4", *LIGHT] if bc else RL) + ["--checkpoint-every", "3"]
+    extra += ["--dataset", dataset] if "bc" in algo and not bc else []
     extra += ["--cl-every", "2"] if "cl" in algo else []  # CL at updates 1, 3, (5): one of them after the resume
-    steps = 6 if bc else 32  # bc: 6 gradient steps; rl: 4 updates
-    half = "3" if bc else "2"
+    if flags == ["--init"]:  # from a bc policy with group norms, as DAgger's fine-tuning
+        init = tmp_path / "init"
+        assert _train(init, "bc", 2, "--dataset", dataset, "--norm", "group", "--batch-size", "8", "--holdout", "0",
+                      *LIGHT) == 0
+        flags = ["--init", str(init / "checkpoint.pt")]
+    extra += flags  # taichi: the later --backend and --arch win over RL's light ones
+    steps = 6 if bc else 16 if taichi else 32  # bc: 6 gradient steps; rl: 4 updates (taichi: 2)
+    half = "3" if bc else "1" if taichi else "2"
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
     assert _train(straight, algo, steps, *extra) == 0
+    assert json.loads((straight / "config.json").read_text())["train"]["backend"] == ("taichi" if taichi else "light")
     assert _train(resumed, algo, steps, *extra, "--stop-after", half) == 0
     state = torch.load(resumed / "training_state.pt", weights_only=False)
     assert state["update"] == int(half) and not load_checkpoint(resumed / "checkpoint.pt")[1]["user"]["complete"]
@@ -135,6 +153,15 @@ def test_resume_matches_an_uninterrupted_run(tmp_path, dataset, algo):
     (["--algo", "rl+cl", "--total-steps", "8", "--cl-coef", "-1"], "cl_coef must be None or a finite number > 0"),
     (["--algo", "rl", "--total-steps", "8", "--cl-every", "2"], "only used by the algos with +cl"),
     (["--algo", "rl+res", "--total-steps", "8", "--cl-coef", "2"], "only used by the algos with +cl"),
+    (["--algo", "rl", "--total-steps", "8", "--cl-scope", "encoder"], "--cl-scope: only used by the algos with +cl"),
+    (["--algo", "rl+bc", "--total-steps", "8", "--cl-pad", "0", "--cl-noise", "0.1"],
+     "--cl-pad, --cl-noise: only used by the algos with +cl"),
+    (["--algo", "rl+res", "--total-steps", "8", "--cl-momentum", "0.9"], "only used by the algos with +cl"),
+    (["--algo", "rl+cl", "--total-steps", "8", "--cl-scope", "stack"], "invalid choice: 'stack'"),
+    (["--algo", "rl+cl", "--total-steps", "8", "--cl-pad", "-1"], "cl_pad must be None or an integer in [0, 64]"),
+    (["--algo", "rl+cl", "--total-steps", "8", "--cl-noise", "2"], "cl_noise must be None or a number in [0, 1]"),
+    (["--algo", "rl+cl", "--total-steps", "8", "--cl-noise", "nan"], "cl_noise must be None or a number in [0, 1]"),
+    (["--algo", "rl+cl", "--total-steps", "8", "--cl-momentum", "1"], "cl_momentum must be None or a number in [0, 1)"),
     (["--algo", "bc+cl", "--total-steps", "8", "--batch-size", "1"], "+cl needs batches of at least 2"),
     (["--algo", "rl+bc+cl", "--total-steps", "8"], "--dataset is required"),
     (["--algo", "rl+res", "--total-steps", "8", "--dataset", "x.npz"], "--dataset is only used by the algos with bc"),
@@ -161,3 +188,20 @@ def test_an_existing_run_is_not_overwritten_and_resume_needs_the_same_config(tmp
     with pytest.raises(SystemExit):
         _train(tmp_path / "file", "rl", 8, *RL)
     assert "must be a folder" in capsys.readouterr().err
+
+
+def test_cl_flags_build_the_curl_and_are_stored(tmp_path, dataset):
+    from agpnet_taichi.policies.train import TrainConfig, _build_nets, check_config
+
+    out = tmp_path / "run"
+    assert _train(out, "bc+cl", 2, "--dataset", dataset, "--batch-size", "8", "--holdout", "0", "--cl-scope",
+                  "encoder", "--cl-pad", "1", "--cl-noise", "0.05", "--cl-momentum", "0.9", *LIGHT) == 0
+    train = json.loads((out / "config.json").read_text())["train"]
+    assert (train["cl_scope"], train["cl_pad"], train["cl_noise"], train["cl_momentum"]) == ("encoder", 1, 0.05, 0.9)
+    given = TrainConfig(algo="bc+cl", out=str(tmp_path / "x"), total_steps=2, dataset=dataset, cl_scope="encoder",
+                        cl_pad=1, cl_noise=0.05, cl_momentum=0.9)
+    default = TrainConfig(algo="bc+cl", out=str(tmp_path / "y"), total_steps=2, dataset=dataset)
+    for config, want in ((given, ("encoder", 1, 0.05, 0.9)), (default, ("embedding", 2, 0.0, 0.95))):
+        _, _, curl = _build_nets(config, check_config(config).env_config)
+        assert (curl.scope, curl.augment.pad, curl.augment.height_noise, curl.momentum) == want
+    assert (default.cl_scope, default.cl_pad, default.cl_noise, default.cl_momentum) == (None,) * 4

@@ -1,0 +1,731 @@
+"""``agpnet reproduce``: the paper's runs and tables end to end (issue 5, item 4).
+
+``reproduce table`` trains every algorithm of ``policies.train.ALGOS`` (or a subset) into ``DIR/runs/``,
+evaluates every checkpoint and SnP on the same seeded episodes and writes the paper's Table I
+(``table1.md``, ``table1.json``, ``table1.csv``). ``reproduce ablations`` trains one algorithm (the paper's
+RL+BC+CL) over the three ablations of the paper (down-sampling, networks, the Gaussian prior's sigma factor) and
+writes ``ablations.md`` and ``ablations.json``.
+
+One mechanism serves both: a ``Run`` (a ``TrainConfig`` and the ``EnvConfig`` it trains and is evaluated on) is
+checked (``check_run``) without writing anything, trained or resumed (``train_run``; a complete run is not
+retrained, an incomplete one is continued, a folder holding another config is refused), and the runs'
+checkpoints are evaluated by ``evaluate_policies``, which caches every (policy, scenario) cell as JSON in
+``DIR/eval/`` keyed by the checkpoint's weights and the evaluation settings, so that a rerun re-evaluates
+nothing. Everything is written atomically (``io.atomic_write``). Each command first plans (``plan_table``,
+``plan_ablations``): every argument is checked, and every run's config is compared with the one stored in its
+folder, before anything is written. See docs/reproduce.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .io import atomic_write
+
+PAPER_SCENARIOS = ("init", "continuous", "edge")
+"""The scenarios of the paper's tables, and of the expert dataset collected here."""
+TABLES = ("downsample", "networks", "gaussian")
+"""The ablation tables, in the paper's order."""
+DOWNSAMPLE = (1, 2, 3, 4)
+"""The down-sampling ablation: ``ObservationConfig.downsample_log2`` (the view is down-sampled by 2^N)."""
+NETWORKS = (("resnet", "resnet"), ("resnet", "yolo"), ("yolo", "resnet"), ("yolo", "yolo"))
+"""The network ablation: (policy_net, value_net)."""
+LAMBDAS = (1.0, 2.0, 3.0, 4.0)
+"""The Gaussian ablation: the prior's sigma factor ``lambda_sigma``."""
+BC_STEPS = 2000
+"""Default budget of bc and bc+cl: gradient steps."""
+RL_STEPS = 4096
+"""Default budget of every rl algo: env steps (at about 7 env steps/s for rl and 3.3 for +res on the Taichi
+backend on 2 CPU cores, the seven rl algos of Table I train in about 1.7 hours together)."""
+DATASET_SEED = 0
+"""``collect_dataset``'s seed for the expert data collected here: scenario i, episode k has seed 1000 i + k."""
+SEED_EVAL = 5000
+"""Default first evaluation seed: disjoint from the collected dataset's seeds (below 3000)."""
+EVAL_DIR, RUNS_DIR = "eval", "runs"
+TABLE_FORMAT, ABLATIONS_FORMAT, FORMAT_VERSION = "agpnet-table", "agpnet-ablations", 1
+ABLATION_METRICS = ("volume", "reward", "height", "done_rate")
+"""The paper's ablation rows (volume left, total reward, mean height left), plus the done rate."""
+ABLATION_HEADERS = {"volume": "volume left (m³) ↓", "reward": "total reward ↑", "height": "mean height left (m) ↓",
+                    "done_rate": "done rate ↑", "time": "time (s) ↓"}
+_FIXED_FIELDS = ("algo", "out", "total_steps", "dataset", "init")
+"""TrainConfig fields ``reproduce`` sets itself (the others are ``options``)."""
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def _check_int(value, name: str, lo: int, hi: int | None = None) -> int:
+    if not (_is_int(value) and value >= lo and (hi is None or value <= hi)):
+        accepted = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
+        raise ValueError(f"{name} must be {accepted}, got {value!r}")
+    return int(value)
+
+
+def _check_names(values, known: Sequence[str], name: str) -> list[str]:
+    names = [values] if isinstance(values, str) else list(values) if isinstance(values, Sequence) else None
+    if not names or len(set(names)) != len(names) or any(n not in known for n in names):
+        raise ValueError(f"{name} must be one or more distinct names from {tuple(known)}, got {values!r}")
+    return names
+
+
+def _check_out(out) -> Path:
+    if not isinstance(out, (str, Path)) or not str(out):
+        raise ValueError(f"out must be a folder path, got {out!r}")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out must be a folder (or not exist yet), got the file {out}")
+    return out
+
+
+def _check_options(options) -> dict:
+    from .policies.train import TrainConfig
+
+    if options is None:
+        return {}
+    if not isinstance(options, dict):
+        raise ValueError(f"options must be a dict of TrainConfig fields or None, got {type(options).__name__}")
+    known = [f.name for f in dataclasses.fields(TrainConfig) if f.name not in _FIXED_FIELDS]
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise ValueError(f"options may hold the TrainConfig fields {known}, got unknown {unknown} (algo, out, "
+                         f"total_steps, dataset and init are set by reproduce)")
+    return dict(options)
+
+
+def algo_label(name: str) -> str:
+    """The paper's column label: ``"rl+bc+cl+res"`` -> ``"RL+BC+CL+res"``, ``"snp"`` -> ``"SnP"``."""
+    if name == "snp":
+        return "SnP"
+    return "+".join(p if p == "res" else p.upper() for p in name.split("+"))
+
+
+def folder_name(algo: str) -> str:
+    """An algo as a folder name: ``+`` replaced by ``_``."""
+    return algo.replace("+", "_")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Environments and expert data
+
+
+def env_config(max_actions: int | None = None, downsample_log2: int | None = None):
+    """``EnvConfig()`` with the observation's ``downsample_log2`` and ``max_actions`` replaced where given (what
+    ``agpnet train`` trains rl on, and what the expert data is collected under). A value the config refuses
+    raises its ValueError."""
+    from .env import EnvConfig
+
+    config = EnvConfig()
+    if downsample_log2 is not None:
+        config = dataclasses.replace(config, observation=dataclasses.replace(config.observation,
+                                                                             downsample_log2=downsample_log2))
+    if max_actions is not None:
+        config = dataclasses.replace(config, max_actions=max_actions)
+    return config
+
+
+@dataclass(frozen=True)
+class ExpertData:
+    """An expert dataset a run trains on: ``path``, the ``EnvConfig`` it must hold, and whether ``ensure``
+    collects it (``episodes`` SnP episodes per paper scenario, seed ``DATASET_SEED``) when it is absent."""
+
+    path: Path
+    config: object
+    episodes: int | None = None
+    """Episodes per scenario to collect; None: a given file, never collected."""
+    own_max_actions: bool = False
+    """A given file whose ``max_actions`` the runs replace (``TrainConfig.max_actions`` set): not compared."""
+
+    def seeds(self) -> dict[str, set[int]]:
+        """The reset seeds of the dataset's episodes, per scenario (known before it is collected)."""
+        if self.path.is_file():
+            from .dataset import load_dataset
+
+            data = load_dataset(self.path)
+            out: dict[str, set[int]] = {}
+            for seed, scenario in zip(data.episode_seed, data.episode_scenario):
+                out.setdefault(data.scenarios[int(scenario)], set()).add(int(seed))
+            return out
+        return {s: set(range(DATASET_SEED + 1000 * i, DATASET_SEED + 1000 * i + self.episodes))
+                for i, s in enumerate(PAPER_SCENARIOS)}
+
+    def check(self) -> None:
+        """Refuse a file that exists but was collected under another config or (for a collected one) with other
+        settings; writes nothing."""
+        from .dataset import config_dict, config_difference, load_dataset
+
+        if self.path.exists() and not self.path.is_file():
+            raise ValueError(f"dataset {self.path} must be a file, got a folder")
+        if not self.path.is_file():
+            if self.episodes is None:
+                raise ValueError(f"dataset {self.path}: no such file")
+            return
+        data = load_dataset(self.path)
+        stored = dict(data.config_dict)
+        want = config_dict(self.config)
+        if self.own_max_actions:  # train replaces the file's max_actions by TrainConfig.max_actions
+            stored["max_actions"] = want["max_actions"]
+        diff = config_difference(stored, want)
+        if diff:
+            raise ValueError(f"dataset {self.path} ran under another EnvConfig than the runs train and are evaluated "
+                             f"on ({diff}); collect it with the same settings (e.g. --max-actions)")
+        if self.episodes is not None:
+            collect = data.user_meta.get("collect", {})
+            got = (data.policy, data.scenarios, collect.get("seed"), collect.get("episodes_per_scenario"))
+            want_meta = ("snp", list(PAPER_SCENARIOS), DATASET_SEED, self.episodes)
+            if got != want_meta:
+                raise ValueError(f"dataset {self.path} exists but was collected with (policy, scenarios, seed, "
+                                 f"episodes per scenario) = {got}, not {want_meta}; delete it to collect it anew, or "
+                                 f"pass the dataset episodes it was collected with")
+
+    def ensure(self, backend: str, storage: str, arch: str, progress: bool = False) -> Path:
+        """The dataset's path, collecting it first if it is absent (``collect_dataset``, atomic)."""
+        if not self.path.is_file():
+            from .dataset import collect_dataset
+
+            collect_dataset("snp", list(PAPER_SCENARIOS), self.episodes, seed=DATASET_SEED, config=self.config,
+                            backend=backend, storage=storage, arch=arch, out=self.path, progress=progress)
+        return self.path
+
+
+def _check_disjoint(data: ExpertData, scenarios: Sequence[str], episodes: int, seed_eval: int) -> None:
+    """Refuse evaluation episodes that are also expert episodes (same scenario, same reset seed)."""
+    evaluated = set(range(seed_eval, seed_eval + episodes))
+    for scenario, seeds in data.seeds().items():
+        common = sorted(evaluated & seeds) if scenario in scenarios else []
+        if common:
+            raise ValueError(f"seed_eval: the evaluation episodes (seeds {seed_eval} .. {seed_eval + episodes - 1}) "
+                             f"include {len(common)} of the expert dataset {data.path}'s {scenario} episodes (e.g. "
+                             f"seed {common[0]}); choose seed_eval outside its seeds (e.g. >= 3000)")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Runs: check, train or resume
+
+
+@dataclass(frozen=True)
+class Run:
+    """One training run: ``config`` (``out`` is its folder) and the ``EnvConfig`` it trains and is evaluated
+    on; ``data``, for the algos with bc, the expert dataset (``config.dataset``)."""
+
+    name: str
+    config: object
+    env_config: object
+    data: ExpertData | None = None
+
+    @property
+    def checkpoint(self) -> Path:
+        from .policies.train import CHECKPOINT_FILE
+
+        return Path(self.config.out) / CHECKPOINT_FILE
+
+
+def make_run(name: str, algo: str, folder, env, data: ExpertData | None, bc_steps: int, rl_steps: int,
+             options: dict) -> Run:
+    """The run of ``algo`` in ``folder``: ``bc_steps`` gradient steps (bc, bc+cl) or ``rl_steps`` env steps
+    (rl*), on ``data`` for the algos with bc, every other TrainConfig field from ``options``."""
+    from .policies.train import TrainConfig, is_rl, parts
+
+    bc = "bc" in parts(algo)
+    config = TrainConfig(algo=algo, out=str(folder), total_steps=rl_steps if is_rl(algo) else bc_steps,
+                         dataset=str(data.path) if bc else None, **options)
+    return Run(name, config, env, data if bc else None)
+
+
+def _probe(config, probe_out: str):
+    """The checks of ``check_config`` that need no dataset: ``config`` as the rl algo without bc of the same
+    parts (``rl`` or ``rl+cl``), without a dataset, in ``probe_out`` (a folder that is never created)."""
+    from .policies.train import is_rl, parts
+
+    rl = is_rl(config.algo)
+    changes = {"algo": "rl+cl" if "cl" in parts(config.algo) else "rl", "dataset": None, "out": probe_out}
+    if not rl:  # bc: its steps are gradient steps, its norm may be batch; the PPO fields are not its own
+        batch = config.num_envs * config.num_steps if _is_int(config.num_envs) and _is_int(config.num_steps) else 1
+        changes.update(total_steps=max(1, batch), num_minibatches=1, norm=None)
+    return dataclasses.replace(config, **changes)
+
+
+def check_run(run: Run, probe_out) -> None:
+    """Check ``run`` before anything is written: its settings (``check_config``, on the dataset where it exists,
+    else on a probe without it), and, where its folder already holds a run, that the stored config is the one
+    it would write (refused otherwise, naming the folder and the first differing field)."""
+    from .dataset import config_difference
+    from .policies.train import CONFIG_FILE, check_config, full_config
+
+    config, out = run.config, Path(run.config.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"run folder {out} must be a folder, got a file")
+    if run.data is not None and run.data.path.is_file():
+        check_config(dataclasses.replace(config, out=str(probe_out)))
+    else:
+        check_config(_probe(config, str(probe_out)))
+    stored = out / CONFIG_FILE
+    if stored.is_file():
+        full = full_config(config, run.env_config)
+        try:
+            diff = config_difference(json.loads(stored.read_text()), full)
+        except json.JSONDecodeError as err:
+            diff = f"{CONFIG_FILE} is not JSON ({err})"
+        if diff:
+            raise ValueError(f"run folder {out} holds a run with another config ({diff}); delete the folder to "
+                             f"train it anew, or choose another out folder")
+
+
+def train_run(run: Run, progress: bool = False) -> Path:
+    """Train ``run`` or, where its folder holds it already, continue it (``train(..., resume=True)``; a complete
+    run is not retrained, nothing is written); returns the checkpoint's path. A folder whose run was stopped
+    before its first checkpoint (``config.json`` but no training state) is trained from the start."""
+    from .dataset import config_dict, config_difference
+    from .policies.train import CONFIG_FILE, STATE_FILE, check_config, train
+
+    out = Path(run.config.out)
+    check_run(run, out / ".reproduce-check")
+    stored, state = out / CONFIG_FILE, out / STATE_FILE
+    if stored.is_file() and not state.is_file():
+        stored.unlink()  # its config matched (check_run) but no update was saved: start over
+    resume = stored.is_file()
+    prepared = check_config(run.config, resume)
+    diff = config_difference(config_dict(prepared.env_config), config_dict(run.env_config))
+    if diff:
+        raise ValueError(f"run {out} would train on another EnvConfig than it is evaluated on ({diff})")
+    summary = train(run.config, resume=resume, progress=progress, prepared=prepared)
+    if not summary["complete"]:
+        raise RuntimeError(f"run {out} ended at update {summary['update']} of {summary['total_updates']}")
+    return run.checkpoint
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Evaluation with a cache
+
+
+@dataclass(frozen=True)
+class Entry:
+    """A policy to evaluate: its table ``name``, ``policy`` (a ``POLICIES`` name or a checkpoint path) and the
+    ``EnvConfig`` it runs under."""
+
+    name: str
+    policy: str
+    env_config: object
+
+
+def _normal(value):
+    return json.loads(json.dumps(value))
+
+
+def evaluate_policies(entries: Sequence[Entry], scenarios: Sequence[str], episodes: int, seed: int,
+                      backend: str = "taichi", storage: str = "ndarray", arch: str = "auto", cache_dir=None,
+                      progress: bool = False) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
+    """``{name: {scenario: {metric: {"mean", "std"}}}}``: ``evaluate`` of every entry on every scenario
+    (``episodes`` episodes, seeds ``seed + k``). With ``cache_dir``, each (entry, scenario) cell is read from
+    ``cache_dir/NAME_SCENARIO.json`` where that file was written for the same weights (the checkpoint's
+    SHA-256) and settings, and written there (atomically) otherwise."""
+    from .dataset import config_dict
+    from .evaluate import Evaluation, evaluate, read_json, write_json
+    from .policies import POLICIES
+
+    out: dict = {}
+    for entry in entries:
+        if entry.policy in POLICIES:
+            source = entry.policy
+        else:
+            from .policies.checkpoint import load_checkpoint
+
+            source = load_checkpoint(entry.policy, entry.env_config)[1]["sha256"]  # refuses another config
+        out[entry.name] = {}
+        for scenario in scenarios:
+            key = _normal({"source": source, "scenario": scenario, "episodes": int(episodes), "seed": int(seed),
+                           "backend": backend, "storage": storage, "arch": arch,
+                           "config": config_dict(entry.env_config)})
+            path = None if cache_dir is None else Path(cache_dir) / f"{folder_name(entry.name)}_{scenario}.json"
+            if path is not None and path.is_file():
+                try:
+                    cached = read_json(path)
+                except (ValueError, OSError):
+                    cached = None
+                if cached is not None and cached.meta.get("cache") == key and entry.name in cached.table:
+                    out[entry.name][scenario] = cached.table[entry.name][scenario]
+                    continue
+            ev = evaluate([entry.policy], [scenario], episodes, seed=seed, config=entry.env_config, backend=backend,
+                          storage=storage, arch=arch, progress=progress)
+            stats = ev.table[entry.policy][scenario]
+            out[entry.name][scenario] = stats
+            if path is not None:
+                write_json(Evaluation({entry.name: {scenario: stats}},
+                                      {**ev.meta, "policies": [entry.name], "source": entry.policy, "cache": key}),
+                           path)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Table I
+
+
+@dataclass
+class TablePlan:
+    """What ``run_table`` does: checked by ``plan_table``, nothing written yet."""
+
+    out: Path
+    runs: list[Run]
+    data: ExpertData | None
+    env_config: object
+    scenarios: list[str]
+    episodes: int
+    seed_eval: int
+    backend: str
+    storage: str
+    arch: str
+
+
+@dataclass
+class Report:
+    """What a reproduce command produced: ``data`` (Table I: an ``evaluate.Evaluation``; the ablations: their
+    JSON object), ``markdown`` (the paper-layout tables) and the ``paths`` written."""
+
+    data: object
+    markdown: str
+    paths: list[Path] = field(default_factory=list)
+
+
+def _sim_settings(options: dict) -> tuple[str, str, str]:
+    from .policies.train import TrainConfig
+
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    return tuple(options.get(k, defaults[k]) for k in ("backend", "storage", "arch"))  # type: ignore[return-value]
+
+
+def _check_common(out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options):
+    out = _check_out(out)
+    from .scenarios import SCENARIOS
+
+    scenarios = _check_names(scenarios, SCENARIOS, "scenarios")
+    episodes = _check_int(episodes, "episodes", 1)
+    seed_eval = _check_int(seed_eval, "seed_eval", 0, 2**62)
+    dataset_episodes = _check_int(dataset_episodes, "dataset_episodes", 1, 1000)
+    bc_steps = _check_int(bc_steps, "bc_steps", 1)
+    rl_steps = _check_int(rl_steps, "rl_steps", 1)
+    options = _check_options(options)
+    return out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options
+
+
+def plan_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, seed_eval: int = SEED_EVAL,
+               dataset=None, dataset_episodes: int = 150, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
+               options: dict | None = None) -> TablePlan:
+    """Check everything ``reproduce_table`` takes, and every run folder already there, before anything is
+    written. ``algos``: names from ``ALGOS`` (None: all); ``dataset``: an ``agpnet collect`` file (None:
+    ``out/snp_dataset.npz``, collected when absent with ``dataset_episodes`` SnP episodes per paper scenario);
+    ``options``: the other TrainConfig fields (backend, storage, arch, seed, num_envs, ...)."""
+    from .policies.train import ALGOS, parts
+
+    out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options = _check_common(
+        out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options)
+    algos = [a for a in ALGOS if a in _check_names(list(ALGOS) if algos is None else algos, ALGOS, "algos")]
+    if dataset is not None and not isinstance(dataset, (str, Path)):
+        raise ValueError(f"dataset must be None or the path of an agpnet collect file, got {dataset!r}")
+    env = env_config(options.get("max_actions"))
+    data = None
+    if any("bc" in parts(a) for a in algos):
+        data = (ExpertData(Path(dataset), env, own_max_actions=options.get("max_actions") is not None)
+                if dataset is not None
+                else ExpertData(out / "snp_dataset.npz", env, dataset_episodes))
+        data.check()
+        _check_disjoint(data, scenarios, episodes, seed_eval)
+    runs = [make_run(a, a, out / RUNS_DIR / folder_name(a), env, data, bc_steps, rl_steps, options) for a in algos]
+    probe = out / RUNS_DIR / ".reproduce-check"
+    for run in runs:
+        check_run(run, probe)
+    backend, storage, arch = _sim_settings(options)
+    return TablePlan(out, runs, data, env, scenarios, episodes, seed_eval, backend, storage, arch)
+
+
+def paper_table(evaluation) -> str:
+    """Table I in the paper's layout: one column per policy, rows grouped by scenario, each metric (and the
+    done rate) as mean ± std."""
+    from .evaluate import DIGITS, HEADERS, METRICS
+
+    arrows = {"volume": " ↓", "height": " ↓", "time": " ↓", "reward": " ↑", "done_rate": " ↑"}
+    names = list(evaluation.table)
+    lines = ["| scenario | metric | " + " | ".join(algo_label(n) for n in names) + " |",
+             "|---|---|" + "|".join(["---:"] * len(names)) + "|"]
+    for scenario in evaluation.meta["scenarios"]:
+        for k, metric in enumerate(METRICS):
+            cells = [f"**{scenario}**" if k == 0 else "", HEADERS[metric] + arrows[metric]]
+            for name in names:
+                s = evaluation.table[name][scenario][metric]
+                cells.append(f"{s['mean']:.{DIGITS[metric]}f} ± {s['std']:.{DIGITS[metric]}f}")
+            lines.append("| " + " | ".join(cells) + " |")
+    meta = evaluation.meta
+    last = meta["seed"] + meta["episodes"] - 1
+    lines += ["", (f"{meta['episodes']} episodes per cell, seeds {meta['seed']} .. {last}, {meta['backend']} "
+                   f"backend; mean ± std over the episodes (ddof = 0).")]
+    return "\n".join(lines)
+
+
+def run_table(plan: TablePlan, progress: bool = False) -> Report:
+    """Collect the expert data (if absent), train or resume every run, evaluate SnP and every checkpoint, write
+    ``table1.md``, ``table1.json`` and ``table1.csv`` in ``plan.out``."""
+    from . import __version__
+    from .dataset import config_dict
+    from .evaluate import FORMAT, Evaluation, to_markdown, write_csv, write_json
+
+    if plan.data is not None:
+        plan.data.ensure(plan.backend, plan.storage, plan.arch, progress)
+    checkpoints = {run.name: train_run(run, progress) for run in plan.runs}
+    entries = [Entry("snp", "snp", plan.env_config)] + [Entry(r.name, str(checkpoints[r.name]), r.env_config)
+                                                        for r in plan.runs]
+    table = evaluate_policies(entries, plan.scenarios, plan.episodes, plan.seed_eval, plan.backend, plan.storage,
+                              plan.arch, cache_dir=plan.out / EVAL_DIR, progress=progress)
+    meta = {"seed": plan.seed_eval, "episodes": plan.episodes, "scenarios": list(plan.scenarios),
+            "policies": list(table), "backend": plan.backend, "storage": plan.storage,
+            "config": config_dict(plan.env_config), "version": __version__, "format": FORMAT,
+            "checkpoints": {name: str(path) for name, path in checkpoints.items()},
+            "train": {r.name: dataclasses.asdict(r.config) for r in plan.runs},
+            "dataset": None if plan.data is None else str(plan.data.path)}
+    evaluation = Evaluation(table, meta)
+    paper = paper_table(evaluation)
+    text = (f"# Table I (reproduced)\n\n{paper}\n\n## Long form\n\n{to_markdown(evaluation)}\n\n"
+            f"Checkpoints: {', '.join(f'{n}: `{p}`' for n, p in checkpoints.items()) or 'none'}.\n")
+    paths = [write_json(evaluation, plan.out / "table1.json"), write_csv(evaluation, plan.out / "table1.csv"),
+             atomic_write(plan.out / "table1.md", lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))]
+    return Report(evaluation, paper, paths)
+
+
+def reproduce_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, seed_eval: int = SEED_EVAL,
+                    dataset=None, dataset_episodes: int = 150, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
+                    options: dict | None = None, progress: bool = False) -> Report:
+    """``run_table(plan_table(...))``: the paper's Table I end to end, into the folder ``out``."""
+    return run_table(plan_table(out, algos, scenarios, episodes, seed_eval, dataset, dataset_episodes, bc_steps,
+                                rl_steps, options), progress)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Ablations
+
+
+@dataclass
+class Cell:
+    """One column of an ablation table: its ``label``, ``value``, and the ``run`` (None: not run, ``reason``)."""
+
+    table: str
+    label: str
+    value: object
+    run: Run | None
+    reason: str | None = None
+    state_size: tuple[int, int] | None = None
+    policy_params: int | None = None
+
+
+@dataclass
+class AblationPlan:
+    out: Path
+    algo: str
+    cells: list[Cell]
+    data: list[ExpertData]
+    scenarios: list[str]
+    episodes: int
+    seed_eval: int
+    backend: str
+    storage: str
+    arch: str
+
+
+def _policy_params(env, options: dict, algo: str) -> int:
+    import torch
+
+    from .policies.networks import PolicyNet, parameter_count
+    from .policies.train import TrainConfig
+
+    probe = TrainConfig(algo=algo, out="", total_steps=1, **options)
+    with torch.random.fork_rng(devices=[]):
+        net = PolicyNet.for_config(env, probe.policy_net, probe.lambda_sigma, norm=probe.norm_used)
+    return parameter_count(net)
+
+
+def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSAMPLE, networks=NETWORKS,
+                   lambdas=LAMBDAS, scenarios=PAPER_SCENARIOS, episodes: int = 20, seed_eval: int = SEED_EVAL,
+                   dataset_episodes: int = 50, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
+                   options: dict | None = None) -> AblationPlan:
+    """Check everything ``reproduce_ablations`` takes before anything is written. ``tables``: names from
+    ``TABLES``; ``downsample``, ``networks``, ``lambdas``: the values of each table (the paper's by default);
+    the fields a table does not vary come from ``options`` (policy_net, value_net, lambda_sigma) or
+    ``EnvConfig()`` (downsample_log2). A down-sampling value the EnvConfig refuses is a cell not run, with the
+    reason. Runs whose TrainConfig is the same (the default cell of several tables) are one run."""
+    from .env import EnvConfig
+    from .policies.networks import VARIANTS, check_lambda_sigma
+    from .policies.train import ALGOS, parts
+
+    out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options = _check_common(
+        out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options)
+    if algo not in ALGOS:
+        raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
+    tables = [t for t in TABLES if t in _check_names(tables, TABLES, "tables")]
+    values = {"downsample": list(downsample) if isinstance(downsample, Sequence) else downsample,
+              "networks": list(networks) if isinstance(networks, Sequence) else networks,
+              "lambdas": list(lambdas) if isinstance(lambdas, Sequence) else lambdas}
+    for name, vals in values.items():
+        if not isinstance(vals, list) or not vals or len({repr(v) for v in vals}) != len(vals):
+            raise ValueError(f"{name} must be a non-empty list of distinct values, got {vals!r}")
+    for n in values["downsample"]:
+        if not _is_int(n):
+            raise ValueError(f"downsample values must be integers (downsample_log2), got {n!r}")
+    for pair in values["networks"]:
+        if not (isinstance(pair, (tuple, list)) and len(pair) == 2 and all(p in VARIANTS for p in pair)):
+            raise ValueError(f"networks must be (policy_net, value_net) pairs of {VARIANTS}, got {pair!r}")
+    for lam in values["lambdas"]:
+        check_lambda_sigma(lam)
+    bc = "bc" in parts(algo)
+    default_n = EnvConfig().observation.downsample_log2
+    max_actions = options.get("max_actions")
+    datasets: dict[int, ExpertData] = {}
+    runs: dict[str, Run] = {}
+
+    def cell(table: str, label: str, value, n: int, overrides: dict) -> Cell:
+        try:
+            env = env_config(max_actions, n)
+        except ValueError as err:
+            return Cell(table, label, value, None, f"invalid EnvConfig: {err}")
+        size, opts = env.observation.pixel_grid, {**options, **overrides}
+        if not bc and n != default_n:
+            return Cell(table, label, value, None, f"{algo} trains without expert data, on EnvConfig() (only "
+                        "max_actions can be set): its observation cannot be changed", size,
+                        _policy_params(env, opts, algo))
+        data = None
+        if bc:
+            data = datasets.setdefault(n, ExpertData(out / f"snp_dataset_ds{n}.npz", env, dataset_episodes))
+        run = make_run("", algo, out / RUNS_DIR, env, data, bc_steps, rl_steps, opts)
+        c = run.config
+        folder = (f"{folder_name(algo)}-ds{n}-P{c.policy_net}-V{c.value_net}-lambda{float(c.lambda_sigma):g}")
+        run = dataclasses.replace(run, name=folder, config=dataclasses.replace(c, out=str(out / RUNS_DIR / folder)))
+        if folder in runs and runs[folder] != run:  # cannot happen: the folder names the fields that vary
+            raise AssertionError(f"two ablation cells map to {folder} with other configs")
+        run = runs.setdefault(folder, run)
+        return Cell(table, label, value, run, None, size, _policy_params(env, opts, algo))
+
+    cells: list[Cell] = []
+    if "downsample" in tables:
+        cells += [cell("downsample", f"2^{n}", int(n), int(n), {}) for n in values["downsample"]]
+    if "networks" in tables:
+        short = {"resnet": "r", "yolo": "Y"}
+        cells += [cell("networks", f"P={short[p]}, V={short[v]}", [p, v], default_n,
+                       {"policy_net": p, "value_net": v}) for p, v in values["networks"]]
+    if "gaussian" in tables:
+        cells += [cell("gaussian", f"{float(lam):g}", float(lam), default_n, {"lambda_sigma": float(lam)})
+                  for lam in values["lambdas"]]
+    for data in datasets.values():
+        data.check()
+        _check_disjoint(data, scenarios, episodes, seed_eval)
+    probe = out / RUNS_DIR / ".reproduce-check"
+    for run in runs.values():
+        check_run(run, probe)
+    backend, storage, arch = _sim_settings(options)
+    return AblationPlan(out, algo, cells, list(datasets.values()), scenarios, episodes, seed_eval, backend, storage,
+                        arch)
+
+
+def pooled(per_scenario: dict[str, dict[str, float]]) -> dict[str, float]:
+    """The mean and population std over the episodes of several scenarios of equal episode counts, from each
+    scenario's mean and std (ddof = 0)."""
+    means = np.array([s["mean"] for s in per_scenario.values()], np.float64)
+    stds = np.array([s["std"] for s in per_scenario.values()], np.float64)
+    mean = float(means.mean())
+    var = float(np.mean(stds ** 2 + means ** 2) - mean ** 2)
+    return {"mean": mean, "std": math.sqrt(max(var, 0.0))}
+
+
+def _ablation_markdown(report: dict) -> str:
+    from .evaluate import DIGITS
+
+    titles = {"downsample": "State-space down-sampling", "networks": "Network architectures (P: policy, V: value; "
+              "r: ResNet, Y: YOLO-lite)", "gaussian": "Gaussian prior's sigma factor"}
+    scenarios = report["meta"]["scenarios"]
+    scopes = (["all"] if len(scenarios) > 1 else []) + list(scenarios)
+    parts = [f"# Ablations of {algo_label(report['meta']['algo'])} (reproduced)"]
+    for table, cells in report["tables"].items():
+        lines = [f"## {titles[table]}", "", "| | " + " | ".join(c["label"] for c in cells) + " |",
+                 "|---|" + "|".join(["---:"] * len(cells)) + "|"]
+        if table == "downsample":
+            lines.append("| state space size (pixels) | " + " | ".join(
+                f"{c['state_size'][0]}x{c['state_size'][1]}" if c.get("state_size") else "–" for c in cells) + " |")
+            lines.append("| params in policy net | " + " | ".join(
+                f"{c['policy_params']:,}" if c.get("policy_params") is not None else "–" for c in cells) + " |")
+        for scope in scopes:
+            for metric in ABLATION_METRICS:
+                row = [f"{ABLATION_HEADERS[metric]}, {scope}"]
+                for c in cells:
+                    if c["status"] != "ok":
+                        row.append("not run")
+                        continue
+                    s = c["results"][scope][metric]
+                    row.append(f"{s['mean']:.{DIGITS[metric]}f} ± {s['std']:.{DIGITS[metric]}f}")
+                lines.append("| " + " | ".join(row) + " |")
+        notes = [f"- {c['label']}: not run: {c['reason']}" for c in cells if c["status"] != "ok"]
+        parts.append("\n".join(lines + ([""] + notes if notes else [])))
+    meta = report["meta"]
+    parts.append(f"{meta['episodes']} episodes per scenario and cell, seeds {meta['seed']} .. "
+                 f"{meta['seed'] + meta['episodes'] - 1}, scenarios {', '.join(scenarios)}, {meta['backend']} "
+                 f"backend; mean ± std over the episodes (ddof = 0)"
+                 + ("; 'all' pools the scenarios' episodes." if len(scenarios) > 1 else "."))
+    return "\n\n".join(parts) + "\n"
+
+
+def run_ablations(plan: AblationPlan, progress: bool = False) -> Report:
+    """Collect the expert data needed (if absent), train or resume every run, evaluate them, write
+    ``ablations.md`` and ``ablations.json`` in ``plan.out``."""
+    from . import __version__
+
+    for data in plan.data:
+        data.ensure(plan.backend, plan.storage, plan.arch, progress)
+    runs = list(dict.fromkeys(c.run.name for c in plan.cells if c.run is not None))
+    by_name = {c.run.name: c.run for c in plan.cells if c.run is not None}
+    checkpoints = {name: train_run(by_name[name], progress) for name in runs}
+    results = evaluate_policies([Entry(n, str(checkpoints[n]), by_name[n].env_config) for n in runs],
+                                plan.scenarios, plan.episodes, plan.seed_eval, plan.backend, plan.storage, plan.arch,
+                                cache_dir=plan.out / EVAL_DIR, progress=progress)
+    tables: dict = {}
+    for c in plan.cells:
+        entry = {"label": c.label, "value": c.value, "status": "ok" if c.run is not None else "not run",
+                 "reason": c.reason, "state_size": list(c.state_size) if c.state_size else None,
+                 "policy_params": c.policy_params, "run": None, "results": None}
+        if c.run is not None:
+            per = results[c.run.name]
+            res = {s: per[s] for s in plan.scenarios}
+            if len(plan.scenarios) > 1:
+                res = {"all": {m: pooled({s: per[s][m] for s in plan.scenarios}) for m in per[plan.scenarios[0]]},
+                       **res}
+            entry.update(run=str(c.run.config.out), checkpoint=str(checkpoints[c.run.name]), results=res)
+        tables.setdefault(c.table, []).append(entry)
+    report = {"format": ABLATIONS_FORMAT, "format_version": FORMAT_VERSION, "tables": tables,
+              "meta": {"algo": plan.algo, "seed": plan.seed_eval, "episodes": plan.episodes,
+                       "scenarios": list(plan.scenarios), "backend": plan.backend, "storage": plan.storage,
+                       "version": __version__,
+                       "train": {n: dataclasses.asdict(by_name[n].config) for n in runs},
+                       "datasets": [str(d.path) for d in plan.data]}}
+    from .dataset import _jsonable
+
+    report = _jsonable(report, "ablations")
+    text = json.dumps(report, indent=2, ensure_ascii=False, allow_nan=False) + "\n"
+    markdown = _ablation_markdown(report)
+    paths = [atomic_write(plan.out / "ablations.json", lambda tmp: Path(tmp).write_text(text, encoding="utf-8")),
+             atomic_write(plan.out / "ablations.md", lambda tmp: Path(tmp).write_text(markdown, encoding="utf-8"))]
+    return Report(report, markdown, paths)
+
+
+def reproduce_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSAMPLE, networks=NETWORKS,
+                        lambdas=LAMBDAS, scenarios=PAPER_SCENARIOS, episodes: int = 20, seed_eval: int = SEED_EVAL,
+                        dataset_episodes: int = 50, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
+                        options: dict | None = None, progress: bool = False) -> Report:
+    """``run_ablations(plan_ablations(...))``: the paper's ablation tables end to end, into the folder ``out``."""
+    return run_ablations(plan_ablations(out, algo, tables, downsample, networks, lambdas, scenarios, episodes,
+                                        seed_eval, dataset_episodes, bc_steps, rl_steps, options), progress)
+
+
+__all__ = ["DOWNSAMPLE", "LAMBDAS", "NETWORKS", "PAPER_SCENARIOS", "TABLES", "Entry", "ExpertData", "Report", "Run",
+           "algo_label", "check_run", "env_config", "evaluate_policies", "make_run", "paper_table", "plan_ablations",
+           "plan_table", "pooled", "reproduce_ablations", "reproduce_table", "run_ablations", "run_table",
+           "train_run"]
