@@ -1,8 +1,8 @@
 """The two demos of the command line.
 
-- ``agpnet demo`` (``run_grading_demo``), the README's main job: the SnP expert, and the random policy for
-  comparison, grading a few seeded Init sites through ``evaluate.evaluate``; the metrics table, and the figures
-  of SnP's episode 0.
+- ``agpnet demo`` (``run_grading_demo``), the README's main job: the SnP expert, the shipped learned policy
+  (``agpnet``, docs/agpnet_policy.md) and the random policy for comparison, grading a few seeded Init sites
+  through ``evaluate.evaluate``; the metrics table, and the figures of SnP's episode 0.
 - ``agpnet pushes`` (``run_pushes``), the soil core alone: seeded Gaussian piles pushed by three blade legs in
   both backends, a PNG of the height maps before and after, and the mass error.
 """
@@ -121,8 +121,8 @@ def run_pushes(out: Path, size: int = 128, piles: int = 3, seed: int = 0, arch: 
 
 # --- the grading demo (agpnet demo) ----------------------------------------------------------------------------
 
-GRADING_POLICIES = ("snp", "random")
-"""The expert, and the random policy for comparison."""
+GRADING_POLICIES = ("snp", "agpnet", "random")
+"""The expert, the shipped learned policy, and the random policy for comparison."""
 GRADING_SCENARIO = "init"
 GRADING_PREFIX = "snp_init_ep0"
 """File names of the figures: ``{prefix}_trajectory.png``, ``{prefix}_snapshots.png`` and ``{prefix}.gif``."""
@@ -138,7 +138,7 @@ class GradingDemo:
 
 def run_grading_demo(out_dir, episodes: int = 2, seed: int = 0, backend: str = "taichi", arch: str = "auto",
                      max_actions: int | None = None, progress: bool = False) -> GradingDemo:
-    """SnP and the random policy on ``episodes`` Init episodes (episode k reset with ``seed + k``), on
+    """SnP, the shipped policy and the random policy on ``episodes`` Init episodes (episode k reset with ``seed + k``), on
     ``EnvConfig()`` with ``max_actions`` replaced where given, ndarray storage; the dH maps are kept for episode 0
     only, and SnP's are drawn into ``out_dir`` (created if missing) with the prefix ``GRADING_PREFIX``."""
     import dataclasses

@@ -28,6 +28,21 @@ def is_checkpoint_path(name) -> bool:
     return isinstance(name, (str, os.PathLike)) and name not in NAMES and Path(name).is_file()
 
 
+def shipped_net(name: str, env_config):
+    """The ``PolicyNet`` of the shipped policy ``name``. A network depends on the observation alone, so only the
+    observation config must match ``env_config``'s (the episode limit, the reward and the scenarios may
+    differ; a checkpoint path, by contrast, must match the whole config)."""
+    from agpnet_taichi.dataset import config_dict, config_difference
+
+    from .checkpoint import load_checkpoint
+
+    net, meta = load_checkpoint(SHIPPED[name])
+    diff = config_difference(meta["config"]["observation"], config_dict(env_config)["observation"], "observation")
+    if diff:
+        raise ValueError(f"policy {name!r} was trained on another observation than env_config's: {diff}")
+    return net
+
+
 def make_policy(name, env_config, seed: int = 0):
     """The policy for environments built with ``env_config``: ``name`` is one of ``NAMES`` (``seed`` seeds
     the random policy; a ``SHIPPED`` name loads its checkpoint) or the path of a checkpoint file (``checkpoint.save_checkpoint``) of a ``PolicyNet``
@@ -42,10 +57,10 @@ def make_policy(name, env_config, seed: int = 0):
     if name in SHIPPED or is_checkpoint_path(name):
         from .checkpoint import NetworkPolicy
         if name in SHIPPED:
-            return NetworkPolicy.from_checkpoint(SHIPPED[name], env_config, name=name)
+            return NetworkPolicy(shipped_net(name, env_config), name)
         return NetworkPolicy.from_checkpoint(name, env_config)
     raise ValueError(f"policy must be one of {NAMES} or the path of a checkpoint file, got {name!r}"
                      + (" (no such file)" if isinstance(name, (str, os.PathLike)) else ""))
 
 
-__all__ = ["NAMES", "POLICIES", "SHIPPED", "GreedyPolicy", "RandomPolicy", "SnPConfig", "SnPPolicy", "is_checkpoint_path", "make_policy"]
+__all__ = ["NAMES", "POLICIES", "SHIPPED", "shipped_net", "GreedyPolicy", "RandomPolicy", "SnPConfig", "SnPPolicy", "is_checkpoint_path", "make_policy"]

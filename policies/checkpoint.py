@@ -140,29 +140,37 @@ def load_checkpoint(path, config=None) -> tuple[nn.Module, dict]:
 class NetworkPolicy:
     """A ``PolicyNet`` as a policy: ``act(obs)`` takes (B, C, rows, cols) observations (numpy or torch) and
     returns (B, 2) int64 (p, s). By default the argmax of each head, deterministic; with ``sample=True`` the
-    actions are drawn from the heads by a torch generator seeded with ``seed``, so the draws repeat."""
+    actions are drawn from the heads by a torch generator seeded with ``seed``, so the draws repeat.
 
-    def __init__(self, net: PolicyNet, name: str, sample: bool = False, seed: int = 0):
+    ``inside_only`` (default True) keeps p and s on pixels wholly inside the site (observation channel 1 == 0):
+    the env fails an action whose pixel centre lies outside, and a pixel with no sample outside cannot have its
+    centre there. Where a row has no such pixel the heads choose unmasked. The mask acts at ``act`` only; the
+    net's distribution (and so training) is unchanged. SnP picks a pixel partly outside in 0.3 % of its
+    actions, so the mask rarely binds on expert-like choices."""
+
+    def __init__(self, net: PolicyNet, name: str, sample: bool = False, seed: int = 0, inside_only: bool = True):
         if not isinstance(net, PolicyNet):
             raise ValueError(f"net must be a PolicyNet, got {type(net).__name__}")
         if not (isinstance(name, str) and name):
             raise ValueError(f"name must be a non-empty string, got {name!r}")
         if not isinstance(sample, bool):
             raise ValueError(f"sample must be a bool, got {sample!r}")
+        if not isinstance(inside_only, bool):
+            raise ValueError(f"inside_only must be a bool, got {inside_only!r}")
         if not (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and 0 <= seed < 2**63):
             raise ValueError(f"seed must be an integer in [0, 2^63), got {seed!r}")
-        self.net, self.name, self.sample = net, name, sample
+        self.net, self.name, self.sample, self.inside_only = net, name, sample, inside_only
         self.generator = torch.Generator().manual_seed(int(seed))
 
     @classmethod
     def from_checkpoint(cls, path, config=None, name: str | None = None, sample: bool = False,
-                        seed: int = 0) -> NetworkPolicy:
+                        seed: int = 0, inside_only: bool = True) -> NetworkPolicy:
         """The policy of the checkpoint at ``path`` (``load_checkpoint(path, config)``), named ``name`` or the
         file's stem."""
         net, meta = load_checkpoint(path, config)
         if not isinstance(net, PolicyNet):
             raise ValueError(f"{path}: holds a {meta['network']}, not a PolicyNet")
-        return cls(net, name if name is not None else Path(path).stem, sample, seed)
+        return cls(net, name if name is not None else Path(path).stem, sample, seed, inside_only)
 
     def act(self, obs) -> np.ndarray:
         x = torch.as_tensor(np.asarray(obs, np.float32) if not isinstance(obs, torch.Tensor) else obs,
@@ -174,6 +182,10 @@ class NetworkPolicy:
                 lp, ls = self.net(x)
         finally:
             self.net.train(was_training)
+        if self.inside_only:
+            inside = x[:, 1].flatten(1) == 0  # (B, P)
+            keep = inside | ~inside.any(1, keepdim=True)  # a row with no pixel inside stays unmasked
+            lp, ls = (torch.where(keep, logits, torch.finfo(logits.dtype).min) for logits in (lp, ls))
         actions = sample(lp, ls, self.generator) if self.sample else mode(lp, ls)
         return actions.numpy().astype(np.int64)
 

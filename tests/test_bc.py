@@ -66,7 +66,7 @@ def test_bc_agrees_with_snp_on_held_out_episodes(dataset, trained):
     baseline = action_agreement(np.full((len(hold_rows), 2), favourite), dataset.actions[hold_rows], (24, 24))
     assert last["p_within1"] > 2 * baseline["p_within1"]  # measured 4x
     # the agreement is the argmax policy's: the same numbers from NetworkPolicy on the held-out rows
-    chosen = NetworkPolicy(net, "bc").act(dataset.observations[hold_rows])
+    chosen = NetworkPolicy(net, "bc", inside_only=False).act(dataset.observations[hold_rows])
     assert action_agreement(chosen, dataset.actions[hold_rows], (24, 24)) == {k: last[k] for k in
                                                                          ("p_exact", "p_within1", "s_exact",
                                                                           "s_within1")}
@@ -140,6 +140,29 @@ def test_checkpoint_round_trip(tmp_path, trained):
     assert draws[0].shape == (5, 2) and np.array_equal(*draws)
 
 
+def test_network_policy_keeps_p_and_s_inside_the_site(trained):
+    net, _ = trained
+    obs = np.zeros((3, 2, 24, 24), np.float32)
+    obs[:, 0] = np.random.default_rng(1).uniform(-0.2, 0.2, (3, 24, 24))
+    obs[0, 1, 12:] = 1.0  # the rows around the dozer (pixel row 18), where the prior peaks, lie outside
+    obs[1, 1, 12:] = 0.25  # partly outside
+    obs[2, 1] = 1.0  # nothing inside: the heads choose unmasked
+    inside = obs[:, 1].reshape(3, -1) == 0
+    free = NetworkPolicy(net, "bc", inside_only=False).act(obs)
+    assert not inside[0, free[0]].all() and not inside[1, free[1]].all()  # unmasked, the net would step out
+    kept = NetworkPolicy(net, "bc").act(obs)
+    for b in (0, 1):
+        assert inside[b, kept[b]].all()
+        # the masked choice is the best pixel inside
+        with torch.no_grad():
+            lp, ls = net(torch.from_numpy(obs[b:b + 1]))
+        for head, logits in enumerate((lp[0], ls[0])):
+            assert kept[b, head] == int(torch.where(torch.from_numpy(inside[b]), logits, -torch.inf).argmax())
+    assert np.array_equal(kept[2], free[2])
+    draws = NetworkPolicy(net, "bc", sample=True, seed=3).act(np.repeat(obs[:1], 50, axis=0))
+    assert inside[0, draws].all()
+
+
 def test_corrupted_and_mismatched_checkpoints_are_refused(tmp_path, trained):
     net, _ = trained
     path = save_checkpoint(tmp_path / "bc.pt", net, config=CFG)
@@ -184,7 +207,7 @@ def test_checkpoint_as_a_policy_in_rollout_and_cli(tmp_path, trained, capsys):
     assert [e.policy for e in eps] == ["bc_yolo"] * 2 and all(1 <= e.length <= 8 for e in eps)
     again = run_episodes(policy, "edge", 2, seed=3, config=CFG, num_envs=1, **LIGHT)
     assert [e.actions.tolist() for e in again] == [e.actions.tolist() for e in eps]  # deterministic
-    with pytest.raises(ValueError, match=r"policy must be one of \('snp', 'random', 'greedy'\) or the path of a "
+    with pytest.raises(ValueError, match=r"policy must be one of \('snp', 'random', 'greedy', 'agpnet'\) or the path of a "
                                          r"checkpoint file"):
         make_policy(str(tmp_path / "nothing.pt"), CFG)
     with pytest.raises(ValueError, match="made for another config"):
@@ -198,4 +221,4 @@ def test_checkpoint_as_a_policy_in_rollout_and_cli(tmp_path, trained, capsys):
     assert f"| {path} | edge |" in out and "| snp | edge |" in out
     with pytest.raises(SystemExit):
         main(["evaluate", "--policy", str(tmp_path / "nothing.pt"), "--backend", "light"])
-    assert "must be one of ('snp', 'random', 'greedy') or the path of a checkpoint file" in capsys.readouterr().err
+    assert "must be one of ('snp', 'random', 'greedy', 'agpnet') or the path of a checkpoint file" in capsys.readouterr().err

@@ -1,5 +1,5 @@
-"""The README's main job: ``agpnet demo`` grades Init sites with SnP (and the random policy), prints the metrics
-table and writes the figures; ``agpnet pushes``, the soil core's demo, prints its table and writes a PNG."""
+"""The README's main job: ``agpnet demo`` grades Init sites with SnP, the shipped policy and the random one,
+prints the metrics table and writes the figures; ``agpnet pushes``, the soil core's demo, prints its table and writes a PNG."""
 
 import numpy as np
 import pytest
@@ -15,7 +15,8 @@ FIGURES = ("snp_init_ep0_trajectory.png", "snp_init_ep0_snapshots.png", "snp_ini
 def _check_demo(tmp_path, printed: str, backend: str, episodes: int) -> None:
     out = tmp_path / "figs"
     rows = [line for line in printed.splitlines() if line.startswith("| ")]
-    assert [row.split(" | ")[:2] for row in rows[1:]] == [["| snp", "init"], ["| random", "init"]]
+    assert [row.split(" | ")[:2] for row in rows[1:]] == [["| snp", "init"], ["| agpnet", "init"],
+                                                          ["| random", "init"]]
     assert f"{episodes} episodes per cell, seeds 0 .. {episodes - 1}, {backend} backend" in printed
     assert sorted(p.name for p in out.iterdir()) == sorted(FIGURES)  # no temporary file left behind
     assert list(tmp_path.iterdir()) == [out]

@@ -1,0 +1,46 @@
+"""The shipped policy, ``agpnet`` (policies/agpnet.pt, docs/agpnet_policy.md): it loads by name, matches only on the
+observation, keeps to the site, and grades Init sites on the Taichi backend."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from agpnet_taichi.env import EnvConfig
+from agpnet_taichi.policies import NAMES, SHIPPED, make_policy
+from agpnet_taichi.policies.checkpoint import load_checkpoint
+from agpnet_taichi.rollout import run_episodes
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def test_the_checkpoint_is_a_policy_net_for_the_default_config():
+    assert "agpnet" in NAMES and SHIPPED["agpnet"].is_file()
+    net, meta = load_checkpoint(SHIPPED["agpnet"], EnvConfig())  # the whole default config, strictly
+    assert net.obs_shape == EnvConfig().observation.shape and net.norm == "group"
+    assert SHIPPED["agpnet"].stat().st_size < 4 * 2**20  # small enough for the repository
+
+
+def test_agpnet_by_name_acts_deterministically_inside_the_site():
+    policy = make_policy("agpnet", dataclasses.replace(EnvConfig(), max_actions=3))  # another episode limit is fine
+    assert policy.name == "agpnet"
+    obs = np.zeros((4, 2, 24, 24), np.float32)
+    obs[:, 0] = np.random.default_rng(0).uniform(-0.3, 0.6, (4, 24, 24))
+    obs[:, 1, :, :4] = 1.0  # the left border outside
+    a = policy.act(obs)
+    assert a.shape == (4, 2) and np.array_equal(a, policy.act(obs))
+    assert (a % 24 >= 4).all()
+
+
+def test_agpnet_refuses_another_observation():
+    cfg = EnvConfig()
+    other = dataclasses.replace(cfg, observation=dataclasses.replace(cfg.observation, downsample_log2=2))
+    with pytest.raises(ValueError, match="observation.downsample_log2: file 3, expected 2"):
+        make_policy("agpnet", other)
+
+
+def test_agpnet_grades_init_sites_on_taichi():
+    # the demo's first two Init sites: done (95 % of the soil graded) in both, no action outside the site
+    episodes = run_episodes("agpnet", "init", 2, seed=0, backend="taichi", storage="fields", arch="cpu")
+    assert [e.done for e in episodes] == [True, True] and not any(e.failed for e in episodes)
+    assert all(e.graded_share >= 0.95 and e.total_reward > 9 for e in episodes)
