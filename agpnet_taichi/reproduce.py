@@ -367,6 +367,28 @@ def evaluate_policies(entries: Sequence[Entry], scenarios: Sequence[str], episod
 # Table I
 
 
+@dataclass(frozen=True)
+class EvalSettings:
+    """How a reproduce command evaluates: ``episodes`` episodes per scenario of ``scenarios``, episode k reset
+    with ``seed_eval`` + k, on the simulator ``backend``/``storage``/``arch``."""
+
+    scenarios: list[str]
+    episodes: int
+    seed_eval: int
+    backend: str
+    storage: str
+    arch: str
+
+    def evaluate(self, entries: Sequence[Entry], cache_dir, progress: bool = False) -> dict:
+        return evaluate_policies(entries, self.scenarios, self.episodes, self.seed_eval, self.backend, self.storage,
+                                 self.arch, cache_dir=cache_dir, progress=progress)
+
+    def meta(self) -> dict:
+        """The settings under the keys of ``evaluate``'s meta."""
+        return {"seed": self.seed_eval, "episodes": self.episodes, "scenarios": list(self.scenarios),
+                "backend": self.backend, "storage": self.storage}
+
+
 @dataclass
 class TablePlan:
     """What ``run_table`` does: checked by ``plan_table``, nothing written yet."""
@@ -375,12 +397,7 @@ class TablePlan:
     runs: list[Run]
     data: ExpertData | None
     env_config: object
-    scenarios: list[str]
-    episodes: int
-    seed_eval: int
-    backend: str
-    storage: str
-    arch: str
+    eval: EvalSettings
 
 
 @dataclass
@@ -440,8 +457,7 @@ def plan_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, s
     probe = out / RUNS_DIR / ".reproduce-check"
     for run in runs:
         check_run(run, probe)
-    backend, storage, arch = _sim_settings(options)
-    return TablePlan(out, runs, data, env, scenarios, episodes, seed_eval, backend, storage, arch)
+    return TablePlan(out, runs, data, env, EvalSettings(scenarios, episodes, seed_eval, *_sim_settings(options)))
 
 
 def paper_table(evaluation) -> str:
@@ -474,16 +490,14 @@ def run_table(plan: TablePlan, progress: bool = False) -> Report:
     from .dataset import config_dict
     from .evaluate import FORMAT, Evaluation, to_markdown, write_csv, write_json
 
+    ev = plan.eval
     if plan.data is not None:
-        plan.data.ensure(plan.backend, plan.storage, plan.arch, progress)
+        plan.data.ensure(ev.backend, ev.storage, ev.arch, progress)
     checkpoints = {run.name: train_run(run, progress) for run in plan.runs}
     entries = [Entry("snp", "snp", plan.env_config)] + [Entry(r.name, str(checkpoints[r.name]), r.env_config)
                                                         for r in plan.runs]
-    table = evaluate_policies(entries, plan.scenarios, plan.episodes, plan.seed_eval, plan.backend, plan.storage,
-                              plan.arch, cache_dir=plan.out / EVAL_DIR, progress=progress)
-    meta = {"seed": plan.seed_eval, "episodes": plan.episodes, "scenarios": list(plan.scenarios),
-            "policies": list(table), "backend": plan.backend, "storage": plan.storage,
-            "config": config_dict(plan.env_config), "version": __version__, "format": FORMAT,
+    table = ev.evaluate(entries, plan.out / EVAL_DIR, progress)
+    meta = {**ev.meta(), "policies": list(table), "config": config_dict(plan.env_config), "version": __version__, "format": FORMAT,
             "checkpoints": {name: str(path) for name, path in checkpoints.items()},
             "train": {r.name: dataclasses.asdict(r.config) for r in plan.runs},
             "dataset": None if plan.data is None else str(plan.data.path)}
@@ -523,16 +537,13 @@ class Cell:
 
 @dataclass
 class AblationPlan:
+    """What ``run_ablations`` does: checked by ``plan_ablations``, nothing written yet."""
+
     out: Path
     algo: str
     cells: list[Cell]
     data: list[ExpertData]
-    scenarios: list[str]
-    episodes: int
-    seed_eval: int
-    backend: str
-    storage: str
-    arch: str
+    eval: EvalSettings
 
 
 def _policy_params(env, options: dict, algo: str) -> int:
@@ -623,9 +634,8 @@ def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSA
     probe = out / RUNS_DIR / ".reproduce-check"
     for run in runs.values():
         check_run(run, probe)
-    backend, storage, arch = _sim_settings(options)
-    return AblationPlan(out, algo, cells, list(datasets.values()), scenarios, episodes, seed_eval, backend, storage,
-                        arch)
+    return AblationPlan(out, algo, cells, list(datasets.values()),
+                        EvalSettings(scenarios, episodes, seed_eval, *_sim_settings(options)))
 
 
 def pooled(per_scenario: dict[str, dict[str, float]]) -> dict[str, float]:
@@ -679,14 +689,14 @@ def run_ablations(plan: AblationPlan, progress: bool = False) -> Report:
     ``ablations.md`` and ``ablations.json`` in ``plan.out``."""
     from . import __version__
 
+    ev = plan.eval
     for data in plan.data:
-        data.ensure(plan.backend, plan.storage, plan.arch, progress)
+        data.ensure(ev.backend, ev.storage, ev.arch, progress)
     runs = list(dict.fromkeys(c.run.name for c in plan.cells if c.run is not None))
     by_name = {c.run.name: c.run for c in plan.cells if c.run is not None}
     checkpoints = {name: train_run(by_name[name], progress) for name in runs}
-    results = evaluate_policies([Entry(n, str(checkpoints[n]), by_name[n].env_config) for n in runs],
-                                plan.scenarios, plan.episodes, plan.seed_eval, plan.backend, plan.storage, plan.arch,
-                                cache_dir=plan.out / EVAL_DIR, progress=progress)
+    results = ev.evaluate([Entry(n, str(checkpoints[n]), by_name[n].env_config) for n in runs], plan.out / EVAL_DIR,
+                          progress)
     tables: dict = {}
     for c in plan.cells:
         entry = {"label": c.label, "value": c.value, "status": "ok" if c.run is not None else "not run",
@@ -694,16 +704,14 @@ def run_ablations(plan: AblationPlan, progress: bool = False) -> Report:
                  "policy_params": c.policy_params, "run": None, "results": None}
         if c.run is not None:
             per = results[c.run.name]
-            res = {s: per[s] for s in plan.scenarios}
-            if len(plan.scenarios) > 1:
-                res = {"all": {m: pooled({s: per[s][m] for s in plan.scenarios}) for m in per[plan.scenarios[0]]},
+            res = {s: per[s] for s in ev.scenarios}
+            if len(ev.scenarios) > 1:
+                res = {"all": {m: pooled({s: per[s][m] for s in ev.scenarios}) for m in per[ev.scenarios[0]]},
                        **res}
             entry.update(run=str(c.run.config.out), checkpoint=str(checkpoints[c.run.name]), results=res)
         tables.setdefault(c.table, []).append(entry)
     report = {"format": ABLATIONS_FORMAT, "format_version": FORMAT_VERSION, "tables": tables,
-              "meta": {"algo": plan.algo, "seed": plan.seed_eval, "episodes": plan.episodes,
-                       "scenarios": list(plan.scenarios), "backend": plan.backend, "storage": plan.storage,
-                       "version": __version__,
+              "meta": {"algo": plan.algo, **ev.meta(), "version": __version__,
                        "train": {n: dataclasses.asdict(by_name[n].config) for n in runs},
                        "datasets": [str(d.path) for d in plan.data]}}
     from .dataset import _jsonable
