@@ -34,7 +34,9 @@ __all__ = [
     "HeightMap",
     "Intrinsics",
     "Plane",
+    "check_roi",
     "depth_to_points",
+    "fill_from_nearest",
     "fit_plane",
     "height_map",
     "plane_axes",
@@ -78,7 +80,7 @@ def _is_real(value) -> bool:
     return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
 
 
-def _check_roi(roi, shape: tuple[int, int]) -> tuple[int, int, int, int]:
+def check_roi(roi, shape: tuple[int, int]) -> tuple[int, int, int, int]:
     rows, cols = shape
     ok = isinstance(roi, (tuple, list)) and len(roi) == 4 and all(
         isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)) for v in roi)
@@ -109,7 +111,7 @@ def depth_to_points(depth_mm, intrinsics: Intrinsics, roi=None) -> np.ndarray:
         raise ValueError(f"depth_mm must hold integer or float millimetres, got dtype {depth.dtype}")
     if not isinstance(intrinsics, Intrinsics):
         raise ValueError(f"intrinsics must be an Intrinsics, got {type(intrinsics).__name__}")
-    r0, r1, c0, c1 = (0, depth.shape[0], 0, depth.shape[1]) if roi is None else _check_roi(roi, depth.shape)
+    r0, r1, c0, c1 = (0, depth.shape[0], 0, depth.shape[1]) if roi is None else check_roi(roi, depth.shape)
     window = depth[r0:r1, c0:c1].astype(np.float64)
     if not np.all(np.isfinite(window)) or np.any(window < 0):
         raise ValueError("depth_mm must be finite and >= 0 (0 = no reading) inside the roi")
@@ -233,7 +235,7 @@ class HeightMap(NamedTuple):
     """(3,) camera-frame point (m) on the plane at the outer corner of cell [0, 0]."""
 
 
-def _fill_from_nearest(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
+def fill_from_nearest(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Fill the invalid cells ring by ring inwards from the valid ones: each takes the mean of its already
     filled 8-neighbours, so a hole gets (a blend of) the values of its nearest valid cells."""
     values = np.where(valid, values, 0.0)
@@ -284,7 +286,7 @@ def height_map(points, plane, cell_size: float, *, fill_holes: bool = True) -> H
     valid = count > 0
     heights = np.divide(total, count, out=np.full(shape, np.nan), where=valid)
     if fill_holes:
-        heights = _fill_from_nearest(heights, valid)
+        heights = fill_from_nearest(heights, valid)
     origin = (col0 * x_axis + row0 * y_axis) * cell_size - plane.offset * plane.normal
     return HeightMap(heights, origin)
 
