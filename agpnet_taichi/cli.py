@@ -149,6 +149,21 @@ def _reproduce(args) -> int:
     return 0
 
 
+def _compare(args) -> int:
+    from .hardware.compare import compare_session, to_markdown, write_report
+
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        args.parser.error(f"--out must be a folder (or not exist yet), got the file {args.out}")
+    try:
+        comparison = compare_session(args.session, backends=args.backend, arch=args.arch)
+    except ValueError as err:
+        args.parser.error(str(err))
+    print(to_markdown(comparison))
+    for path in write_report(comparison, args.out):
+        print(f"wrote: {path}")
+    return 0
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -332,6 +347,16 @@ def main(argv: list[str] | None = None) -> int:
                                                                        "(default 3)")
         _run_options(p, num_envs=False)
         p.set_defaults(run=_reproduce, parser=p)
+    cmp = sub.add_parser("compare", help="replay a prototype session in the simulator from its first measured height "
+                                         "map; print height RMSE, MAE, bias, p95, volume, graded IoU and Chamfer per "
+                                         "step and backend, write compare.json and compare.png (Fig. 1)")
+    cmp.add_argument("session", help="session file (.npz, hardware.session)")
+    cmp.add_argument("--backend", nargs="+", choices=BACKENDS, default=list(BACKENDS),
+                     help="soil simulators to replay on (default: both)")
+    cmp.add_argument("--arch", choices=ARCHS, default="cpu", help="Taichi architecture (default cpu)")
+    cmp.add_argument("--out", default="agpnet_compare", help="folder for compare.json and compare.png "
+                                                             "(default: agpnet_compare/)")
+    cmp.set_defaults(run=_compare, parser=cmp)
     args = parser.parse_args(argv)
     if args.command == "demo" and Path(args.out).exists() and not Path(args.out).is_dir():
         parser.error(f"--out must be a folder (or not exist yet), got the file {args.out}")

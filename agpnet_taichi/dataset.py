@@ -21,8 +21,6 @@ import json
 import math
 import os
 import typing
-import zipfile
-import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +29,7 @@ import numpy as np
 
 from . import __version__
 from .env import EnvConfig
-from .io import atomic_write, check_format
+from .io import NPZ_READ_ERRORS, atomic_write, check_format
 from .rollout import Episode
 
 FORMAT = "agpnet-dataset"
@@ -316,7 +314,7 @@ class Dataset:
         return cfg
 
 
-_READ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError, UnicodeDecodeError)
+_READ_ERRORS = NPZ_READ_ERRORS
 
 
 def load_dataset(path, config: EnvConfig | None = None) -> Dataset:

@@ -4,8 +4,19 @@ from __future__ import annotations
 
 import os
 import tempfile
+import tokenize
+import zipfile
+import zlib
 from collections.abc import Callable
 from pathlib import Path
+
+NPZ_READ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError, UnicodeDecodeError,
+                   SyntaxError, tokenize.TokenError, NotImplementedError, RuntimeError)
+"""What numpy and zipfile raise on an .npz cut short or corrupted: a flipped byte in a deflated array header
+surfaces from numpy's header parser as a SyntaxError or a tokenize.TokenError, before the zip CRC is checked;
+one in a zip header as NotImplementedError (an unknown compression method) or RuntimeError (encrypted). A flip in
+the zip's metadata that zipfile ignores (a local header's time or CRC copy) leaves the arrays intact, and the
+readers check those against their SHA-256 digests."""
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:

@@ -2,7 +2,9 @@
 the other end. ``protocol`` is the serial line protocol, ``driver`` the interface and its safety rules,
 ``SerialDozer`` the prototype over a serial port, ``FakeFirmware`` the firmware's reference behaviour for tests.
 ``aruco`` (camera calibration and the dozer's pose from ArUco markers) and ``depth`` (depth frames to a height
-map) are the perception. See ``docs/hardware.md``."""
+map) are the perception; ``SimDozer`` mirrors legs into ``SoilSim``, ``legs`` closes them on the measured pose,
+``replay`` plays a recorded log, ``session`` records a run and ``compare`` replays it in the simulator (``agpnet
+compare``); ``mesh`` turns height maps into solids and back. See ``docs/hardware.md``."""
 
 from .driver import (MOTORS, Applied, DozerDriver, EStopLatched, HardwareError, Limits, LinkLost, OutsideSandbox,
                      Sandbox)
@@ -21,3 +23,13 @@ from .depth import DepthFrameError, ProjectedHeights, project_depth
 
 __all__ += ["CalibrationError", "CameraPose", "DepthFrameError", "DozerPose", "FixedMarker", "MarkerLayout",
             "MarkerNotFound", "ProjectedHeights", "calibrate", "locate_dozer", "project_depth"]
+
+# the simulator mirror, closed-loop legs, replay, sessions
+from .legs import Gains, LegController, LegReport, LegTimeout, Timeouts, Tolerances
+from .replay import ReplayDozer
+from .session import Session, SessionRecorder, load_session
+from .sim_dozer import SimDozer, action_legs, apply_dumps, site_sandbox, step_dumps
+
+__all__ += ["Gains", "LegController", "LegReport", "LegTimeout", "ReplayDozer", "Session", "SessionRecorder",
+            "SimDozer", "Timeouts", "Tolerances", "action_legs", "apply_dumps", "load_session", "site_sandbox",
+            "step_dumps"]
