@@ -26,10 +26,11 @@ __all__ += ["CalibrationError", "CameraPose", "DepthFrameError", "DozerPose", "F
 
 # the simulator mirror, closed-loop legs, replay, sessions
 from .legs import Gains, LegController, LegReport, LegTimeout, Timeouts, Tolerances
+from .mirror import EpisodeSummary, run_episode
 from .replay import ReplayDozer
 from .session import Session, SessionRecorder, load_session
 from .sim_dozer import SimDozer, action_legs, apply_dumps, site_sandbox, step_dumps
 
-__all__ += ["Gains", "LegController", "LegReport", "LegTimeout", "ReplayDozer", "Session", "SessionRecorder",
-            "SimDozer", "Timeouts", "Tolerances", "action_legs", "apply_dumps", "load_session", "site_sandbox",
-            "step_dumps"]
+__all__ += ["EpisodeSummary", "Gains", "LegController", "LegReport", "LegTimeout", "ReplayDozer", "Session", "SessionRecorder",
+            "SimDozer", "Timeouts", "Tolerances", "action_legs", "apply_dumps", "load_session", "run_episode",
+            "site_sandbox", "step_dumps"]
