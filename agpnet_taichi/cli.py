@@ -164,6 +164,37 @@ def _compare(args) -> int:
     return 0
 
 
+def _fidelity(args) -> int:
+    from .io import atomic_write
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        args.parser.error(f"--out must be a folder (or not exist yet), got the file {args.out}")
+    if args.physics:
+        from .physics_suite import physics_json, physics_markdown, physics_report
+
+        report = physics_report(arch=args.arch, shared=None if args.shared is None else Path(args.shared))
+        text = physics_markdown(report)
+        print(text)
+        data = physics_json(report)
+        for name, body in (("physics.md", text + "\n"), ("physics.json", data)):
+            path = atomic_write(out / name, lambda tmp, body=body: Path(tmp).write_text(body, encoding="utf-8"))
+            print(f"wrote: {path}")
+        return 0
+    from .fidelity import fidelity_report, to_markdown, write_report
+
+    config = _config(args)
+    try:
+        report = fidelity_report(args.policy, args.scenario, args.episodes, seed=args.seed, config=config,
+                                 arch=args.arch, reverse=not args.no_reverse)
+    except ValueError as err:
+        args.parser.error(str(err))
+    print(to_markdown(report))
+    for path in write_report(report, config, out):
+        print(f"wrote: {path}")
+    return 0
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -357,6 +388,27 @@ def main(argv: list[str] | None = None) -> int:
     cmp.add_argument("--out", default="agpnet_compare", help="folder for compare.json and compare.png "
                                                              "(default: agpnet_compare/)")
     cmp.set_defaults(run=_compare, parser=cmp)
+    fid = sub.add_parser("fidelity", help="the Taichi simulator against the light one: the same seeded actions "
+                                          "replayed on both (height RMSE, volume left, time per action per step), "
+                                          "each policy's metrics on each and whether their ranking changes; "
+                                          "--physics: the physical validation suite instead")
+    fid.add_argument("--policy", nargs="+", type=_policy, default=["snp", "agpnet"],
+                     help=f"names from {NAMES} or checkpoint files (default snp agpnet)")
+    fid.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=paper)
+    fid.add_argument("--episodes", type=_positive_int, default=5, help="episodes per policy and scenario (default 5)")
+    fid.add_argument("--seed", type=int, default=0, help="episode k is reset with seed + k (default 0)")
+    fid.add_argument("--out", default="agpnet_fidelity", help="folder for fidelity.md, fidelity.json and the "
+                                                              "figures (default: agpnet_fidelity/)")
+    fid.add_argument("--arch", choices=ARCHS, default="auto")
+    fid.add_argument("--max-actions", type=_positive_int, default=None,
+                     help="truncate episodes after this many actions (default: EnvConfig's)")
+    fid.add_argument("--no-reverse", action="store_true",
+                     help="skip replaying the light episodes' actions on taichi")
+    fid.add_argument("--physics", action="store_true",
+                     help="run the physical validation suite (agpnet_taichi.physics_suite) instead; writes "
+                          "physics.md and physics.json into --out")
+    fid.add_argument("--shared", default=None, help="--physics: the shared data folder (default: the suite's)")
+    fid.set_defaults(run=_fidelity, parser=fid)
     args = parser.parse_args(argv)
     if args.command == "demo" and Path(args.out).exists() and not Path(args.out).is_dir():
         parser.error(f"--out must be a folder (or not exist yet), got the file {args.out}")
