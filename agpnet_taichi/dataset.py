@@ -29,7 +29,7 @@ import numpy as np
 
 from . import __version__
 from .env import EnvConfig
-from .io import NPZ_READ_ERRORS, atomic_write, check_format
+from .io import atomic_write, read_npz
 from .rollout import Episode
 
 FORMAT = "agpnet-dataset"
@@ -314,9 +314,6 @@ class Dataset:
         return cfg
 
 
-_READ_ERRORS = NPZ_READ_ERRORS
-
-
 def load_dataset(path, config: EnvConfig | None = None) -> Dataset:
     """Read and validate the dataset at ``path``; with ``config``, also refuse a file whose episodes ran under
     another config (naming the first field that differs). Every problem is a ValueError naming the file."""
@@ -329,36 +326,7 @@ def load_dataset(path, config: EnvConfig | None = None) -> Dataset:
     def bad(what: str) -> ValueError:
         return ValueError(f"{path}: {what}")
 
-    try:
-        z = np.load(path, allow_pickle=False)
-        if not isinstance(z, np.lib.npyio.NpzFile):
-            raise bad("not an .npz dataset (a single .npy array)")
-        with z:
-            names = set(z.files)
-            missing = sorted((set(ARRAYS) | {META_KEY}) - names)
-            if missing:
-                raise bad(f"not a complete {FORMAT} file: missing arrays {missing}")
-            extra = sorted(names - set(ARRAYS) - {META_KEY})
-            if extra:
-                raise bad(f"unexpected arrays {extra} for {FORMAT} version {FORMAT_VERSION}")
-            raw_meta = z[META_KEY]
-            arrays = {name: z[name] for name in ARRAYS}
-    except ValueError as err:
-        if str(err).startswith(f"{path}:"):
-            raise
-        raise bad(f"not a readable .npz dataset (truncated or corrupted?): {type(err).__name__}: {err}") from err
-    except _READ_ERRORS as err:
-        raise bad(f"not a readable .npz dataset (truncated or corrupted?): {type(err).__name__}: {err}") from err
-
-    if raw_meta.dtype != np.uint8 or raw_meta.ndim != 1:
-        raise bad(f"the meta entry must be UTF-8 JSON bytes (uint8, 1-D), got {raw_meta.dtype} {raw_meta.shape}")
-    try:
-        meta = json.loads(raw_meta.tobytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise bad(f"the meta entry is not UTF-8 JSON: {err}") from err
-    if not isinstance(meta, dict):
-        raise bad(f"the meta entry must be a JSON object, got {type(meta).__name__}")
-    check_format(meta, FORMAT, FORMAT_VERSION, bad)
+    arrays, meta = read_npz(path, FORMAT, FORMAT_VERSION, ARRAYS, bad, kind="dataset", meta_key=META_KEY)
     for key, kind in (("policy", str), ("scenarios", list), ("config", dict), ("sha256", dict), ("counts", dict),
                       ("user", dict)):
         if not isinstance(meta.get(key), kind):

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 import tokenize
 import zipfile
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from pathlib import Path
+
+import numpy as np
 
 NPZ_READ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError, UnicodeDecodeError,
                    SyntaxError, tokenize.TokenError, NotImplementedError, RuntimeError)
@@ -47,3 +50,41 @@ def check_format(header: dict, name: str, version: int, bad) -> None:
         raise bad(f"format_version {header.get('format_version')!r} is not supported (this reader knows "
                   f"{version}); read it with the agpnet-taichi version that wrote it "
                   f"({header.get('agpnet_version')!r})")
+
+
+def read_npz(path: Path, fmt: str, version: int, required: Collection[str], bad: Callable[[str], ValueError],
+             optional: Collection[str] = (), kind: str = "file", meta_key: str = "meta") -> tuple[dict, dict]:
+    """The arrays and the JSON header of a versioned .npz (a dataset, a session): every array of ``required``
+    and any of ``optional`` (no others), and ``meta_key``, UTF-8 JSON bytes holding at least ``format`` ==
+    ``fmt`` and ``format_version`` == ``version``. Every problem, a file cut short or corrupted included, is
+    ``bad(what)``; the digests and shapes are the caller's to check."""
+    try:
+        z = np.load(path, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise bad(f"not an .npz {kind} (a single .npy array)")
+        with z:
+            names = set(z.files)
+            missing = sorted((set(required) | {meta_key}) - names)
+            if missing:
+                raise bad(f"not a complete {fmt} file: missing arrays {missing}")
+            extra = sorted(names - set(required) - set(optional) - {meta_key})
+            if extra:
+                raise bad(f"unexpected arrays {extra} for {fmt} version {version}")
+            raw_meta = z[meta_key]
+            arrays = {name: z[name] for name in names - {meta_key}}
+    except ValueError as err:
+        if str(err).startswith(f"{path}:"):
+            raise
+        raise bad(f"not a readable .npz {kind} (truncated or corrupted?): {type(err).__name__}: {err}") from err
+    except NPZ_READ_ERRORS as err:
+        raise bad(f"not a readable .npz {kind} (truncated or corrupted?): {type(err).__name__}: {err}") from err
+    if raw_meta.dtype != np.uint8 or raw_meta.ndim != 1:
+        raise bad(f"the meta entry must be UTF-8 JSON bytes (uint8, 1-D), got {raw_meta.dtype} {raw_meta.shape}")
+    try:
+        meta = json.loads(raw_meta.tobytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise bad(f"the meta entry is not UTF-8 JSON: {err}") from err
+    if not isinstance(meta, dict):
+        raise bad(f"the meta entry must be a JSON object, got {type(meta).__name__}")
+    check_format(meta, fmt, version, bad)
+    return arrays, meta

@@ -40,7 +40,7 @@ from .. import __version__
 from ..config import SimConfig
 from ..dataset import _from_dict, _jsonable, config_dict, config_difference
 from ..env import EnvConfig
-from ..io import NPZ_READ_ERRORS, atomic_write, check_format
+from ..io import atomic_write, read_npz
 
 FORMAT = "agpnet-session"
 FORMAT_VERSION = 1
@@ -332,9 +332,6 @@ class SessionRecorder:
 # Reading
 
 
-_READ_ERRORS = NPZ_READ_ERRORS
-
-
 def load_session(path) -> Session:
     """Read and validate the session at ``path``: format, version, digests, dtypes, shapes, time order and at
     least one height map. Every problem, a file cut short or corrupted included, is a ValueError naming the
@@ -343,36 +340,8 @@ def load_session(path) -> Session:
     bad = _bad_factory(path)
     if not path.is_file():
         raise bad("no such session file")
-    try:
-        z = np.load(path, allow_pickle=False)
-        if not isinstance(z, np.lib.npyio.NpzFile):
-            raise bad("not an .npz session (a single .npy array)")
-        with z:
-            names = set(z.files)
-            missing = sorted((set(ARRAYS) | {META_KEY}) - names)
-            if missing:
-                raise bad(f"not a complete {FORMAT} file: missing arrays {missing}")
-            extra = sorted(names - set(ARRAYS) - set(OPTIONAL) - {META_KEY})
-            if extra:
-                raise bad(f"unexpected arrays {extra} for {FORMAT} version {FORMAT_VERSION}")
-            raw_meta = z[META_KEY]
-            arrays = {name: z[name] for name in names - {META_KEY}}
-    except ValueError as err:
-        if str(err).startswith(f"{path}:"):
-            raise
-        raise bad(f"not a readable .npz session (cut short or corrupted?): {type(err).__name__}: {err}") from err
-    except _READ_ERRORS as err:
-        raise bad(f"not a readable .npz session (cut short or corrupted?): {type(err).__name__}: {err}") from err
-
-    if raw_meta.dtype != np.uint8 or raw_meta.ndim != 1:
-        raise bad(f"the meta entry must be UTF-8 JSON bytes (uint8, 1-D), got {raw_meta.dtype} {raw_meta.shape}")
-    try:
-        meta = json.loads(raw_meta.tobytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise bad(f"the meta entry is not UTF-8 JSON: {err}") from err
-    if not isinstance(meta, dict):
-        raise bad(f"the meta entry must be a JSON object, got {type(meta).__name__}")
-    check_format(meta, FORMAT, FORMAT_VERSION, bad)
+    arrays, meta = read_npz(path, FORMAT, FORMAT_VERSION, ARRAYS, bad, optional=OPTIONAL, kind="session",
+                            meta_key=META_KEY)
     for key, kind in (("config_kind", str), ("config", dict), ("sha256", dict), ("counts", dict), ("user", dict)):
         if not isinstance(meta.get(key), kind):
             raise bad(f"meta[{key!r}] must be a {kind.__name__}, got {type(meta.get(key)).__name__}")
