@@ -63,6 +63,25 @@ def _names(value, known: Sequence[str], parameter: str, paths: bool = False) -> 
     return names
 
 
+def check_request(policies, scenarios, episodes, seed, config):
+    """What a run of policies over seeded scenario episodes takes, checked: (policy names, scenario names,
+    episodes, seed, EnvConfig), or a ValueError naming the parameter."""
+    from .env import EnvConfig
+    from .policies import NAMES
+    from .scenarios import SCENARIOS
+
+    policy_names = _names(policies, NAMES, "policies", paths=True)
+    scenario_names = _names(scenarios, SCENARIOS, "scenarios")
+    if not (isinstance(episodes, (int, np.integer)) and not isinstance(episodes, bool) and episodes >= 1):
+        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+    if not (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool)):
+        raise ValueError(f"seed must be an integer, got {seed!r}")
+    config = EnvConfig() if config is None else config
+    if not isinstance(config, EnvConfig):
+        raise ValueError(f"config must be an EnvConfig or None, got {type(config).__name__}")
+    return policy_names, scenario_names, int(episodes), int(seed), config
+
+
 def _jsonable(value):
     """``value`` as JSON holds it: tuples as lists, numpy scalars as Python numbers."""
     if isinstance(value, dict):
@@ -89,20 +108,9 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
     episodes' dH maps in every cell, for the figures. Each (policy, scenario) gets a fresh policy from
     ``make_policy(name, config, seed)``, so the random policy's draws repeat too."""
     from . import __version__
-    from .env import EnvConfig
-    from .policies import NAMES
-    from .scenarios import SCENARIOS
 
-    policy_names = _names(policies, NAMES, "policies", paths=True)
-    scenario_names = _names(scenarios, SCENARIOS, "scenarios")
-    if not (isinstance(episodes, (int, np.integer)) and not isinstance(episodes, bool) and episodes >= 1):
-        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
-    if not (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool)):
-        raise ValueError(f"seed must be an integer, got {seed!r}")
+    policy_names, scenario_names, episodes, seed, config = check_request(policies, scenarios, episodes, seed, config)
     # backend, storage and arch are checked by the first simulator, before any episode runs.
-    config = EnvConfig() if config is None else config
-    if not isinstance(config, EnvConfig):
-        raise ValueError(f"config must be an EnvConfig or None, got {type(config).__name__}")
     if num_envs is not None and not (isinstance(num_envs, (int, np.integer)) and not isinstance(num_envs, bool)
                                      and 1 <= num_envs <= 4096):
         raise ValueError(f"num_envs must be None or an integer in [1, 4096], got {num_envs!r}")

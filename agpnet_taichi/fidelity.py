@@ -188,31 +188,13 @@ class FidelityReport:
         return {**self.data, "wall": self.wall}
 
 
-def _check_names(value, known, parameter: str, paths: bool = False) -> list[str]:
-    from .evaluate import _names
-
-    return _names(value, known, parameter, paths=paths)
-
-
 def fidelity_report(policies=("snp", "agpnet"), scenarios=("init", "continuous", "edge"), episodes: int = 5,
                     seed: int = 0, config=None, arch: str = "auto", reverse: bool = True) -> FidelityReport:
     """Run the comparison of the module docstring; every argument is checked before anything runs."""
     from . import __version__
-    from .env import EnvConfig
-    from .evaluate import METRICS, evaluate
-    from .policies import NAMES
-    from .scenarios import SCENARIOS
+    from .evaluate import METRICS, check_request, evaluate
 
-    policy_names = _check_names(policies, NAMES, "policies", paths=True)
-    scenario_names = _check_names(scenarios, SCENARIOS, "scenarios")
-    if not (isinstance(episodes, (int, np.integer)) and not isinstance(episodes, bool) and episodes >= 1):
-        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
-    if not (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool)):
-        raise ValueError(f"seed must be an integer, got {seed!r}")
-    config = EnvConfig() if config is None else config
-    if not isinstance(config, EnvConfig):
-        raise ValueError(f"config must be an EnvConfig or None, got {type(config).__name__}")
-    episodes, seed = int(episodes), int(seed)
+    policy_names, scenario_names, episodes, seed, config = check_request(policies, scenarios, episodes, seed, config)
 
     wall: dict = {"closed_loop": {}, "replay": {b: 0.0 for b in BACKENDS}}
     closed = {}
