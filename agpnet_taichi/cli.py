@@ -181,9 +181,22 @@ def _fidelity(args) -> int:
             path = atomic_write(out / name, lambda tmp, body=body: Path(tmp).write_text(body, encoding="utf-8"))
             print(f"wrote: {path}")
         return 0
+    config = _config(args)
+    if args.sweep:
+        import json
+
+        from .physics_suite import sensitivity_markdown, sensitivity_sweep
+
+        sweep = sensitivity_sweep(episodes=args.episodes, scenario=args.scenario[0], seed=args.seed, arch=args.arch,
+                                  config=config)
+        text = sensitivity_markdown(sweep)
+        print(text)
+        for name, body in (("sweep.md", text + "\n"), ("sweep.json", json.dumps(sweep, indent=2) + "\n")):
+            path = atomic_write(out / name, lambda tmp, body=body: Path(tmp).write_text(body, encoding="utf-8"))
+            print(f"wrote: {path}")
+        return 0
     from .fidelity import fidelity_report, to_markdown, write_report
 
-    config = _config(args)
     try:
         report = fidelity_report(args.policy, args.scenario, args.episodes, seed=args.seed, config=config,
                                  arch=args.arch, reverse=not args.no_reverse)
@@ -408,6 +421,10 @@ def main(argv: list[str] | None = None) -> int:
                      help="run the physical validation suite (agpnet_taichi.physics_suite) instead; writes "
                           "physics.md and physics.json into --out")
     fid.add_argument("--shared", default=None, help="--physics: the shared data folder (default: the suite's)")
+    fid.add_argument("--sweep", action="store_true",
+                     help="instead: SnP's metrics while the repose angle, particle friction and blade capacity vary "
+                          "one at a time (--episodes on the first --scenario, taichi); writes sweep.md and "
+                          "sweep.json")
     fid.set_defaults(run=_fidelity, parser=fid)
     args = parser.parse_args(argv)
     if args.command == "demo" and Path(args.out).exists() and not Path(args.out).is_dir():

@@ -109,3 +109,19 @@ def test_sensitivity_sweep_runs_and_varies_only_its_parameter():
     assert sensitivity_markdown(sweep).count("\n| ") == 3
     with pytest.raises(ValueError, match="parameter"):
         sensitivity_sweep(episodes=1, sweep={"gravity": (1.0,)})
+
+
+def test_sweep_cli_writes_its_table(tmp_path, capsys, monkeypatch):
+    import json
+
+    import agpnet_taichi.physics_suite as suite
+    from agpnet_taichi.cli import main
+
+    monkeypatch.setattr(suite, "SWEEP", {"repose_angle_deg": (28.0, 36.0)})  # two settings keep it short
+    out = tmp_path / "sweep"
+    assert main(["fidelity", "--sweep", "--episodes", "1", "--scenario", "init", "--max-actions", "2",
+                 "--arch", "cpu", "--out", str(out)]) == 0
+    assert "| repose_angle_deg |" in capsys.readouterr().out
+    rows = json.loads((out / "sweep.json").read_text())["rows"]
+    assert [r["value"] for r in rows] == [28.0, 36.0]
+    assert sorted(p.name for p in out.iterdir()) == ["sweep.json", "sweep.md"]
