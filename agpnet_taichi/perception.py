@@ -40,6 +40,7 @@ __all__ = [
     "fit_plane",
     "height_map",
     "plane_axes",
+    "sand_points",
     "sandbox_height_map",
 ]
 
@@ -292,6 +293,17 @@ def height_map(points, plane, cell_size: float, *, fill_holes: bool = True) -> H
 
 
 # ---- sandbox --------------------------------------------------------------------------------------------
+def sand_points(depth_mm, intrinsics: Intrinsics, roi, max_relief: float) -> tuple[np.ndarray, Plane]:
+    """The depth frame's points within ``max_relief`` m of its robust base plane (floor and room cut away), and
+    that plane; a ValueError where fewer than 3 remain."""
+    points = depth_to_points(depth_mm, intrinsics, roi)
+    plane = fit_plane(points)
+    points = points[np.abs(plane.height(points)) <= max_relief]
+    if len(points) < 3:
+        raise ValueError(f"depth_mm has fewer than 3 readings within max_relief = {max_relief} m of the sand's plane")
+    return points, plane
+
+
 def sandbox_height_map(depth_mm, intrinsics: Intrinsics = Intrinsics.kinect_v2(), roi=(80, 390, 80, 470),
                        cell_size: float = 0.01, *, max_relief: float = 0.15, base_percentile: float = 1.0
                        ) -> np.ndarray:
@@ -317,10 +329,6 @@ def sandbox_height_map(depth_mm, intrinsics: Intrinsics = Intrinsics.kinect_v2()
         raise ValueError(f"max_relief must be a finite number > 0 (m), got {max_relief!r}")
     if not (_is_real(base_percentile) and 0 <= base_percentile <= 100):
         raise ValueError(f"base_percentile must be a number in [0, 100], got {base_percentile!r}")
-    points = depth_to_points(depth_mm, intrinsics, roi)
-    plane = fit_plane(points)
-    points = points[np.abs(plane.height(points)) <= max_relief]
-    if len(points) < 3:
-        raise ValueError(f"depth_mm has fewer than 3 readings within max_relief = {max_relief} m of the sand's plane")
+    points, plane = sand_points(depth_mm, intrinsics, roi, max_relief)
     heights, _ = height_map(points, plane, cell_size)
     return heights - np.percentile(heights, base_percentile)

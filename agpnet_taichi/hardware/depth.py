@@ -34,7 +34,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..config import SimConfig
-from ..perception import Intrinsics, check_roi, fill_from_nearest, depth_to_points, fit_plane, plane_axes
+from ..perception import Intrinsics, check_roi, depth_to_points, fill_from_nearest, plane_axes, sand_points
 from .aruco import CameraPose
 
 __all__ = [
@@ -176,11 +176,10 @@ def estimate_base_plane(depth_mm, intrinsics: Intrinsics, roi=None, *, centre=(0
     cx, cy = _check_pair("centre", centre)
     if not (_is_real(max_relief) and math.isfinite(max_relief) and max_relief > 0):
         raise ValueError(f"max_relief must be a finite number > 0 (m), got {max_relief!r}")
-    points = depth_to_points(depth_mm, intrinsics, roi)
-    plane = fit_plane(points)
-    near = points[np.abs(plane.height(points)) <= max_relief]
-    if len(near) < 3:
-        raise DepthFrameError(f"fewer than 3 readings lie within max_relief = {max_relief} m of the base plane")
+    try:
+        near, plane = sand_points(depth_mm, intrinsics, roi, max_relief)
+    except ValueError as err:
+        raise DepthFrameError(str(err)) from err
     x_axis, y_axis = plane_axes(plane)
     a = np.percentile(near @ x_axis, [2, 98]).mean()
     b = np.percentile(near @ y_axis, [2, 98]).mean()
