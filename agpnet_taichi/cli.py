@@ -107,7 +107,7 @@ def _train(args) -> int:
     fields = {f: getattr(args, f) for f in ("algo", "out", "total_steps", "scenario", "dataset", "seed", "backend",
                                             "storage", "arch", "num_envs", "num_steps", "num_minibatches",
                                             "update_epochs", "max_actions", "policy_net", "value_net",
-                                            "lambda_sigma", "lr", "bc_coef", "batch_size", "holdout",
+                                            "lambda_sigma", "outside_mask", "lr", "bc_coef", "batch_size", "holdout",
                                             "checkpoint_every", "cl_every", "cl_coef", "cl_scope", "cl_pad",
                                             "cl_noise", "cl_momentum", "norm", "init")}
     if fields["dataset"] is not None:
@@ -324,6 +324,9 @@ def main(argv: list[str] | None = None) -> int:
                                                                                      "(default resnet)")
     tr.add_argument("--lambda-sigma", type=float, default=3.0, help="Gaussian prior's sigma factor in [1, 4] "
                                                                    "(default 3)")
+    tr.add_argument("--no-outside-mask", dest="outside_mask", action="store_false",
+                    help="let the policy's heads choose pixels wholly outside the site (the paper's; by default "
+                         "they get probability 0, in training and acting)")
     tr.add_argument("--lr", type=float, default=None, help="learning rate (default: bc 1e-3, rl 2.5e-4)")
     tr.add_argument("--bc-coef", type=float, default=1.0, help="rl+bc: weight l_b of the BC loss (default 1)")
     tr.add_argument("--cl-every", type=int, default=None,

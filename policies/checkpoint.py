@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .networks import NETWORKS, PolicyNet, mode, sample
+from .networks import NETWORKS, PolicyNet, mask_outside, mode, sample
 
 FORMAT = "agpnet-checkpoint"
 FORMAT_VERSION = 1
@@ -142,11 +142,12 @@ class NetworkPolicy:
     returns (B, 2) int64 (p, s). By default the argmax of each head, deterministic; with ``sample=True`` the
     actions are drawn from the heads by a torch generator seeded with ``seed``, so the draws repeat.
 
-    ``inside_only`` (default True) keeps p and s on pixels wholly inside the site (observation channel 1 == 0):
-    the env fails an action whose pixel centre lies outside, and a pixel with no sample outside cannot have its
-    centre there. Where a row has no such pixel the heads choose unmasked. The mask acts at ``act`` only; the
-    net's distribution (and so training) is unchanged. SnP picks a pixel partly outside in 0.3 % of its
-    actions, so the mask rarely binds on expert-like choices."""
+    ``inside_only`` (default True) keeps p and s on pixels wholly inside the site (observation channel 1 == 0;
+    ``mask_outside(..., wholly_inside=True)``): the env fails an action whose pixel centre lies outside, and a
+    pixel with no sample outside cannot have its centre there. Where a row has no such pixel the heads choose
+    unmasked. This stricter mask acts at ``act`` only, on top of the net's own (``PolicyNet.outside_mask``: the
+    pixels wholly outside), which training sees. SnP picks a pixel partly outside in 0.3 % of its actions, so
+    the mask rarely binds on expert-like choices."""
 
     def __init__(self, net: PolicyNet, name: str, sample: bool = False, seed: int = 0, inside_only: bool = True):
         if not isinstance(net, PolicyNet):
@@ -183,9 +184,7 @@ class NetworkPolicy:
         finally:
             self.net.train(was_training)
         if self.inside_only:
-            inside = x[:, 1].flatten(1) == 0  # (B, P)
-            keep = inside | ~inside.any(1, keepdim=True)  # a row with no pixel inside stays unmasked
-            lp, ls = (torch.where(keep, logits, torch.finfo(logits.dtype).min) for logits in (lp, ls))
+            lp, ls = mask_outside(lp, x, wholly_inside=True), mask_outside(ls, x, wholly_inside=True)
         actions = sample(lp, ls, self.generator) if self.sample else mode(lp, ls)
         return actions.numpy().astype(np.int64)
 

@@ -13,7 +13,8 @@ from the shared hidden layer to the P = rows * cols pixels of the view: (B, P) l
 can give every pixel its own weights; the view is ego-centric, so a pixel's place relative to the dozer
 matters as much as what lies there, and a conv map up-sampled from the coarse feature map could not name a
 single 40 cm pixel. ``GaussianPrior`` (the paper's "Gaussian layer") is added to both heads' logits inside
-``forward``, so the rollout and the update see the same distribution.
+``forward``, so the rollout and the update see the same distribution. So is the outside mask
+(``mask_outside``): a pixel wholly outside the site gets probability 0, since an action there always fails.
 
 ``sample``, ``log_prob``, ``entropy`` and ``mode`` treat the two heads as independent categoricals: the joint
 action (p, s) has log-prob log pi(p) + log pi(s) and entropy H(p) + H(s).
@@ -46,6 +47,11 @@ HIDDEN = 128
 HIDDEN_GAIN, POLICY_GAIN, VALUE_GAIN = math.sqrt(2.0), 0.01, 1.0
 """Orthogonal init gains: hidden layers, the policy heads (near-uniform logits, so the prior rules at first),
 the value head."""
+OUTSIDE_CHANNEL = 1
+"""The observation channel holding each pixel's fraction of samples outside the site (``observation``)."""
+MASKED_LOGIT = -1.0e4
+"""The logit of a masked pixel: its probability underflows to 0 in float32, and it stays finite, so the
+entropy's 0 * log 0 terms are 0, not NaN."""
 
 
 def _is_int(v) -> bool:
@@ -230,9 +236,14 @@ class PolicyNet(nn.Module):
     config). ``constructor_args()`` returns the arguments as plain types, for checkpoints."""
 
     def __init__(self, obs_shape, pixels: int, variant: str = "yolo", lambda_sigma: float = 3.0, dozer=None,
-                 norm: str = "batch", hidden: int = HIDDEN):
+                 norm: str = "batch", hidden: int = HIDDEN, outside_mask: bool = True):
         super().__init__()
         shape = _check_obs_shape(obs_shape)
+        if not isinstance(outside_mask, bool):
+            raise ValueError(f"outside_mask must be a bool, got {outside_mask!r}")
+        if outside_mask and shape[0] <= OUTSIDE_CHANNEL:
+            raise ValueError(f"outside_mask needs observation channel {OUTSIDE_CHANNEL} (the outside fraction), "
+                             f"but obs_shape {shape} has {shape[0]} channel(s)")
         if not (_is_int(pixels) and pixels == shape[1] * shape[2]):
             raise ValueError(f"pixels must be rows * cols of obs_shape {shape} = {shape[1] * shape[2]}, got "
                              f"{pixels!r}")
@@ -247,6 +258,7 @@ class PolicyNet(nn.Module):
         self.prior = GaussianPrior(shape[1:], dozer, lam)
         self.obs_shape, self.pixels, self.variant, self.norm = shape, int(pixels), variant, norm
         self.lambda_sigma, self.dozer, self.hidden_units = lam, self.prior.dozer, int(hidden)
+        self.outside_mask = outside_mask
         self.encoder = Encoder(shape, variant, norm)
         self.hidden = nn.Sequential(nn.Linear(self.encoder.features, self.hidden_units), nn.ReLU(inplace=True))
         self.head_p = nn.Linear(self.hidden_units, self.pixels)
@@ -257,22 +269,26 @@ class PolicyNet(nn.Module):
 
     @classmethod
     def for_config(cls, env_config, variant: str = "yolo", lambda_sigma: float = 3.0, norm: str = "batch",
-                   hidden: int = HIDDEN) -> PolicyNet:
+                   hidden: int = HIDDEN, outside_mask: bool = True) -> PolicyNet:
         """The policy for environments built with ``env_config`` (an ``EnvConfig``): its observation shape, its
         pixels and where the dozer sits in its view."""
         obs = env_config.observation
-        return cls(obs.shape, obs.pixels, variant, lambda_sigma, dozer_pixels(obs), norm, hidden)
+        return cls(obs.shape, obs.pixels, variant, lambda_sigma, dozer_pixels(obs), norm, hidden, outside_mask)
 
     def constructor_args(self) -> dict:
         return {"obs_shape": list(self.obs_shape), "pixels": self.pixels, "variant": self.variant,
                 "lambda_sigma": self.lambda_sigma, "dozer": list(self.dozer), "norm": self.norm,
-                "hidden": self.hidden_units}
+                "hidden": self.hidden_units, "outside_mask": self.outside_mask}
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(logits_p, logits_s), each (B, P), prior included."""
+        """(logits_p, logits_s), each (B, P), prior included, and with ``outside_mask`` the pixels wholly
+        outside the site masked."""
         _check_obs(obs, self.obs_shape)
         h = self.hidden(self.encoder(obs))
-        return self.prior(self.head_p(h)), self.prior(self.head_s(h))
+        lp, ls = self.prior(self.head_p(h)), self.prior(self.head_s(h))
+        if self.outside_mask:
+            lp, ls = mask_outside(lp, obs), mask_outside(ls, obs)
+        return lp, ls
 
 
 class ValueNet(nn.Module):
@@ -334,6 +350,21 @@ def _check_actions(actions: torch.Tensor, b: int, pixels: int) -> None:
                          f"[{int(actions.min())}, {int(actions.max())}]")
 
 
+def mask_outside(logits: torch.Tensor, obs: torch.Tensor, wholly_inside: bool = False) -> torch.Tensor:
+    """``logits`` (B, P) with the pixels an action should not use set to ``MASKED_LOGIT``, read from the
+    observation's outside fraction (channel ``OUTSIDE_CHANNEL`` of ``obs``, (B, C, rows, cols)): by default the
+    pixels wholly outside the site (an action there always fails, so no expert label lies there); with
+    ``wholly_inside`` every pixel with any sample outside too (its centre may lie outside, where the env fails
+    the action). A row left with no pixel stays unmasked."""
+    outside = obs[:, OUTSIDE_CHANNEL].flatten(1)
+    if outside.shape != logits.shape:
+        raise ValueError(f"obs must hold one pixel per logit: {tuple(outside.shape)} pixels for logits of shape "
+                         f"{tuple(logits.shape)}")
+    allowed = outside == 0 if wholly_inside else outside < 1
+    allowed = allowed | ~allowed.any(1, keepdim=True)
+    return logits.masked_fill(~allowed, MASKED_LOGIT)
+
+
 def sample(logits_p: torch.Tensor, logits_s: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
     """Draw (p, s) from the two heads, independently: (B, 2) int64. ``generator`` makes the draws repeat."""
     _check_logits(logits_p, logits_s)
@@ -370,5 +401,5 @@ def entropy(logits_p: torch.Tensor, logits_s: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = ["HIDDEN", "LAMBDA_SIGMA_RANGE", "NETWORKS", "NORMS", "VARIANTS", "BasicBlock", "Encoder",
-           "GaussianPrior", "PolicyNet", "ValueNet", "check_lambda_sigma", "dozer_pixels", "entropy", "log_prob",
-           "mode", "parameter_count", "sample"]
+           "GaussianPrior", "MASKED_LOGIT", "OUTSIDE_CHANNEL", "PolicyNet", "ValueNet", "check_lambda_sigma",
+           "dozer_pixels", "entropy", "log_prob", "mask_outside", "mode", "parameter_count", "sample"]

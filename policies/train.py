@@ -84,6 +84,9 @@ class TrainConfig:
     policy_net: str = "yolo"
     value_net: str = "resnet"
     lambda_sigma: float = 3.0
+    outside_mask: bool = True
+    """The policy gives the pixels wholly outside the site probability 0 (``PolicyNet.outside_mask``), in
+    training as at act time; False: the paper's unmasked heads."""
     lr: float | None = None
     """None: 1e-3 for bc (AdamW, as ``BCConfig``), 2.5e-4 for rl (Adam, as ``PPOConfig``)."""
     bc_coef: float = 1.0
@@ -213,6 +216,8 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
     if config.max_actions is not None and not (_int(config.max_actions) and config.max_actions >= 1):
         raise ValueError(f"max_actions must be None or an integer >= 1, got {config.max_actions!r}")
     check_lambda_sigma(config.lambda_sigma)
+    if not isinstance(config.outside_mask, bool):
+        raise ValueError(f"outside_mask must be a bool, got {config.outside_mask!r}")
     if config.lr is not None and not (isinstance(config.lr, (int, float)) and math.isfinite(config.lr)
                                       and config.lr > 0):
         raise ValueError(f"lr must be None or a finite number > 0, got {config.lr!r}")
@@ -311,11 +316,12 @@ def _init_weights(config: TrainConfig, env_config) -> dict:
         raise ValueError(f"init must be None or the path of a policy checkpoint, got {config.init!r}")
     net, _ = load_checkpoint(config.init, config=env_config)
     with torch.random.fork_rng(devices=[]):  # the probe net must not move the seeded RNG the run builds from
-        want = PolicyNet.for_config(env_config, config.policy_net, config.lambda_sigma, norm=config.norm_used)
+        want = PolicyNet.for_config(env_config, config.policy_net, config.lambda_sigma, norm=config.norm_used,
+                                    outside_mask=config.outside_mask)
     if not isinstance(net, PolicyNet) or net.constructor_args() != want.constructor_args():
         got = net.constructor_args() if isinstance(net, PolicyNet) else type(net).__name__
         raise ValueError(f"init {config.init}: a policy made as {got}, but this run builds "
-                         f"{want.constructor_args()} (policy_net, lambda_sigma and norm must match)")
+                         f"{want.constructor_args()} (policy_net, lambda_sigma, norm and outside_mask must match)")
     return net.state_dict()
 
 
@@ -324,7 +330,8 @@ def _build_nets(config: TrainConfig, env_config):
 
     torch.manual_seed(config.seed)
     rl, norm = is_rl(config.algo), config.norm_used
-    policy = PolicyNet.for_config(env_config, config.policy_net, config.lambda_sigma, norm=norm)
+    policy = PolicyNet.for_config(env_config, config.policy_net, config.lambda_sigma, norm=norm,
+                                  outside_mask=config.outside_mask)
     if config.init is not None:
         policy.load_state_dict(_init_weights(config, env_config))
     value = ValueNet.for_config(env_config, config.value_net, norm=norm) if rl else None

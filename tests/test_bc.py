@@ -148,8 +148,16 @@ def test_network_policy_keeps_p_and_s_inside_the_site(trained):
     obs[1, 1, 12:] = 0.25  # partly outside
     obs[2, 1] = 1.0  # nothing inside: the heads choose unmasked
     inside = obs[:, 1].reshape(3, -1) == 0
+    wholly_out = obs[:, 1].reshape(3, -1) == 1
+    # the net's own mask (outside_mask, what training sees) takes out the pixels wholly outside ...
+    unmasked = PolicyNet(**{**net.constructor_args(), "outside_mask": False})
+    unmasked.load_state_dict(net.state_dict())
+    unmasked.eval()
+    assert wholly_out[0, NetworkPolicy(unmasked, "bc", inside_only=False).act(obs)[0]].any()  # it would step out
     free = NetworkPolicy(net, "bc", inside_only=False).act(obs)
-    assert not inside[0, free[0]].all() and not inside[1, free[1]].all()  # unmasked, the net would step out
+    assert not wholly_out[0, free[0]].any()
+    # ... but not those partly outside, which the stricter act-time mask (inside_only) takes out too
+    assert not inside[1, free[1]].all()
     kept = NetworkPolicy(net, "bc").act(obs)
     for b in (0, 1):
         assert inside[b, kept[b]].all()

@@ -124,5 +124,12 @@ def test_init_with_another_norm_is_refused(tmp_path, files, capsys):
     out = tmp_path / "rl"
     with pytest.raises(SystemExit):
         _train(out, "rl", 8, "--num-envs", "2", "--num-steps", "4", "--init", str(bc / "checkpoint.pt"), *LIGHT)
-    assert "norm must match" in capsys.readouterr().err
+    assert "'norm': 'batch'" in (err := capsys.readouterr().err) and "norm and outside_mask must match" in err
     assert not out.exists()
+    # a policy without the outside mask does not start a masked run either
+    free = tmp_path / "free"
+    assert _train(free, "bc", 2, "--dataset", files["snp"], "--batch-size", "8", "--holdout", "0", "--norm", "group",
+                  "--no-outside-mask", *LIGHT) == 0
+    with pytest.raises(SystemExit):
+        _train(out, "rl", 8, "--num-envs", "2", "--num-steps", "4", "--init", str(free / "checkpoint.pt"), *LIGHT)
+    assert "'outside_mask': False" in capsys.readouterr().err and not out.exists()

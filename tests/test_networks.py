@@ -9,8 +9,8 @@ import torch
 
 from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.observation import ObservationConfig, world_to_pixel
-from agpnet_taichi.policies.networks import (VARIANTS, GaussianPrior, PolicyNet, ValueNet, dozer_pixels, entropy,
-                                             log_prob, mode, parameter_count, sample)
+from agpnet_taichi.policies.networks import (MASKED_LOGIT, VARIANTS, GaussianPrior, PolicyNet, ValueNet, dozer_pixels,
+                                             entropy, log_prob, mask_outside, mode, parameter_count, sample)
 
 CFG = EnvConfig()
 OBS = CFG.observation.shape  # (2, 24, 24)
@@ -115,6 +115,42 @@ def test_orthogonal_init_gains():
     assert math.isclose(gain(net.encoder.embed[0].weight), math.sqrt(2), rel_tol=1e-4)
     assert math.isclose(gain(val.encoder.stack[2].conv1.weight), math.sqrt(2), rel_tol=1e-4)
     assert not net.head_p.bias.detach().any() and not val.head.bias.detach().any()
+
+
+def test_outside_mask_gives_pixels_wholly_outside_probability_zero():
+    torch.manual_seed(0)
+    x = _obs(3).abs()
+    x[:, 1] = 0.0
+    x[0, 1, 12:] = 1.0  # the lower half, with the dozer's pixel, wholly outside
+    x[1, 1, 12:] = 0.25  # partly outside: still a possible action
+    x[2, 1] = 1.0  # nothing left: unmasked
+    net = PolicyNet.for_config(CFG, "yolo", norm="group")
+    free = PolicyNet.for_config(CFG, "yolo", norm="group", outside_mask=False)
+    free.load_state_dict(net.state_dict())
+    out = x[:, 1].flatten(1) == 1
+    lp, ls = net(x)
+    fp, fs = free(x)
+    for masked, raw in ((lp, fp), (ls, fs)):
+        assert torch.equal(masked[0][out[0]], torch.full((int(out[0].sum()),), MASKED_LOGIT))
+        assert torch.equal(masked[0][~out[0]], raw[0][~out[0]]) and torch.equal(masked[1:], raw[1:])
+        assert float(torch.softmax(masked[0].detach(), -1)[out[0]].sum()) == 0.0
+    # the masked distribution stays finite: entropy and log-probs, and their gradients, have no NaN
+    h = entropy(lp, ls)
+    a = sample(lp, ls, torch.Generator().manual_seed(0))
+    assert not out[0, a[0]].any()
+    (h.sum() - log_prob(lp, ls, a).sum()).backward()
+    assert torch.isfinite(h).all() and all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
+    assert float(h[0].detach()) < float(entropy(fp, fs)[0].detach())
+    # the stricter act-time mask also takes out the partly outside pixels
+    strict = mask_outside(fp, x, wholly_inside=True)
+    assert (strict[1].view(24, 24)[12:] == MASKED_LOGIT).all() and torch.equal(strict[2], fp[2])
+    assert net.constructor_args()["outside_mask"] and not free.constructor_args()["outside_mask"]
+    with pytest.raises(ValueError, match="outside_mask must be a bool"):
+        PolicyNet.for_config(CFG, outside_mask=1)
+    with pytest.raises(ValueError, match="outside_mask needs observation channel 1"):
+        PolicyNet((1, 24, 24), P)
+    with pytest.raises(ValueError, match="obs must hold one pixel per logit"):
+        mask_outside(fp[:, :10], x)
 
 
 def test_bad_arguments_are_refused():

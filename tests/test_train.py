@@ -205,3 +205,12 @@ def test_cl_flags_build_the_curl_and_are_stored(tmp_path, dataset):
         _, _, curl = _build_nets(config, check_config(config).env_config)
         assert (curl.scope, curl.augment.pad, curl.augment.height_noise, curl.momentum) == want
     assert (default.cl_scope, default.cl_pad, default.cl_noise, default.cl_momentum) == (None,) * 4
+
+
+def test_outside_mask_is_on_by_default_and_stored(tmp_path):
+    for flags, want in (([], True), (["--no-outside-mask"], False)):
+        out = tmp_path / f"rl{want}"
+        assert _train(out, "rl", 8, *RL, *flags) == 0
+        assert json.loads((out / "config.json").read_text())["train"]["outside_mask"] is want
+        net, meta = load_checkpoint(out / "checkpoint.pt", CFG)
+        assert net.outside_mask is want and meta["kwargs"]["outside_mask"] is want
