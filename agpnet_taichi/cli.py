@@ -325,8 +325,8 @@ def main(argv: list[str] | None = None) -> int:
     tr.add_argument("--lambda-sigma", type=float, default=3.0, help="Gaussian prior's sigma factor in [1, 4] "
                                                                    "(default 3)")
     tr.add_argument("--no-outside-mask", dest="outside_mask", action="store_false",
-                    help="let the policy's heads choose pixels wholly outside the site (the paper's; by default "
-                         "they get probability 0, in training and acting)")
+                    help="let the policy's heads choose pixels at least half outside the site (the paper's; "
+                         "by default they get probability 0, in training and acting)")
     tr.add_argument("--lr", type=float, default=None, help="learning rate (default: bc 1e-3, rl 2.5e-4)")
     tr.add_argument("--bc-coef", type=float, default=1.0, help="rl+bc: weight l_b of the BC loss (default 1)")
     tr.add_argument("--cl-every", type=int, default=None,

@@ -145,9 +145,9 @@ class NetworkPolicy:
     ``inside_only`` (default True) keeps p and s on pixels wholly inside the site (observation channel 1 == 0;
     ``mask_outside(..., wholly_inside=True)``): the env fails an action whose pixel centre lies outside, and a
     pixel with no sample outside cannot have its centre there. Where a row has no such pixel the heads choose
-    unmasked. This stricter mask acts at ``act`` only, on top of the net's own (``PolicyNet.outside_mask``: the
-    pixels wholly outside), which training sees. SnP picks a pixel partly outside in 0.3 % of its actions, so
-    the mask rarely binds on expert-like choices."""
+    unmasked. This stricter mask acts at ``act`` only, on top of the net's own (``PolicyNet.outside_mask``:
+    the pixels at least half outside), which training sees. SnP picks a pixel partly outside in 0.3 % of its
+    actions, so the mask rarely binds on expert-like choices."""
 
     def __init__(self, net: PolicyNet, name: str, sample: bool = False, seed: int = 0, inside_only: bool = True):
         if not isinstance(net, PolicyNet):

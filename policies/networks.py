@@ -14,7 +14,8 @@ can give every pixel its own weights; the view is ego-centric, so a pixel's plac
 matters as much as what lies there, and a conv map up-sampled from the coarse feature map could not name a
 single 40 cm pixel. ``GaussianPrior`` (the paper's "Gaussian layer") is added to both heads' logits inside
 ``forward``, so the rollout and the update see the same distribution. So is the outside mask
-(``mask_outside``): a pixel wholly outside the site gets probability 0, since an action there always fails.
+(``mask_outside``): a pixel at least half outside the site gets probability 0, since an action whose pixel
+centre lies outside fails, and such a centre lies in such a pixel.
 
 ``sample``, ``log_prob``, ``entropy`` and ``mode`` treat the two heads as independent categoricals: the joint
 action (p, s) has log-prob log pi(p) + log pi(s) and entropy H(p) + H(s).
@@ -49,6 +50,8 @@ HIDDEN_GAIN, POLICY_GAIN, VALUE_GAIN = math.sqrt(2.0), 0.01, 1.0
 the value head."""
 OUTSIDE_CHANNEL = 1
 """The observation channel holding each pixel's fraction of samples outside the site (``observation``)."""
+HALF_OUTSIDE = 0.5
+"""``mask_outside`` masks the pixels with at least this fraction of their samples outside the site."""
 MASKED_LOGIT = -1.0e4
 """The logit of a masked pixel: its probability underflows to 0 in float32, and it stays finite, so the
 entropy's 0 * log 0 terms are 0, not NaN."""
@@ -281,8 +284,8 @@ class PolicyNet(nn.Module):
                 "hidden": self.hidden_units, "outside_mask": self.outside_mask}
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(logits_p, logits_s), each (B, P), prior included, and with ``outside_mask`` the pixels wholly
-        outside the site masked."""
+        """(logits_p, logits_s), each (B, P), prior included, and with ``outside_mask`` the pixels at least
+        half outside the site masked."""
         _check_obs(obs, self.obs_shape)
         h = self.hidden(self.encoder(obs))
         lp, ls = self.prior(self.head_p(h)), self.prior(self.head_s(h))
@@ -352,15 +355,19 @@ def _check_actions(actions: torch.Tensor, b: int, pixels: int) -> None:
 
 def mask_outside(logits: torch.Tensor, obs: torch.Tensor, wholly_inside: bool = False) -> torch.Tensor:
     """``logits`` (B, P) with the pixels an action should not use set to ``MASKED_LOGIT``, read from the
-    observation's outside fraction (channel ``OUTSIDE_CHANNEL`` of ``obs``, (B, C, rows, cols)): by default the
-    pixels wholly outside the site (an action there always fails, so no expert label lies there); with
-    ``wholly_inside`` every pixel with any sample outside too (its centre may lie outside, where the env fails
-    the action). A row left with no pixel stays unmasked."""
+    observation's outside fraction (channel ``OUTSIDE_CHANNEL`` of ``obs``, (B, C, rows, cols)).
+
+    By default these are the pixels at least ``HALF_OUTSIDE`` outside the site. The env fails an action whose
+    pixel centre lies outside, and such a pixel is at least half outside: the site is a rectangle (convex), so
+    a line through the centre has the site on one side, and the pixel's samples are symmetric about the centre.
+    So every action that fails this way is masked; a pixel at a corner of the site can be masked with its centre
+    inside. With ``wholly_inside``, every pixel with any sample outside is masked. A row left with no pixel
+    stays unmasked."""
     outside = obs[:, OUTSIDE_CHANNEL].flatten(1)
     if outside.shape != logits.shape:
         raise ValueError(f"obs must hold one pixel per logit: {tuple(outside.shape)} pixels for logits of shape "
                          f"{tuple(logits.shape)}")
-    allowed = outside == 0 if wholly_inside else outside < 1
+    allowed = outside == 0 if wholly_inside else outside < HALF_OUTSIDE
     allowed = allowed | ~allowed.any(1, keepdim=True)
     return logits.masked_fill(~allowed, MASKED_LOGIT)
 
@@ -400,6 +407,6 @@ def entropy(logits_p: torch.Tensor, logits_s: torch.Tensor) -> torch.Tensor:
     return h(logits_p) + h(logits_s)
 
 
-__all__ = ["HIDDEN", "LAMBDA_SIGMA_RANGE", "NETWORKS", "NORMS", "VARIANTS", "BasicBlock", "Encoder",
-           "GaussianPrior", "MASKED_LOGIT", "OUTSIDE_CHANNEL", "PolicyNet", "ValueNet", "check_lambda_sigma",
+__all__ = ["HALF_OUTSIDE", "HIDDEN", "LAMBDA_SIGMA_RANGE", "MASKED_LOGIT", "NETWORKS", "NORMS", "OUTSIDE_CHANNEL",
+           "VARIANTS", "BasicBlock", "Encoder", "GaussianPrior", "PolicyNet", "ValueNet", "check_lambda_sigma",
            "dozer_pixels", "entropy", "log_prob", "mask_outside", "mode", "parameter_count", "sample"]

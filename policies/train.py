@@ -85,7 +85,7 @@ class TrainConfig:
     value_net: str = "resnet"
     lambda_sigma: float = 3.0
     outside_mask: bool = True
-    """The policy gives the pixels wholly outside the site probability 0 (``PolicyNet.outside_mask``), in
+    """The policy gives the pixels at least half outside the site probability 0 (``PolicyNet.outside_mask``), in
     training as at act time; False: the paper's unmasked heads."""
     lr: float | None = None
     """None: 1e-3 for bc (AdamW, as ``BCConfig``), 2.5e-4 for rl (Adam, as ``PPOConfig``)."""

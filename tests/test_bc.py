@@ -149,7 +149,7 @@ def test_network_policy_keeps_p_and_s_inside_the_site(trained):
     obs[2, 1] = 1.0  # nothing inside: the heads choose unmasked
     inside = obs[:, 1].reshape(3, -1) == 0
     wholly_out = obs[:, 1].reshape(3, -1) == 1
-    # the net's own mask (outside_mask, what training sees) takes out the pixels wholly outside ...
+    # the net's own mask (outside_mask, what training sees) takes out the pixels at least half outside ...
     unmasked = PolicyNet(**{**net.constructor_args(), "outside_mask": False})
     unmasked.load_state_dict(net.state_dict())
     unmasked.eval()

@@ -22,7 +22,9 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 def _obs(b=3, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return torch.rand((b, *OBS), generator=g) * 2 - 1
+    x = torch.rand((b, *OBS), generator=g) * 2 - 1
+    x[:, 1] = 0.0  # every pixel inside the site: the outside mask has its own test
+    return x
 
 
 @pytest.mark.parametrize("pv", [(p, v) for p in VARIANTS for v in VARIANTS])
@@ -117,17 +119,19 @@ def test_orthogonal_init_gains():
     assert not net.head_p.bias.detach().any() and not val.head.bias.detach().any()
 
 
-def test_outside_mask_gives_pixels_wholly_outside_probability_zero():
+def test_outside_mask_gives_pixels_at_least_half_outside_probability_zero():
     torch.manual_seed(0)
     x = _obs(3).abs()
     x[:, 1] = 0.0
     x[0, 1, 12:] = 1.0  # the lower half, with the dozer's pixel, wholly outside
-    x[1, 1, 12:] = 0.25  # partly outside: still a possible action
+    x[0, 1, 10:12] = 0.5  # half outside: the centre may lie outside
+    x[1, 1, 12:] = 0.25  # a quarter outside: the centre lies inside, still a possible action
     x[2, 1] = 1.0  # nothing left: unmasked
     net = PolicyNet.for_config(CFG, "yolo", norm="group")
     free = PolicyNet.for_config(CFG, "yolo", norm="group", outside_mask=False)
     free.load_state_dict(net.state_dict())
-    out = x[:, 1].flatten(1) == 1
+    out = x[:, 1].flatten(1) >= 0.5
+    assert int(out[0].sum()) == 14 * 24
     lp, ls = net(x)
     fp, fs = free(x)
     for masked, raw in ((lp, fp), (ls, fs)):
@@ -141,7 +145,7 @@ def test_outside_mask_gives_pixels_wholly_outside_probability_zero():
     (h.sum() - log_prob(lp, ls, a).sum()).backward()
     assert torch.isfinite(h).all() and all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
     assert float(h[0].detach()) < float(entropy(fp, fs)[0].detach())
-    # the stricter act-time mask also takes out the partly outside pixels
+    # the stricter act-time mask also takes out the pixels partly outside
     strict = mask_outside(fp, x, wholly_inside=True)
     assert (strict[1].view(24, 24)[12:] == MASKED_LOGIT).all() and torch.equal(strict[2], fp[2])
     assert net.constructor_args()["outside_mask"] and not free.constructor_args()["outside_mask"]
@@ -151,6 +155,27 @@ def test_outside_mask_gives_pixels_wholly_outside_probability_zero():
         PolicyNet((1, 24, 24), P)
     with pytest.raises(ValueError, match="obs must hold one pixel per logit"):
         mask_outside(fp[:, :10], x)
+
+
+def test_outside_mask_takes_out_every_pixel_whose_centre_the_env_fails():
+    # 400 random poses on the default site (any yaw, the view often over the edge): the env fails an action whose
+    # pixel centre lies outside (env.GradingCore.step); every such pixel is masked, and few possible ones are
+    from agpnet_taichi.observation import observe_numpy, pixel_centres
+
+    o, sim = CFG.observation, CFG.sim
+    (rows, cols), (width, height) = sim.shape, sim.extent
+    rng = np.random.default_rng(0)
+    b = 400
+    poses = np.column_stack([rng.uniform(0, width, b), rng.uniform(0, height, b), rng.uniform(-math.pi, math.pi, b)])
+    flat = np.zeros((b, rows, cols), np.int32)
+    obs = torch.from_numpy(observe_numpy(flat, flat, poses, o, sim.cell_size, sim.quantum))
+    centres = pixel_centres(poses, np.tile(np.arange(P), (b, 1)), o, sim.cell_size)
+    fails = torch.from_numpy((centres[..., 0] < 0) | (centres[..., 0] > width) | (centres[..., 1] < 0)
+                             | (centres[..., 1] > height))
+    masked = mask_outside(torch.zeros(b, P), obs) == MASKED_LOGIT
+    assert int(fails.sum()) > 100000  # the views reach far outside
+    assert bool(masked[fails].all())
+    assert int((masked & ~fails).sum()) < 0.01 * int((~fails).sum())  # corner pixels with the centre inside
 
 
 def test_bad_arguments_are_refused():
