@@ -101,6 +101,12 @@ def _collect(args) -> int:
     return 0
 
 
+def _outside_mask_flag(parser) -> None:
+    parser.add_argument("--no-outside-mask", dest="outside_mask", action="store_false",
+                        help="let the policy's heads choose pixels at least half outside the site (the paper's; "
+                             "by default they get probability 0, in training and acting)")
+
+
 def _train(args) -> int:
     from .policies.train import TrainConfig, check_config, train
 
@@ -129,7 +135,7 @@ def _reproduce(args) -> int:
 
     options = {f: getattr(args, f) for f in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "backend",
                                              "storage", "arch", "seed", "max_actions", "policy_net", "value_net",
-                                             "lambda_sigma")}
+                                             "lambda_sigma", "outside_mask")}
     options["scenario"] = args.scenario_train
     common = dict(scenarios=args.scenario, episodes=args.episodes, seed_eval=args.seed_eval,
                   dataset_episodes=args.dataset_episodes, bc_steps=args.bc_steps, rl_steps=args.rl_steps,
@@ -324,9 +330,7 @@ def main(argv: list[str] | None = None) -> int:
                                                                                      "(default resnet)")
     tr.add_argument("--lambda-sigma", type=float, default=3.0, help="Gaussian prior's sigma factor in [1, 4] "
                                                                    "(default 3)")
-    tr.add_argument("--no-outside-mask", dest="outside_mask", action="store_false",
-                    help="let the policy's heads choose pixels at least half outside the site (the paper's; "
-                         "by default they get probability 0, in training and acting)")
+    _outside_mask_flag(tr)
     tr.add_argument("--lr", type=float, default=None, help="learning rate (default: bc 1e-3, rl 2.5e-4)")
     tr.add_argument("--bc-coef", type=float, default=1.0, help="rl+bc: weight l_b of the BC loss (default 1)")
     tr.add_argument("--cl-every", type=int, default=None,
@@ -392,6 +396,7 @@ def main(argv: list[str] | None = None) -> int:
                                                                                           "resnet)")
         p.add_argument("--lambda-sigma", type=float, default=3.0, help="Gaussian prior's sigma factor in [1, 4] "
                                                                        "(default 3)")
+        _outside_mask_flag(p)
         _run_options(p, num_envs=False)
         p.set_defaults(run=_reproduce, parser=p)
     cmp = sub.add_parser("compare", help="replay a prototype session in the simulator from its first measured height "

@@ -247,3 +247,15 @@ def test_plans_check_every_run_and_write_nothing(tmp_path):
     assert len({c.run.name for c in cells}) == 10  # the default cell of the three tables is one run
     assert [d.path.name for d in plan.data] == [f"snp_dataset_ds{n}.npz" for n in (1, 2, 3, 4)]
     assert not out.exists()
+
+
+def test_no_outside_mask_reaches_every_run(tmp_path, dataset, monkeypatch):
+    plan = reproduce.plan_table(tmp_path / "t", dataset=dataset, **BUDGET, options={**OPTIONS, "outside_mask": False})
+    assert {r.config.outside_mask for r in plan.runs} == {False}
+    assert {r.config.outside_mask for r in reproduce.plan_table(tmp_path / "t", dataset=dataset, **BUDGET,
+                                                                options=OPTIONS).runs} == {True}
+    seen = []
+    monkeypatch.setattr(reproduce, "run_table", lambda plan, progress: seen.append(plan) or reproduce.Report(None, ""))
+    assert main(["reproduce", "table", "--out", str(tmp_path / "c"), "--no-outside-mask", "--dataset", dataset,
+                 "--backend", "light", "--arch", "cpu", "--max-actions", str(MAX_ACTIONS)]) == 0
+    assert {r.config.outside_mask for r in seen[0].runs} == {False} and not (tmp_path / "c").exists()
