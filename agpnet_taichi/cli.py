@@ -139,7 +139,7 @@ def _reproduce(args) -> int:
     options["scenario"] = args.scenario_train
     common = dict(scenarios=args.scenario, episodes=args.episodes, seed_eval=args.seed_eval,
                   dataset_episodes=args.dataset_episodes, bc_steps=args.bc_steps, rl_steps=args.rl_steps,
-                  options=options)
+                  options=options, warm_start=args.warm_start)
     try:
         if args.reproduce == "table":
             plan = reproduce.plan_table(args.out, algos=args.algos, dataset=args.dataset, **common)
@@ -397,6 +397,9 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--lambda-sigma", type=float, default=3.0, help="Gaussian prior's sigma factor in [1, 4] "
                                                                        "(default 3)")
         _outside_mask_flag(p)
+        p.add_argument("--warm-start", action="store_true",
+                       help="start the rl algos with bc from a bc run (--bc-steps on the same data, group norm) "
+                            "instead of from scratch (the paper's)")
         _run_options(p, num_envs=False)
         p.set_defaults(run=_reproduce, parser=p)
     cmp = sub.add_parser("compare", help="replay a prototype session in the simulator from its first measured height "

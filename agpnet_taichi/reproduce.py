@@ -49,6 +49,8 @@ DATASET_SEED = 0
 SEED_EVAL = 5000
 """Default first evaluation seed: disjoint from the collected dataset's seeds (below 3000)."""
 EVAL_DIR, RUNS_DIR = "eval", "runs"
+PRETRAIN_FOLDER = "bc_start"
+"""Warm start: the folder (in ``runs/``) of the bc run the rl algos with bc start from."""
 TABLE_FORMAT, ABLATIONS_FORMAT, FORMAT_VERSION = "agpnet-table", "agpnet-ablations", 1
 ABLATION_METRICS = ("volume", "reward", "height", "done_rate")
 """The paper's ablation rows (volume left, total reward, mean height left), plus the done rate."""
@@ -67,6 +69,12 @@ def _check_int(value, name: str, lo: int, hi: int | None = None) -> int:
         accepted = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
         raise ValueError(f"{name} must be {accepted}, got {value!r}")
     return int(value)
+
+
+def _check_bool(value, name: str) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return value
 
 
 def _check_names(values, known: Sequence[str], name: str) -> list[str]:
@@ -219,6 +227,8 @@ class Run:
     config: object
     env_config: object
     data: ExpertData | None = None
+    pretrain: Run | None = None
+    """The bc run whose checkpoint starts this one (``config.init``; ``warm_start``), trained first."""
 
     @property
     def checkpoint(self) -> Path:
@@ -228,15 +238,24 @@ class Run:
 
 
 def make_run(name: str, algo: str, folder, env, data: ExpertData | None, bc_steps: int, rl_steps: int,
-             options: dict) -> Run:
+             options: dict, pretrain_folder=None) -> Run:
     """The run of ``algo`` in ``folder``: ``bc_steps`` gradient steps (bc, bc+cl) or ``rl_steps`` env steps
-    (rl*), on ``data`` for the algos with bc, every other TrainConfig field from ``options``."""
+    (rl*), on ``data`` for the algos with bc, every other TrainConfig field from ``options``. With
+    ``pretrain_folder`` (warm start), an rl algo with bc starts from the checkpoint of a bc run in that folder
+    (``bc_steps`` on the same data, the same policy net, group norm as rl needs), which ``train_run`` trains
+    first; the other algos ignore it."""
     from .policies.train import TrainConfig, is_rl, parts
 
     bc = "bc" in parts(algo)
     config = TrainConfig(algo=algo, out=str(folder), total_steps=rl_steps if is_rl(algo) else bc_steps,
                          dataset=str(data.path) if bc else None, **options)
-    return Run(name, config, env, data if bc else None)
+    pretrain = None
+    if pretrain_folder is not None and bc and is_rl(algo):
+        # bc has no value net: its default keeps one pretrain run for every value_net
+        opts = {**options, "norm": "group", "value_net": TrainConfig.value_net}
+        pretrain = make_run(f"{name} (bc start)", "bc", pretrain_folder, env, data, bc_steps, rl_steps, opts)
+        config = dataclasses.replace(config, init=str(pretrain.checkpoint))
+    return Run(name, config, env, data if bc else None, pretrain)
 
 
 def _probe(config, probe_out: str):
@@ -262,10 +281,15 @@ def check_run(run: Run, probe_out) -> None:
     config, out = run.config, Path(run.config.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"run folder {out} must be a folder, got a file")
+    checked = config
+    if run.pretrain is not None:
+        check_run(run.pretrain, probe_out)
+        if not run.pretrain.checkpoint.is_file():  # trained first; make_run builds its net as this run's
+            checked = dataclasses.replace(config, init=None)
     if run.data is not None and run.data.path.is_file():
-        check_config(dataclasses.replace(config, out=str(probe_out)))
+        check_config(dataclasses.replace(checked, out=str(probe_out)))
     else:
-        check_config(_probe(config, str(probe_out)))
+        check_config(_probe(checked, str(probe_out)))
     stored = out / CONFIG_FILE
     if stored.is_file():
         full = full_config(config, run.env_config)
@@ -286,6 +310,8 @@ def train_run(run: Run, progress: bool = False) -> Path:
     from .policies.train import CONFIG_FILE, STATE_FILE, check_config, train
 
     out = Path(run.config.out)
+    if run.pretrain is not None:
+        train_run(run.pretrain, progress)
     check_run(run, out / ".reproduce-check")
     stored, state = out / CONFIG_FILE, out / STATE_FILE
     if stored.is_file() and not state.is_file():
@@ -398,6 +424,7 @@ class TablePlan:
     data: ExpertData | None
     env_config: object
     eval: EvalSettings
+    warm_start: bool = False
 
 
 @dataclass
@@ -433,15 +460,17 @@ def _check_common(out, scenarios, episodes, seed_eval, dataset_episodes, bc_step
 
 def plan_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, seed_eval: int = SEED_EVAL,
                dataset=None, dataset_episodes: int = 150, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
-               options: dict | None = None) -> TablePlan:
+               options: dict | None = None, warm_start: bool = False) -> TablePlan:
     """Check everything ``reproduce_table`` takes, and every run folder already there, before anything is
     written. ``algos``: names from ``ALGOS`` (None: all); ``dataset``: an ``agpnet collect`` file (None:
     ``out/snp_dataset.npz``, collected when absent with ``dataset_episodes`` SnP episodes per paper scenario);
-    ``options``: the other TrainConfig fields (backend, storage, arch, seed, num_envs, ...)."""
+    ``options``: the other TrainConfig fields (backend, storage, arch, seed, num_envs, ...); ``warm_start``:
+    the rl algos with bc start from one bc run (``runs/bc_start``, ``make_run``) instead of from scratch."""
     from .policies.train import ALGOS, parts
 
     out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options = _check_common(
         out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options)
+    warm_start = _check_bool(warm_start, "warm_start")
     algos = [a for a in ALGOS if a in _check_names(list(ALGOS) if algos is None else algos, ALGOS, "algos")]
     if dataset is not None and not isinstance(dataset, (str, Path)):
         raise ValueError(f"dataset must be None or the path of an agpnet collect file, got {dataset!r}")
@@ -453,11 +482,14 @@ def plan_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, s
                 else ExpertData(out / "snp_dataset.npz", env, dataset_episodes))
         data.check()
         _check_disjoint(data, scenarios, episodes, seed_eval)
-    runs = [make_run(a, a, out / RUNS_DIR / folder_name(a), env, data, bc_steps, rl_steps, options) for a in algos]
+    pretrain = out / RUNS_DIR / PRETRAIN_FOLDER if warm_start else None
+    runs = [make_run(a, a, out / RUNS_DIR / folder_name(a), env, data, bc_steps, rl_steps, options, pretrain)
+            for a in algos]
     probe = out / RUNS_DIR / ".reproduce-check"
     for run in runs:
         check_run(run, probe)
-    return TablePlan(out, runs, data, env, EvalSettings(scenarios, episodes, seed_eval, *_sim_settings(options)))
+    return TablePlan(out, runs, data, env, EvalSettings(scenarios, episodes, seed_eval, *_sim_settings(options)),
+                     warm_start)
 
 
 def paper_table(evaluation) -> str:
@@ -499,11 +531,13 @@ def run_table(plan: TablePlan, progress: bool = False) -> Report:
     table = ev.evaluate(entries, plan.out / EVAL_DIR, progress)
     meta = {**ev.meta(), "policies": list(table), "config": config_dict(plan.env_config), "version": __version__, "format": FORMAT,
             "checkpoints": {name: str(path) for name, path in checkpoints.items()},
-            "train": {r.name: dataclasses.asdict(r.config) for r in plan.runs},
+            "train": {r.name: dataclasses.asdict(r.config) for r in plan.runs}, "warm_start": plan.warm_start,
             "dataset": None if plan.data is None else str(plan.data.path)}
     evaluation = Evaluation(table, meta)
     paper = paper_table(evaluation)
-    text = (f"# Table I (reproduced)\n\n{paper}\n\n## Long form\n\n{to_markdown(evaluation)}\n\n"
+    start = ("The rl algos with bc started from the bc run `runs/bc_start` (warm start).\n\n" if plan.warm_start
+             else "")
+    text = (f"# Table I (reproduced)\n\n{start}{paper}\n\n## Long form\n\n{to_markdown(evaluation)}\n\n"
             f"Checkpoints: {', '.join(f'{n}: `{p}`' for n, p in checkpoints.items()) or 'none'}.\n")
     paths = [write_json(evaluation, plan.out / "table1.json"), write_csv(evaluation, plan.out / "table1.csv"),
              atomic_write(plan.out / "table1.md", lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))]
@@ -512,10 +546,10 @@ def run_table(plan: TablePlan, progress: bool = False) -> Report:
 
 def reproduce_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, seed_eval: int = SEED_EVAL,
                     dataset=None, dataset_episodes: int = 150, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
-                    options: dict | None = None, progress: bool = False) -> Report:
+                    options: dict | None = None, progress: bool = False, warm_start: bool = False) -> Report:
     """``run_table(plan_table(...))``: the paper's Table I end to end, into the folder ``out``."""
     return run_table(plan_table(out, algos, scenarios, episodes, seed_eval, dataset, dataset_episodes, bc_steps,
-                                rl_steps, options), progress)
+                                rl_steps, options, warm_start), progress)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -544,6 +578,7 @@ class AblationPlan:
     cells: list[Cell]
     data: list[ExpertData]
     eval: EvalSettings
+    warm_start: bool = False
 
 
 def _policy_params(env, options: dict, algo: str) -> int:
@@ -561,12 +596,13 @@ def _policy_params(env, options: dict, algo: str) -> int:
 def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSAMPLE, networks=NETWORKS,
                    lambdas=LAMBDAS, scenarios=PAPER_SCENARIOS, episodes: int = 20, seed_eval: int = SEED_EVAL,
                    dataset_episodes: int = 50, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
-                   options: dict | None = None) -> AblationPlan:
+                   options: dict | None = None, warm_start: bool = False) -> AblationPlan:
     """Check everything ``reproduce_ablations`` takes before anything is written. ``tables``: names from
     ``TABLES``; ``downsample``, ``networks``, ``lambdas``: the values of each table (the paper's by default);
     the fields a table does not vary come from ``options`` (policy_net, value_net, lambda_sigma) or
     ``EnvConfig()`` (downsample_log2). A down-sampling value the EnvConfig refuses is a cell not run, with the
-    reason. Runs whose TrainConfig is the same (the default cell of several tables) are one run."""
+    reason. Runs whose TrainConfig is the same (the default cell of several tables) are one run. ``warm_start``:
+    an rl algo with bc starts each cell from a bc run of that cell's data and policy net (``make_run``)."""
     from .env import EnvConfig
     from .policies.networks import VARIANTS, check_lambda_sigma
     from .policies.train import ALGOS, parts
@@ -575,6 +611,7 @@ def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSA
         out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options)
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
+    warm_start = _check_bool(warm_start, "warm_start")
     tables = [t for t in TABLES if t in _check_names(tables, TABLES, "tables")]
     values = {"downsample": list(downsample) if isinstance(downsample, Sequence) else downsample,
               "networks": list(networks) if isinstance(networks, Sequence) else networks,
@@ -612,7 +649,9 @@ def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSA
         run = make_run("", algo, out / RUNS_DIR, env, data, bc_steps, rl_steps, opts)
         c = run.config
         folder = (f"{folder_name(algo)}-ds{n}-P{c.policy_net}-V{c.value_net}-lambda{float(c.lambda_sigma):g}")
-        run = dataclasses.replace(run, name=folder, config=dataclasses.replace(c, out=str(out / RUNS_DIR / folder)))
+        pretrain = (out / RUNS_DIR / f"{PRETRAIN_FOLDER}-ds{n}-P{c.policy_net}-lambda{float(c.lambda_sigma):g}"
+                    if warm_start else None)
+        run = make_run(folder, algo, out / RUNS_DIR / folder, env, data, bc_steps, rl_steps, opts, pretrain)
         if folder in runs and runs[folder] != run:  # cannot happen: the folder names the fields that vary
             raise AssertionError(f"two ablation cells map to {folder} with other configs")
         run = runs.setdefault(folder, run)
@@ -635,7 +674,7 @@ def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSA
     for run in runs.values():
         check_run(run, probe)
     return AblationPlan(out, algo, cells, list(datasets.values()),
-                        EvalSettings(scenarios, episodes, seed_eval, *_sim_settings(options)))
+                        EvalSettings(scenarios, episodes, seed_eval, *_sim_settings(options)), warm_start)
 
 
 def pooled(per_scenario: dict[str, dict[str, float]]) -> dict[str, float]:
@@ -680,7 +719,9 @@ def _ablation_markdown(report: dict) -> str:
     parts.append(f"{meta['episodes']} episodes per scenario and cell, seeds {meta['seed']} .. "
                  f"{meta['seed'] + meta['episodes'] - 1}, scenarios {', '.join(scenarios)}, {meta['backend']} "
                  f"backend; mean ± std over the episodes (ddof = 0)"
-                 + ("; 'all' pools the scenarios' episodes." if len(scenarios) > 1 else "."))
+                 + ("; 'all' pools the scenarios' episodes" if len(scenarios) > 1 else "")
+                 + ("; every run started from a bc run of its cell's data and policy net (warm start)."
+                    if meta.get("warm_start") else "."))
     return "\n\n".join(parts) + "\n"
 
 
@@ -711,7 +752,7 @@ def run_ablations(plan: AblationPlan, progress: bool = False) -> Report:
             entry.update(run=str(c.run.config.out), checkpoint=str(checkpoints[c.run.name]), results=res)
         tables.setdefault(c.table, []).append(entry)
     report = {"format": ABLATIONS_FORMAT, "format_version": FORMAT_VERSION, "tables": tables,
-              "meta": {"algo": plan.algo, **ev.meta(), "version": __version__,
+              "meta": {"algo": plan.algo, **ev.meta(), "version": __version__, "warm_start": plan.warm_start,
                        "train": {n: dataclasses.asdict(by_name[n].config) for n in runs},
                        "datasets": [str(d.path) for d in plan.data]}}
     from .dataset import _jsonable
@@ -727,10 +768,11 @@ def run_ablations(plan: AblationPlan, progress: bool = False) -> Report:
 def reproduce_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSAMPLE, networks=NETWORKS,
                         lambdas=LAMBDAS, scenarios=PAPER_SCENARIOS, episodes: int = 20, seed_eval: int = SEED_EVAL,
                         dataset_episodes: int = 50, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
-                        options: dict | None = None, progress: bool = False) -> Report:
+                        options: dict | None = None, progress: bool = False, warm_start: bool = False) -> Report:
     """``run_ablations(plan_ablations(...))``: the paper's ablation tables end to end, into the folder ``out``."""
     return run_ablations(plan_ablations(out, algo, tables, downsample, networks, lambdas, scenarios, episodes,
-                                        seed_eval, dataset_episodes, bc_steps, rl_steps, options), progress)
+                                        seed_eval, dataset_episodes, bc_steps, rl_steps, options, warm_start),
+                         progress)
 
 
 __all__ = ["DOWNSAMPLE", "LAMBDAS", "NETWORKS", "PAPER_SCENARIOS", "TABLES", "Entry", "ExpertData", "Report", "Run",

@@ -6,6 +6,7 @@ anything is written; the ablations share identical runs between tables and repor
 import csv
 import hashlib
 import json
+from pathlib import Path
 
 import pytest
 from agpnet_taichi.policies.checkpoint import load_checkpoint
@@ -259,3 +260,44 @@ def test_no_outside_mask_reaches_every_run(tmp_path, dataset, monkeypatch):
     assert main(["reproduce", "table", "--out", str(tmp_path / "c"), "--no-outside-mask", "--dataset", dataset,
                  "--backend", "light", "--arch", "cpu", "--max-actions", str(MAX_ACTIONS)]) == 0
     assert {r.config.outside_mask for r in seen[0].runs} == {False} and not (tmp_path / "c").exists()
+
+
+def test_warm_start_trains_one_bc_run_first_and_starts_the_rl_algos_with_bc_from_it(tmp_path, dataset, monkeypatch):
+    import torch
+
+    report = _table(tmp_path, dataset, algos=["bc", "rl", "rl+bc"], warm_start=True)
+    start = tmp_path / "runs" / reproduce.PRETRAIN_FOLDER
+    stored = json.loads((start / "config.json").read_text())["train"]
+    assert stored["algo"] == "bc" and stored["norm"] == "group" and stored["total_steps"] == BUDGET["bc_steps"]
+    train = report.data.meta["train"]
+    assert train["rl+bc"]["init"] == str(start / "checkpoint.pt") and train["rl"]["init"] is None
+    assert train["bc"]["init"] is None and report.data.meta["warm_start"] is True
+    assert "warm start" in (tmp_path / "table1.md").read_text()
+    assert list(report.data.table) == ["snp", "bc", "rl", "rl+bc"]  # the bc start is no column
+    # the rl+bc run began from the bc start's weights: one update of 8 steps moves them little
+    bc_start, _ = load_checkpoint(start / "checkpoint.pt")
+    fresh = reproduce.plan_table(tmp_path / "scratch", algos=["rl+bc"], dataset=dataset, **BUDGET, options=OPTIONS)
+    scratch, _ = load_checkpoint(reproduce.train_run(fresh.runs[0]))
+    tuned, _ = load_checkpoint(tmp_path / "runs" / "rl_bc" / "checkpoint.pt")
+
+    def distance(a, b):
+        return sum(float((x - y).abs().sum()) for x, y in zip(a.state_dict().values(), b.state_dict().values())
+                   if torch.is_floating_point(x))
+
+    assert distance(tuned, bc_start) < distance(scratch, bc_start) / 10
+    # a rerun trains nothing, the bc start included
+    before = {p: _sha(p) for p in (start / "checkpoint.pt", tmp_path / "runs" / "rl_bc" / "checkpoint.pt")}
+    _table(tmp_path, dataset, algos=["bc", "rl", "rl+bc"], warm_start=True)
+    assert {p: _sha(p) for p in before} == before
+    # the ablations: one bc start per (down-sampling, policy net, lambda), shared by the value nets
+    plan = reproduce.plan_ablations(tmp_path / "abl", tables=["networks"], **BUDGET, options=OPTIONS, warm_start=True)
+    starts = {c.label: Path(c.run.pretrain.config.out).name for c in plan.cells}
+    assert starts["P=Y, V=r"] == starts["P=Y, V=Y"] != starts["P=r, V=r"] == starts["P=r, V=Y"]
+    assert {c.run.config.init for c in plan.cells} == {str(Path(c.run.pretrain.checkpoint)) for c in plan.cells}
+    with pytest.raises(ValueError, match="warm_start must be True or False"):
+        reproduce.plan_table(tmp_path / "bad", dataset=dataset, **BUDGET, options=OPTIONS, warm_start="yes")
+    seen = []
+    monkeypatch.setattr(reproduce, "run_ablations", lambda plan, progress: seen.append(plan) or reproduce.Report(None, ""))
+    assert main(["reproduce", "ablations", "--out", str(tmp_path / "c"), "--warm-start", "--backend", "light",
+                 "--arch", "cpu", "--max-actions", str(MAX_ACTIONS)]) == 0
+    assert seen[0].warm_start and all(c.run.pretrain is not None for c in seen[0].cells if c.run is not None)
