@@ -363,13 +363,18 @@ def mask_outside(logits: torch.Tensor, obs: torch.Tensor, wholly_inside: bool = 
     So every action that fails this way is masked; a pixel at a corner of the site can be masked with its centre
     inside. With ``wholly_inside``, every pixel with any sample outside is masked. A row left with no pixel
     stays unmasked."""
-    outside = obs[:, OUTSIDE_CHANNEL].flatten(1)
-    if outside.shape != logits.shape:
-        raise ValueError(f"obs must hold one pixel per logit: {tuple(outside.shape)} pixels for logits of shape "
+    allowed = allowed_pixels(obs[:, OUTSIDE_CHANNEL], wholly_inside)
+    if allowed.shape != logits.shape:
+        raise ValueError(f"obs must hold one pixel per logit: {tuple(allowed.shape)} pixels for logits of shape "
                          f"{tuple(logits.shape)}")
-    allowed = outside == 0 if wholly_inside else outside < HALF_OUTSIDE
-    allowed = allowed | ~allowed.any(1, keepdim=True)
     return logits.masked_fill(~allowed, MASKED_LOGIT)
+
+
+def allowed_pixels(outside: torch.Tensor, wholly_inside: bool = False) -> torch.Tensor:
+    """The pixels ``mask_outside`` leaves to an action, (B, P) bool, from the outside fraction (B, rows, cols)."""
+    outside = outside.flatten(1)
+    allowed = outside == 0 if wholly_inside else outside < HALF_OUTSIDE
+    return allowed | ~allowed.any(1, keepdim=True)
 
 
 def sample(logits_p: torch.Tensor, logits_s: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -408,5 +413,5 @@ def entropy(logits_p: torch.Tensor, logits_s: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = ["HALF_OUTSIDE", "HIDDEN", "LAMBDA_SIGMA_RANGE", "MASKED_LOGIT", "NETWORKS", "NORMS", "OUTSIDE_CHANNEL",
-           "VARIANTS", "BasicBlock", "Encoder", "GaussianPrior", "PolicyNet", "ValueNet", "check_lambda_sigma",
+           "VARIANTS", "allowed_pixels", "BasicBlock", "Encoder", "GaussianPrior", "PolicyNet", "ValueNet", "check_lambda_sigma",
            "dozer_pixels", "entropy", "log_prob", "mask_outside", "mode", "parameter_count", "sample"]

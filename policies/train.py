@@ -272,6 +272,8 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
         from agpnet_taichi.dataset import concat_datasets, load_dataset
 
         dataset = concat_datasets([load_dataset(path) for path in config.datasets])
+        if config.outside_mask:
+            _check_labels_allowed(dataset, config.datasets)
     elif config.dataset is not None:
         raise ValueError(f"--dataset is only used by the algos with bc; {config.algo} trains without expert data")
     env_config = _env_config(config, dataset)
@@ -305,6 +307,24 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
         raise ValueError(f"out {out} already holds a run ({CONFIG_FILE}); pass --resume to continue it, or choose "
                          f"another folder")
     return Prepared(config, env_config, dataset, ppo_config, full, resume_state)
+
+
+def _check_labels_allowed(dataset, paths) -> None:
+    """Refuse expert labels on pixels the outside mask gives probability 0: each would cost about -MASKED_LOGIT
+    in the BC loss and swamp it."""
+    from .networks import OUTSIDE_CHANNEL, allowed_pixels
+
+    obs = dataset.observations
+    if obs.ndim != 4 or obs.shape[1] <= OUTSIDE_CHANNEL:
+        return  # PolicyNet refuses the mask for such observations, naming the channel
+    allowed = allowed_pixels(torch.from_numpy(np.ascontiguousarray(obs[:, OUTSIDE_CHANNEL]))).numpy()
+    rows = np.arange(len(allowed))
+    actions = dataset.actions
+    bad = np.flatnonzero(~(allowed[rows, actions[:, 0]] & allowed[rows, actions[:, 1]]))
+    if len(bad):
+        raise ValueError(f"dataset {', '.join(map(str, paths))}: {len(bad)} of {len(rows)} expert actions (e.g. "
+                         f"row {int(bad[0])}) choose a pixel at least half outside the site, which the outside mask "
+                         f"gives probability 0; train with --no-outside-mask (outside_mask=False) or drop those rows")
 
 
 def _init_weights(config: TrainConfig, env_config) -> dict:

@@ -214,3 +214,23 @@ def test_outside_mask_is_on_by_default_and_stored(tmp_path):
         assert json.loads((out / "config.json").read_text())["train"]["outside_mask"] is want
         net, meta = load_checkpoint(out / "checkpoint.pt", CFG)
         assert net.outside_mask is want and meta["kwargs"]["outside_mask"] is want
+
+
+def test_expert_labels_the_outside_mask_forbids_are_refused_before_writing(tmp_path, capsys):
+    import dataclasses
+
+    episodes = run_episodes("snp", "init", 1, seed=0, config=CFG, backend="light", arch="cpu")
+    obs, actions = episodes[0].observations.copy(), episodes[0].actions.copy()
+    obs[1, 1, 0, 0] = 0.5  # pixel 0 of step 1 half outside: masked, and SnP's label moved there
+    actions[1, 0] = 0
+    bad = write_dataset(tmp_path / "bad.npz", [dataclasses.replace(episodes[0], observations=obs, actions=actions)],
+                        CFG)
+    for algo, extra in (("bc", ["--holdout", "0"]), ("rl+bc", RL)):
+        out = tmp_path / algo
+        with pytest.raises(SystemExit):
+            _train(out, algo, 8, "--dataset", str(bad), "--norm", "group", *extra)
+        err = capsys.readouterr().err
+        assert "1 of" in err and "row 1)" in err and "--no-outside-mask" in err and not out.exists()
+    # the paper's unmasked heads accept it
+    assert _train(tmp_path / "unmasked", "bc", 2, "--dataset", str(bad), "--holdout", "0",
+                  "--no-outside-mask") == 0
