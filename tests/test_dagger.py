@@ -24,8 +24,10 @@ def files(tmp_path_factory):
     root = tmp_path_factory.mktemp("dagger")
     snp = run_episodes("snp", "init", 2, seed=0, config=CFG, backend="light", arch="cpu")
     rnd = run_episodes("random", "edge", 2, seed=7, config=CFG, backend="light", arch="cpu")
+    dagger = relabel(rnd, SnPPolicy(CFG), "random>snp")  # a DAgger round: random's states, SnP's labels
     return {"snp": str(write_dataset(root / "snp.npz", snp, CFG)),
-            "random": str(write_dataset(root / "random.npz", rnd, CFG)), "root": root, "random_eps": rnd}
+            "random": str(write_dataset(root / "random.npz", rnd, CFG)),
+            "dagger": str(write_dataset(root / "dagger.npz", dagger, CFG)), "root": root, "random_eps": rnd}
 
 
 def test_relabel_gives_the_expert_actions_on_the_actor_states(files):
@@ -86,10 +88,11 @@ def _train(out, algo, steps, *extra):
 
 def test_train_bc_on_two_datasets_then_rl_bc_from_its_policy(tmp_path, files):
     bc = tmp_path / "bc"
-    assert _train(bc, "bc", 3, "--dataset", files["snp"], files["random"], "--norm", "group", "--seed", "1", "--batch-size", "8",
-                  "--holdout", "0.25", *LIGHT) == 0
+    # the random policy's own labels choose pixels outside the site, which the outside mask forbids
+    assert _train(bc, "bc", 3, "--dataset", files["snp"], files["dagger"], "--norm", "group", "--seed", "1",
+                  "--batch-size", "8", "--holdout", "0.25", *LIGHT) == 0
     net, meta = load_checkpoint(bc / "checkpoint.pt", CFG)
-    assert net.norm == "group" and meta["user"]["train"]["dataset"] == [files["snp"], files["random"]]
+    assert net.norm == "group" and meta["user"]["train"]["dataset"] == [files["snp"], files["dagger"]]
     rl = tmp_path / "rlbc"
     assert _train(rl, "rl+bc", 8, "--dataset", files["snp"], "--init", str(bc / "checkpoint.pt"), "--num-envs", "2",
                   "--num-steps", "4", "--num-minibatches", "2", "--update-epochs", "1", "--stop-after", "1",
