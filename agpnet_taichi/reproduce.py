@@ -425,6 +425,7 @@ class TablePlan:
     env_config: object
     eval: EvalSettings
     warm_start: bool = False
+    """Whether a run starts from a bc run (``Run.pretrain``)."""
 
 
 @dataclass
@@ -489,7 +490,7 @@ def plan_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, s
     for run in runs:
         check_run(run, probe)
     return TablePlan(out, runs, data, env, EvalSettings(scenarios, episodes, seed_eval, *_sim_settings(options)),
-                     warm_start)
+                     any(r.pretrain is not None for r in runs))  # whether any run starts warm
 
 
 def paper_table(evaluation) -> str:
@@ -579,6 +580,7 @@ class AblationPlan:
     data: list[ExpertData]
     eval: EvalSettings
     warm_start: bool = False
+    """Whether a run starts from a bc run (``Run.pretrain``)."""
 
 
 def _policy_params(env, options: dict, algo: str) -> int:
@@ -674,7 +676,8 @@ def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSA
     for run in runs.values():
         check_run(run, probe)
     return AblationPlan(out, algo, cells, list(datasets.values()),
-                        EvalSettings(scenarios, episodes, seed_eval, *_sim_settings(options)), warm_start)
+                        EvalSettings(scenarios, episodes, seed_eval, *_sim_settings(options)),
+                        any(r.pretrain is not None for r in runs.values()))
 
 
 def pooled(per_scenario: dict[str, dict[str, float]]) -> dict[str, float]:

@@ -294,6 +294,9 @@ def test_warm_start_trains_one_bc_run_first_and_starts_the_rl_algos_with_bc_from
     starts = {c.label: Path(c.run.pretrain.config.out).name for c in plan.cells}
     assert starts["P=Y, V=r"] == starts["P=Y, V=Y"] != starts["P=r, V=r"] == starts["P=r, V=Y"]
     assert {c.run.config.init for c in plan.cells} == {str(Path(c.run.pretrain.checkpoint)) for c in plan.cells}
+    # an algo without bc has nothing to start from: the plan says so
+    assert not reproduce.plan_ablations(tmp_path / "abl", algo="rl", tables=["gaussian"], **BUDGET, options=OPTIONS,
+                                        warm_start=True).warm_start
     with pytest.raises(ValueError, match="warm_start must be True or False"):
         reproduce.plan_table(tmp_path / "bad", dataset=dataset, **BUDGET, options=OPTIONS, warm_start="yes")
     seen = []
