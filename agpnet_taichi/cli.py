@@ -71,6 +71,23 @@ def _evaluate(args) -> int:
     return 0
 
 
+def _paired(args) -> int:
+    from .evaluate import paired, paired_markdown, read_json
+
+    evaluations = []
+    for path in args.files:
+        try:
+            evaluations.append(read_json(path))
+        except (OSError, ValueError) as error:
+            args.parser.error(f"FILE {path} must be an agpnet evaluate --json file: {error}")
+    try:
+        result = paired(evaluations, args.baseline, args.metric)
+    except ValueError as error:
+        args.parser.error(f"{error} (evaluation i is FILE i, from 0: {' '.join(args.files)})")
+    print(paired_markdown(result, args.baseline, args.metric))
+    return 0
+
+
 def _render(args) -> int:
     from .figures import write_episode_figures
     from .rollout import run_episodes
@@ -247,6 +264,7 @@ def _run_options(parser, num_envs: bool = True) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .evaluate import METRICS
     from .kernels.runtime import ARCHS
     from .policies import NAMES, POLICIES
     from .scenarios import SCENARIOS
@@ -287,6 +305,14 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--figures", help="write figures of episode 0 of every policy and scenario into this folder")
     _run_options(ev)
     ev.set_defaults(run=_evaluate)
+    pair = sub.add_parser("paired", help="every policy of one or more evaluate --json files against a baseline, "
+                                         "episode by episode: mean difference, its standard error, better / worse "
+                                         "episodes and the sign test")
+    pair.add_argument("files", nargs="+", metavar="FILE", help="agpnet evaluate --json files (pooled; say, one per "
+                                                               "seed set)")
+    pair.add_argument("--baseline", default="snp", help="the policy compared against (default snp)")
+    pair.add_argument("--metric", choices=METRICS, default="reward", help="the metric compared (default reward)")
+    pair.set_defaults(run=_paired, parser=pair)
     render = sub.add_parser("render", help="run one episode and write its figures")
     render.add_argument("--policy", type=_policy, default="snp", help=f"a name from {NAMES} or a checkpoint file")
     render.add_argument("--scenario", choices=SCENARIOS, default="init")

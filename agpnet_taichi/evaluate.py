@@ -4,7 +4,8 @@
 the policies meet the same sites, and summarizes the paper's metrics per (policy, scenario) as the mean and the
 population standard deviation (ddof = 0: the spread of the episodes run, not an estimate for unseen ones).
 ``to_markdown``, ``write_json`` and ``write_csv`` give the table; the JSON layout is documented field by field in
-``docs/evaluation.md``.
+``docs/evaluation.md``. The JSON keeps every episode's metrics too, so that ``paired`` can compare two policies
+episode by episode over one or more such files.
 """
 
 from __future__ import annotations
@@ -22,8 +23,11 @@ import numpy as np
 from .io import atomic_write
 from .rollout import Episode, _recorded, run_episodes
 
-FORMAT = 1
+FORMAT = 2
 """Version of the JSON layout; bumped on any change to its keys or their meaning."""
+
+READABLE_FORMATS = (1, 2)
+"""The layouts ``read_json`` reads: format 1 is format 2 without the per-episode ``"episodes"`` key."""
 
 METRICS = ("volume", "height", "time", "reward", "done_rate")
 """The keys of ``Episode.metrics()`` summarized in the table, in its column order."""
@@ -39,15 +43,18 @@ DIGITS = {"volume": 3, "height": 4, "time": 1, "reward": 2, "done_rate": 2}
 @dataclass
 class Evaluation:
     """The result of ``evaluate``: ``table[policy][scenario][metric] = {"mean": x, "std": y}``, ``meta`` (how it
-    was run) and ``episodes[policy][scenario]`` (the episodes, ordered by k; empty when read from JSON)."""
+    was run), ``episodes[policy][scenario]`` (the episodes, ordered by k; empty when read from JSON) and
+    ``values[policy][scenario][metric]`` (that metric of episode k at index k; empty where unknown)."""
 
     table: dict[str, dict[str, dict[str, dict[str, float]]]]
     meta: dict
     episodes: dict[str, dict[str, list[Episode]]] = field(default_factory=dict)
+    values: dict[str, dict[str, dict[str, list[float]]]] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        """The JSON layout: the table's policies at the top level, plus ``"meta"``."""
-        return {**self.table, "meta": self.meta}
+        """The JSON layout: the table's policies at the top level, then ``"episodes"`` (the per-episode values,
+        where known) and ``"meta"``."""
+        return {**self.table, **({"episodes": self.values} if self.values else {}), "meta": self.meta}
 
 
 def _names(value, known: Sequence[str], parameter: str, paths: bool = False) -> list[str]:
@@ -93,9 +100,14 @@ def _jsonable(value):
     return value
 
 
+def episode_values(episodes: Sequence[Episode]) -> dict[str, list[float]]:
+    """``{metric: [value of episode 0, value of episode 1, ...]}`` over ``episodes``."""
+    return {m: [float(ep.metrics()[m]) for ep in episodes] for m in METRICS}
+
+
 def summarize(episodes: Sequence[Episode]) -> dict[str, dict[str, float]]:
     """``{metric: {"mean": x, "std": y}}`` over ``episodes`` (std with ddof = 0)."""
-    values = {m: np.array([ep.metrics()[m] for ep in episodes], np.float64) for m in METRICS}
+    values = {m: np.array(v, np.float64) for m, v in episode_values(episodes).items()}
     return {m: {"mean": float(v.mean()), "std": float(v.std(ddof=0))} for m, v in values.items()}
 
 
@@ -118,18 +130,20 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
 
     table: dict = {}
     runs: dict = {}
+    values: dict = {}
     for policy in policy_names:
-        table[policy], runs[policy] = {}, {}
+        table[policy], runs[policy], values[policy] = {}, {}, {}
         for scenario in scenario_names:
             eps = run_episodes(policy, scenario, int(episodes), seed=int(seed), config=config, backend=backend,
                                storage=storage, arch=arch, num_envs=num_envs, record_maps=record_maps,
                                progress=progress)
             runs[policy][scenario] = eps
             table[policy][scenario] = summarize(eps)
+            values[policy][scenario] = episode_values(eps)
     meta = {"seed": int(seed), "episodes": int(episodes), "scenarios": scenario_names, "policies": policy_names,
             "backend": backend, "storage": storage, "config": _jsonable(dataclasses.asdict(config)),
             "version": __version__, "format": FORMAT}
-    return Evaluation(table, meta, runs)
+    return Evaluation(table, meta, runs, values)
 
 
 def _cell(stat: dict[str, float], digits: int) -> str:
@@ -160,6 +174,11 @@ def _check_finite(evaluation: Evaluation) -> None:
                     if not math.isfinite(value):
                         raise ValueError(f"table[{policy!r}][{scenario!r}][{metric!r}][{key!r}] must be finite to "
                                          f"be written, got {value!r}")
+    for policy, per_scenario in evaluation.values.items():
+        for scenario, per_metric in per_scenario.items():
+            for metric, values in per_metric.items():
+                if not all(math.isfinite(v) for v in values):
+                    raise ValueError(f"values[{policy!r}][{scenario!r}][{metric!r}] must be finite to be written")
 
 
 def write_json(evaluation: Evaluation, path) -> Path:
@@ -170,14 +189,106 @@ def write_json(evaluation: Evaluation, path) -> Path:
 
 
 def read_json(path) -> Evaluation:
-    """An ``Evaluation`` (table and meta, no episodes) from a file of ``write_json``."""
+    """An ``Evaluation`` (table, meta and, where the file has them, the per-episode values; no episodes) from a
+    file of ``write_json``, of any format in ``READABLE_FORMATS``."""
     data = json.loads(Path(path).read_text(encoding="utf-8"))
     if not isinstance(data, dict) or not isinstance(data.get("meta"), dict):
         raise ValueError(f"{path}: not an evaluation file (no 'meta' object)")
-    if data["meta"].get("format") != FORMAT:
-        raise ValueError(f"{path}: format must be {FORMAT}, got {data['meta'].get('format')!r}")
+    if data["meta"].get("format") not in READABLE_FORMATS:
+        raise ValueError(f"{path}: format must be one of {READABLE_FORMATS}, got {data['meta'].get('format')!r}")
     meta = data.pop("meta")
-    return Evaluation(data, meta)
+    values = data.pop("episodes", {}) if meta["format"] >= 2 else {}
+    for policy, per_scenario in values.items():
+        for scenario, per_metric in per_scenario.items():
+            if (scenario not in data.get(policy, {}) or set(per_metric) != set(METRICS)
+                    or any(len(v) != meta.get("episodes") for v in per_metric.values())):
+                raise ValueError(f"{path}: episodes[{policy!r}][{scenario!r}] must hold a list of meta.episodes "
+                                 f"({meta.get('episodes')!r}) values for each of {METRICS} of a cell of the table")
+    return Evaluation(data, meta, values=values)
+
+
+PAIRED_KEYS = ("n", "baseline", "policy", "difference", "se", "wins", "losses", "ties", "p_sign")
+"""The figures of one ``paired`` cell (see ``paired``)."""
+
+
+def sign_test(wins: int, losses: int) -> float:
+    """The exact two-sided sign test: the probability, under even odds, of a split of ``wins + losses`` episodes
+    at least as uneven as this one (ties left out; 1 when there is nothing to split)."""
+    n, k = wins + losses, min(wins, losses)
+    return min(1.0, 2.0 * sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n) if n else 1.0
+
+
+def _paired_cell(pairs: Sequence[tuple[float, float]]) -> dict:
+    base, value = (np.array(v, np.float64) for v in zip(*pairs))
+    diff = value - base
+    wins, losses = int((diff > 0).sum()), int((diff < 0).sum())
+    se = float(diff.std(ddof=1) / math.sqrt(len(diff))) if len(diff) > 1 else None
+    return {"n": len(diff), "baseline": float(base.mean()), "policy": float(value.mean()),
+            "difference": float(diff.mean()), "se": se, "wins": wins, "losses": losses,
+            "ties": len(diff) - wins - losses, "p_sign": sign_test(wins, losses)}
+
+
+def paired(evaluations: Sequence[Evaluation], baseline: str, metric: str = "reward") -> dict:
+    """Every other policy against ``baseline`` episode by episode: ``{policy: {scope: cell}}``, scope each
+    scenario and ``"all"`` (the scenarios pooled). The evaluations (say, one per seed set) are pooled: episode k
+    of one is the episode of seed ``meta.seed + k``, and the pairs are the (scenario, seed) episodes that both
+    the policy and ``baseline`` ran. A cell (``PAIRED_KEYS``): ``n`` pairs, the means of ``baseline`` and the
+    policy, their ``difference`` (policy minus baseline), its standard error ``se`` (std with ddof = 1 over sqrt
+    n; None for one pair), the episodes the policy did better, worse and the same in (``wins``, ``losses``,
+    ``ties``, exact comparison), and ``p_sign``, the sign test's two-sided p-value of that split (``sign_test``).
+    The evaluations must share backend, storage and ``EnvConfig`` and hold per-episode values; a (scenario,
+    seed) met twice is refused."""
+    if metric not in METRICS:
+        raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
+    evaluations = list(evaluations)
+    if not evaluations or not all(isinstance(e, Evaluation) for e in evaluations):
+        raise ValueError("evaluations must be a non-empty list of Evaluation")
+    first = evaluations[0].meta
+    pairs: dict = {}
+    for i, ev in enumerate(evaluations):
+        if baseline not in ev.values:
+            raise ValueError(f"evaluation {i} must hold per-episode values of the baseline {baseline!r}, got values "
+                             f"of {sorted(ev.values) or 'no policy (a format 1 file?)'}")
+        for key in ("backend", "storage", "config"):
+            if ev.meta.get(key) != first.get(key):
+                raise ValueError(f"evaluation {i} must have the {key} of evaluation 0 for its episodes to pair")
+        for policy, per_scenario in ev.values.items():
+            if policy == baseline:
+                continue
+            for scenario, per_metric in per_scenario.items():
+                if scenario not in ev.values[baseline]:
+                    continue
+                cell = pairs.setdefault(policy, {}).setdefault(scenario, {})
+                for k, (v, b) in enumerate(zip(per_metric[metric], ev.values[baseline][scenario][metric])):
+                    seed = ev.meta["seed"] + k
+                    if seed in cell:
+                        raise ValueError(f"evaluation {i} repeats {scenario} seed {seed} of {policy!r}: each "
+                                         f"episode may be paired once")
+                    cell[seed] = (b, v)
+    if not pairs:
+        raise ValueError(f"the evaluations must hold a policy besides {baseline!r} on one of its scenarios")
+    out: dict = {}
+    for policy, per_scenario in pairs.items():
+        out[policy] = {scenario: _paired_cell(list(cell.values())) for scenario, cell in per_scenario.items()}
+        if len(per_scenario) > 1:
+            out[policy]["all"] = _paired_cell([p for cell in per_scenario.values() for p in cell.values()])
+    return out
+
+
+def paired_markdown(result: dict, baseline: str, metric: str = "reward") -> str:
+    """``paired``'s result as a Markdown table, one row per policy and scope."""
+    digits = DIGITS[metric]
+    lines = [f"| policy | scenario | pairs | {baseline} | policy | difference ± se | better / worse / same | "
+             f"sign test p |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for policy, per_scope in result.items():
+        for scope, c in per_scope.items():
+            se = "–" if c["se"] is None else f"{c['se']:.{digits}f}"
+            lines.append(f"| {policy} | {scope} | {c['n']} | {c['baseline']:.{digits}f} | {c['policy']:.{digits}f} | "
+                         f"{c['difference']:+.{digits}f} ± {se} | {c['wins']} / {c['losses']} / {c['ties']} | "
+                         f"{c['p_sign']:.2g} |")
+    lines += ["", f"{HEADERS[metric]}: policy minus {baseline} over the episodes both ran (same scenario and seed); "
+                  f"se = std (ddof = 1) / sqrt(pairs); the sign test counts the better and worse episodes."]
+    return "\n".join(lines)
 
 
 def write_csv(evaluation: Evaluation, path) -> Path:
@@ -198,5 +309,6 @@ def write_csv(evaluation: Evaluation, path) -> Path:
     return atomic_write(path, write)
 
 
-__all__ = ["FORMAT", "METRICS", "Evaluation", "evaluate", "read_json", "summarize", "to_markdown", "write_csv",
+__all__ = ["FORMAT", "METRICS", "PAIRED_KEYS", "READABLE_FORMATS", "Evaluation", "episode_values", "evaluate",
+           "paired", "paired_markdown", "read_json", "sign_test", "summarize", "to_markdown", "write_csv",
            "write_json"]

@@ -347,16 +347,17 @@ def _normal(value):
 
 def evaluate_policies(entries: Sequence[Entry], scenarios: Sequence[str], episodes: int, seed: int,
                       backend: str = "taichi", storage: str = "ndarray", arch: str = "auto", cache_dir=None,
-                      progress: bool = False) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
-    """``{name: {scenario: {metric: {"mean", "std"}}}}``: ``evaluate`` of every entry on every scenario
-    (``episodes`` episodes, seeds ``seed + k``). With ``cache_dir``, each (entry, scenario) cell is read from
-    ``cache_dir/NAME_SCENARIO.json`` where that file was written for the same weights (the checkpoint's
-    SHA-256) and settings, and written there (atomically) otherwise."""
+                      progress: bool = False):
+    """An ``evaluate.Evaluation`` (no meta) of every entry on every scenario (``episodes`` episodes, seeds ``seed +
+    k``): ``table[name][scenario][metric] = {"mean", "std"}`` and, where known, the per-episode ``values``. With
+    ``cache_dir``, each (entry, scenario) cell is read from ``cache_dir/NAME_SCENARIO.json`` where that file was
+    written for the same weights (the checkpoint's SHA-256) and settings, and written there (atomically)
+    otherwise."""
     from .dataset import config_dict
     from .evaluate import Evaluation, evaluate, read_json, write_json
     from .policies import POLICIES
 
-    out: dict = {}
+    out, values = {}, {}
     for entry in entries:
         if entry.policy in POLICIES:
             source = entry.policy
@@ -364,7 +365,7 @@ def evaluate_policies(entries: Sequence[Entry], scenarios: Sequence[str], episod
             from .policies.checkpoint import load_checkpoint
 
             source = load_checkpoint(entry.policy, entry.env_config)[1]["sha256"]  # refuses another config
-        out[entry.name] = {}
+        out[entry.name], values[entry.name] = {}, {}
         for scenario in scenarios:
             key = _normal({"source": source, "scenario": scenario, "episodes": int(episodes), "seed": int(seed),
                            "backend": backend, "storage": storage, "arch": arch,
@@ -377,16 +378,18 @@ def evaluate_policies(entries: Sequence[Entry], scenarios: Sequence[str], episod
                     cached = None
                 if cached is not None and cached.meta.get("cache") == key and entry.name in cached.table:
                     out[entry.name][scenario] = cached.table[entry.name][scenario]
+                    if scenario in cached.values.get(entry.name, {}):
+                        values[entry.name][scenario] = cached.values[entry.name][scenario]
                     continue
             ev = evaluate([entry.policy], [scenario], episodes, seed=seed, config=entry.env_config, backend=backend,
                           storage=storage, arch=arch, progress=progress)
-            stats = ev.table[entry.policy][scenario]
-            out[entry.name][scenario] = stats
+            stats, per_episode = ev.table[entry.policy][scenario], ev.values[entry.policy][scenario]
+            out[entry.name][scenario], values[entry.name][scenario] = stats, per_episode
             if path is not None:
                 write_json(Evaluation({entry.name: {scenario: stats}},
-                                      {**ev.meta, "policies": [entry.name], "source": entry.policy, "cache": key}),
-                           path)
-    return out
+                                      {**ev.meta, "policies": [entry.name], "source": entry.policy, "cache": key},
+                                      values={entry.name: {scenario: per_episode}}), path)
+    return Evaluation(out, {}, values={name: v for name, v in values.items() if v})
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -405,7 +408,7 @@ class EvalSettings:
     storage: str
     arch: str
 
-    def evaluate(self, entries: Sequence[Entry], cache_dir, progress: bool = False) -> dict:
+    def evaluate(self, entries: Sequence[Entry], cache_dir, progress: bool = False):
         return evaluate_policies(entries, self.scenarios, self.episodes, self.seed_eval, self.backend, self.storage,
                                  self.arch, cache_dir=cache_dir, progress=progress)
 
@@ -529,12 +532,13 @@ def run_table(plan: TablePlan, progress: bool = False) -> Report:
     checkpoints = {run.name: train_run(run, progress) for run in plan.runs}
     entries = [Entry("snp", "snp", plan.env_config)] + [Entry(r.name, str(checkpoints[r.name]), r.env_config)
                                                         for r in plan.runs]
-    table = ev.evaluate(entries, plan.out / EVAL_DIR, progress)
+    result = ev.evaluate(entries, plan.out / EVAL_DIR, progress)
+    table = result.table
     meta = {**ev.meta(), "policies": list(table), "config": config_dict(plan.env_config), "version": __version__, "format": FORMAT,
             "checkpoints": {name: str(path) for name, path in checkpoints.items()},
             "train": {r.name: dataclasses.asdict(r.config) for r in plan.runs}, "warm_start": plan.warm_start,
             "dataset": None if plan.data is None else str(plan.data.path)}
-    evaluation = Evaluation(table, meta)
+    evaluation = Evaluation(table, meta, values=result.values)
     paper = paper_table(evaluation)
     start = ("The rl algos with bc started from the bc run `runs/bc_start` (warm start).\n\n" if plan.warm_start
              else "")
@@ -740,7 +744,7 @@ def run_ablations(plan: AblationPlan, progress: bool = False) -> Report:
     by_name = {c.run.name: c.run for c in plan.cells if c.run is not None}
     checkpoints = {name: train_run(by_name[name], progress) for name in runs}
     results = ev.evaluate([Entry(n, str(checkpoints[n]), by_name[n].env_config) for n in runs], plan.out / EVAL_DIR,
-                          progress)
+                          progress).table
     tables: dict = {}
     for c in plan.cells:
         entry = {"label": c.label, "value": c.value, "status": "ok" if c.run is not None else "not run",

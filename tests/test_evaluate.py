@@ -14,8 +14,8 @@ import pytest
 from agpnet_taichi import __version__
 from agpnet_taichi.cli import main
 from agpnet_taichi.env import EnvConfig, GradingEnv, GradingVectorEnv
-from agpnet_taichi.evaluate import (METRICS, Evaluation, evaluate, read_json, to_markdown, write_csv,
-                                    write_json)
+from agpnet_taichi.evaluate import (METRICS, Evaluation, evaluate, paired, paired_markdown, read_json, sign_test,
+                                    to_markdown, write_csv, write_json)
 from agpnet_taichi.policies import make_policy
 from agpnet_taichi.rollout import Episode, run_episodes
 
@@ -232,16 +232,18 @@ def test_evaluate_is_seeded_and_its_table_comes_from_the_episodes(tmp_path):
                 std = (sum((v - mean) ** 2 for v in values) / len(values)) ** 0.5  # ddof = 0
                 assert stats[m]["mean"] == pytest.approx(mean, rel=1e-12, abs=1e-15)
                 assert stats[m]["std"] == pytest.approx(std, rel=1e-9, abs=1e-12)
+                assert a.values[policy][scenario][m] == values
     assert a.meta == {"seed": 3, "episodes": 2, "scenarios": ["init", "edge"], "policies": ["snp", "random"],
                       "backend": "light", "storage": "ndarray", "config": a.meta["config"], "version": __version__,
-                      "format": 1}
+                      "format": 2}
     assert a.meta["config"]["max_actions"] == 2 and a.meta["config"]["sim"]["shape"] == list(CFG.sim.shape)
 
     path = write_json(a, tmp_path / "eval.json")
     data = json.loads(path.read_text())
-    assert data == a.to_dict() and set(data) == {"snp", "random", "meta"}
+    assert data == a.to_dict() and set(data) == {"snp", "random", "episodes", "meta"}
+    assert data["episodes"] == a.values
     back = read_json(path)
-    assert back.table == a.table and back.meta == a.meta and back.episodes == {}
+    assert back.table == a.table and back.meta == a.meta and back.values == a.values and back.episodes == {}
     assert to_markdown(back) == to_markdown(a)
     with write_csv(a, tmp_path / "eval.csv").open(newline="") as f:
         rows = list(csv.DictReader(f))
@@ -287,13 +289,104 @@ def test_cli_evaluate_end_to_end(tmp_path, capsys):
     assert data["meta"]["episodes"] == 2 and data["meta"]["seed"] == 1 and data["meta"]["backend"] == "light"
     assert data["meta"]["config"]["max_actions"] == 2
     expected = evaluate(["snp", "greedy"], ["init", "edge"], 2, seed=1, config=EnvConfig(max_actions=2), **LIGHT)
-    assert {k: v for k, v in data.items() if k != "meta"} == expected.table
+    assert {k: v for k, v in data.items() if k not in ("meta", "episodes")} == expected.table
+    assert data["episodes"] == expected.values
     rows = list(csv.reader(c.open()))
     assert rows[0] == ["policy", "scenario", "metric", "mean", "std"] and len(rows) == 1 + 2 * 2 * len(METRICS)
     assert {(r[0], r[1]) for r in rows[1:]} == {("snp", "init"), ("snp", "edge"), ("greedy", "init"),
                                                 ("greedy", "edge")}
     with pytest.raises(SystemExit):
         main(["evaluate", "--policy", "snp", "snp", "--backend", "light"])
+
+
+def test_read_json_reads_format_1_and_checks_the_episodes(tmp_path):
+    ev = _evaluate()
+    old = {**ev.table, "meta": {**ev.meta, "format": 1}}  # the layout before per-episode values
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    back = read_json(tmp_path / "old.json")
+    assert back.table == ev.table and back.values == {} and back.meta["format"] == 1
+    short = ev.to_dict()
+    short["episodes"]["snp"]["init"]["reward"] = short["episodes"]["snp"]["init"]["reward"][:1]
+    (tmp_path / "short.json").write_text(json.dumps(short))
+    with pytest.raises(ValueError, match=r"episodes\['snp'\]\['init'\].*meta.episodes \(2\)"):
+        read_json(tmp_path / "short.json")
+
+
+def _values(evaluation: dict, seed: int, episodes: int) -> Evaluation:
+    """An Evaluation of hand-made per-episode rewards ``{policy: {scenario: [reward of episode k]}}``."""
+    values = {p: {s: {m: list(v) if m == "reward" else [0.0] * episodes for m in METRICS} for s, v in per.items()}
+              for p, per in evaluation.items()}
+    return Evaluation({p: {s: {} for s in per} for p, per in evaluation.items()},
+                      {"seed": seed, "episodes": episodes, "backend": "light", "storage": "ndarray", "config": {}},
+                      values=values)
+
+
+def test_sign_test_is_the_exact_binomial_tail():
+    assert sign_test(0, 5) == 2 / 32 and sign_test(5, 0) == 2 / 32
+    assert sign_test(1, 9) == 2 * (1 + 10) / 1024 and sign_test(3, 3) == 1.0 and sign_test(0, 0) == 1.0
+    assert sign_test(2, 3) == 1.0  # 2 * (1 + 5 + 10) / 32 > 1
+
+
+def test_paired_pools_seed_sets_and_pairs_episodes_by_seed():
+    a = _values({"snp": {"init": [1.0, 2.0, 3.0], "edge": [0.0, 0.0, 5.0]},
+                 "agpnet": {"init": [2.0, 2.0, 5.0], "edge": [1.0, -1.0, 5.0]}}, seed=10, episodes=3)
+    b = _values({"snp": {"init": [4.0]}, "agpnet": {"init": [8.0]}}, seed=20, episodes=1)
+    result = paired([a, b], "snp")
+    assert list(result) == ["agpnet"] and list(result["agpnet"]) == ["init", "edge", "all"]
+    init = result["agpnet"]["init"]  # differences 1, 0, 2, 4
+    assert init["n"] == 4 and init["difference"] == 1.75 and init["baseline"] == 2.5 and init["policy"] == 4.25
+    assert init["se"] == pytest.approx(np.std([1, 0, 2, 4], ddof=1) / 2, rel=1e-12)
+    assert (init["wins"], init["losses"], init["ties"]) == (3, 0, 1) and init["p_sign"] == 0.25
+    edge = result["agpnet"]["edge"]  # differences 1, -1, 0
+    assert edge["difference"] == 0.0 and (edge["wins"], edge["losses"], edge["ties"]) == (1, 1, 1)
+    assert edge["se"] == pytest.approx(np.std([1, -1, 0], ddof=1) / 3 ** 0.5) and edge["p_sign"] == 1.0
+    pooled = result["agpnet"]["all"]
+    assert pooled["n"] == 7 and pooled["difference"] == pytest.approx(7 / 7) and pooled["wins"] == 4
+    assert paired([b], "snp")["agpnet"]["init"]["se"] is None  # one pair: no spread
+    text = paired_markdown(result, "snp")
+    assert "| agpnet | init | 4 | 2.50 | 4.25 | +1.75 ± 0.85 | 3 / 0 / 1 | 0.25 |" in text
+    # the same episodes with the roles swapped give the opposite difference
+    swapped = paired([a, b], "agpnet")["snp"]["init"]
+    assert swapped["difference"] == -1.75 and (swapped["wins"], swapped["losses"]) == (0, 3)
+
+
+def test_paired_bad_input():
+    a = _values({"snp": {"init": [1.0, 2.0]}, "agpnet": {"init": [2.0, 2.0]}}, seed=0, episodes=2)
+    overlapping = _values({"snp": {"init": [1.0]}, "agpnet": {"init": [2.0]}}, seed=1, episodes=1)
+    with pytest.raises(ValueError, match="repeats init seed 1"):
+        paired([a, overlapping], "snp")
+    with pytest.raises(ValueError, match="baseline 'greedy'"):
+        paired([a], "greedy")
+    with pytest.raises(ValueError, match="metric must be one of"):
+        paired([a], "snp", metric="speed")
+    with pytest.raises(ValueError, match="non-empty"):
+        paired([], "snp")
+    other = _values({"snp": {"init": [1.0]}, "agpnet": {"init": [2.0]}}, seed=5, episodes=1)
+    other.meta["backend"] = "taichi"
+    with pytest.raises(ValueError, match="evaluation 1 must have the backend"):
+        paired([a, other], "snp")
+    with pytest.raises(ValueError, match="besides 'snp'"):
+        paired([_values({"snp": {"init": [1.0]}}, seed=0, episodes=1)], "snp")
+    with pytest.raises(ValueError, match="format 1"):
+        paired([Evaluation({"snp": {}}, {"seed": 0})], "snp")
+
+
+def test_cli_paired(tmp_path, capsys):
+    common = ["--policy", "snp", "greedy", "--scenario", "init", "--backend", "light", "--arch", "cpu",
+              "--max-actions", "2"]
+    for seed, episodes in ((0, 2), (2, 1)):
+        assert main(["evaluate", *common, "--episodes", str(episodes), "--seed", str(seed), "--json",
+                     str(tmp_path / f"e{seed}.json")]) == 0
+    capsys.readouterr()
+    assert main(["paired", str(tmp_path / "e0.json"), str(tmp_path / "e2.json"), "--metric", "volume"]) == 0
+    out = capsys.readouterr().out
+    expected = paired([read_json(tmp_path / "e0.json"), read_json(tmp_path / "e2.json")], "snp", "volume")
+    assert out.strip() == paired_markdown(expected, "snp", "volume") and expected["greedy"]["init"]["n"] == 3
+    for argv, match in (([str(tmp_path / "e0.json"), str(tmp_path / "e0.json")], "repeats init seed 0"),
+                        ([str(tmp_path / "missing.json")], "missing.json must be an agpnet evaluate --json file")):
+        with pytest.raises(SystemExit):
+            main(["paired", *argv])
+        assert match in capsys.readouterr().err
 
 
 @pytest.fixture

@@ -15,7 +15,7 @@ from agpnet_taichi import reproduce
 from agpnet_taichi.cli import main
 from agpnet_taichi.dataset import write_dataset
 from agpnet_taichi.env import EnvConfig
-from agpnet_taichi.evaluate import evaluate
+from agpnet_taichi.evaluate import evaluate, paired, read_json
 from agpnet_taichi.rollout import run_episodes
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -56,7 +56,7 @@ def test_table_files_hold_every_policy_and_scenario(table):
     out, report = table
     names = ["snp", *ALGOS]
     data = json.loads((out / "table1.json").read_text())
-    assert [k for k in data if k != "meta"] == names
+    assert [k for k in data if k not in ("meta", "episodes")] == names and list(data["episodes"]) == names
     assert data["meta"]["policies"] == names and data["meta"]["scenarios"] == SCENARIOS
     assert data["meta"]["seed"] == 5000 and data["meta"]["episodes"] == 2 and data["meta"]["backend"] == "light"
     for name in names:
@@ -86,6 +86,9 @@ def test_table_numbers_equal_an_independent_evaluate(table):
         policy = "snp" if name == "snp" else str(out / "runs" / name.replace("+", "_") / "checkpoint.pt")
         ev = evaluate([policy], SCENARIOS, 2, seed=5000, config=CFG, backend="light", arch="cpu")
         assert data[name] == ev.table[policy], name
+        assert data["episodes"][name] == ev.values[policy], name
+    # so the columns pair with SnP episode by episode
+    assert set(paired([read_json(out / "table1.json")], "snp")) == set(ALGOS)
 
 
 def test_rerun_retrains_and_reevaluates_nothing(table, dataset, monkeypatch):
@@ -101,7 +104,8 @@ def test_rerun_retrains_and_reevaluates_nothing(table, dataset, monkeypatch):
     report = _table(out, dataset)
     assert {f: (f.stat().st_mtime_ns, _sha(f)) for f in files} == before
     assert (out / "table1.json").read_text() == table_json
-    assert {k: v for k, v in json.loads(table_json).items() if k != "meta"} == report.data.table
+    assert {k: v for k, v in json.loads(table_json).items() if k not in ("meta", "episodes")} == report.data.table
+    assert json.loads(table_json)["episodes"] == report.data.values  # read back from the cache
 
 
 def test_stopped_run_is_continued(tmp_path, table, dataset):
