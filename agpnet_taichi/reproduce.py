@@ -611,7 +611,7 @@ def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSA
     an rl algo with bc starts each cell from a bc run of that cell's data and policy net (``make_run``)."""
     from .env import EnvConfig
     from .policies.networks import VARIANTS, check_lambda_sigma
-    from .policies.train import ALGOS, parts
+    from .policies.train import ALGOS, TrainConfig, parts
 
     out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options = _check_common(
         out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options)
@@ -652,11 +652,9 @@ def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSA
         data = None
         if bc:
             data = datasets.setdefault(n, ExpertData(out / f"snp_dataset_ds{n}.npz", env, dataset_episodes))
-        run = make_run("", algo, out / RUNS_DIR, env, data, bc_steps, rl_steps, opts)
-        c = run.config
-        folder = (f"{folder_name(algo)}-ds{n}-P{c.policy_net}-V{c.value_net}-lambda{float(c.lambda_sigma):g}")
-        pretrain = (out / RUNS_DIR / f"{PRETRAIN_FOLDER}-ds{n}-P{c.policy_net}-lambda{float(c.lambda_sigma):g}"
-                    if warm_start else None)
+        net, value, lam = (opts.get(f, getattr(TrainConfig, f)) for f in ("policy_net", "value_net", "lambda_sigma"))
+        folder = f"{folder_name(algo)}-ds{n}-P{net}-V{value}-lambda{float(lam):g}"
+        pretrain = out / RUNS_DIR / f"{PRETRAIN_FOLDER}-ds{n}-P{net}-lambda{float(lam):g}" if warm_start else None
         run = make_run(folder, algo, out / RUNS_DIR / folder, env, data, bc_steps, rl_steps, opts, pretrain)
         if folder in runs and runs[folder] != run:  # cannot happen: the folder names the fields that vary
             raise AssertionError(f"two ablation cells map to {folder} with other configs")
