@@ -249,6 +249,8 @@ def paired(evaluations: Sequence[Evaluation], baseline: str, metric: str = "rewa
         if baseline not in ev.values:
             raise ValueError(f"evaluation {i} must hold per-episode values of the baseline {baseline!r}, got values "
                              f"of {sorted(ev.values) or 'no policy (a format 1 file?)'}")
+        if not isinstance(ev.meta.get("seed"), int):
+            raise ValueError(f"evaluation {i} must have an integer meta.seed, got {ev.meta.get('seed')!r}")
         for key in ("backend", "storage", "config"):
             if ev.meta.get(key) != first.get(key):
                 raise ValueError(f"evaluation {i} must have the {key} of evaluation 0 for its episodes to pair")

@@ -369,6 +369,10 @@ def test_paired_bad_input():
         paired([_values({"snp": {"init": [1.0]}}, seed=0, episodes=1)], "snp")
     with pytest.raises(ValueError, match="format 1"):
         paired([Evaluation({"snp": {}}, {"seed": 0})], "snp")
+    unseeded = _values({"snp": {"init": [1.0]}, "agpnet": {"init": [2.0]}}, seed=5, episodes=1)
+    del unseeded.meta["seed"]
+    with pytest.raises(ValueError, match="evaluation 0 must have an integer meta.seed"):
+        paired([unseeded], "snp")
 
 
 def test_cli_paired(tmp_path, capsys):
