@@ -105,10 +105,14 @@ def episode_values(episodes: Sequence[Episode]) -> dict[str, list[float]]:
     return {m: [float(ep.metrics()[m]) for ep in episodes] for m in METRICS}
 
 
+def _stats(values: dict[str, list[float]]) -> dict[str, dict[str, float]]:
+    arrays = {m: np.array(v, np.float64) for m, v in values.items()}
+    return {m: {"mean": float(v.mean()), "std": float(v.std(ddof=0))} for m, v in arrays.items()}
+
+
 def summarize(episodes: Sequence[Episode]) -> dict[str, dict[str, float]]:
     """``{metric: {"mean": x, "std": y}}`` over ``episodes`` (std with ddof = 0)."""
-    values = {m: np.array(v, np.float64) for m, v in episode_values(episodes).items()}
-    return {m: {"mean": float(v.mean()), "std": float(v.std(ddof=0))} for m, v in values.items()}
+    return _stats(episode_values(episodes))
 
 
 def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, backend: str = "taichi",
@@ -137,9 +141,8 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
             eps = run_episodes(policy, scenario, int(episodes), seed=int(seed), config=config, backend=backend,
                                storage=storage, arch=arch, num_envs=num_envs, record_maps=record_maps,
                                progress=progress)
-            runs[policy][scenario] = eps
-            table[policy][scenario] = summarize(eps)
-            values[policy][scenario] = episode_values(eps)
+            runs[policy][scenario], values[policy][scenario] = eps, episode_values(eps)
+            table[policy][scenario] = _stats(values[policy][scenario])
     meta = {"seed": int(seed), "episodes": int(episodes), "scenarios": scenario_names, "policies": policy_names,
             "backend": backend, "storage": storage, "config": _jsonable(dataclasses.asdict(config)),
             "version": __version__, "format": FORMAT}
@@ -207,10 +210,6 @@ def read_json(path) -> Evaluation:
     return Evaluation(data, meta, values=values)
 
 
-PAIRED_KEYS = ("n", "baseline", "policy", "difference", "se", "wins", "losses", "ties", "p_sign")
-"""The figures of one ``paired`` cell (see ``paired``)."""
-
-
 def sign_test(wins: int, losses: int) -> float:
     """The exact two-sided sign test: the probability, under even odds, of a split of ``wins + losses`` episodes
     at least as uneven as this one (ties left out; 1 when there is nothing to split)."""
@@ -232,7 +231,7 @@ def paired(evaluations: Sequence[Evaluation], baseline: str, metric: str = "rewa
     """Every other policy against ``baseline`` episode by episode: ``{policy: {scope: cell}}``, scope each
     scenario and ``"all"`` (the scenarios pooled). The evaluations (say, one per seed set) are pooled: episode k
     of one is the episode of seed ``meta.seed + k``, and the pairs are the (scenario, seed) episodes that both
-    the policy and ``baseline`` ran. A cell (``PAIRED_KEYS``): ``n`` pairs, the means of ``baseline`` and the
+    the policy and ``baseline`` ran. A cell: ``n`` pairs, the means of ``baseline`` and the
     policy, their ``difference`` (policy minus baseline), its standard error ``se`` (std with ddof = 1 over sqrt
     n; None for one pair), the episodes the policy did better, worse and the same in (``wins``, ``losses``,
     ``ties``, exact comparison), and ``p_sign``, the sign test's two-sided p-value of that split (``sign_test``).
@@ -311,6 +310,6 @@ def write_csv(evaluation: Evaluation, path) -> Path:
     return atomic_write(path, write)
 
 
-__all__ = ["FORMAT", "METRICS", "PAIRED_KEYS", "READABLE_FORMATS", "Evaluation", "episode_values", "evaluate",
+__all__ = ["FORMAT", "METRICS", "READABLE_FORMATS", "Evaluation", "episode_values", "evaluate",
            "paired", "paired_markdown", "read_json", "sign_test", "summarize", "to_markdown", "write_csv",
            "write_json"]
