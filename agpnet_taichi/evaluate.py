@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import binomtest
 
 from .io import atomic_write
 from .rollout import Episode, _recorded, run_episodes
@@ -211,10 +212,11 @@ def read_json(path) -> Evaluation:
 
 
 def sign_test(wins: int, losses: int) -> float:
-    """The exact two-sided sign test: the probability, under even odds, of a split of ``wins + losses`` episodes
-    at least as uneven as this one (ties left out; 1 when there is nothing to split)."""
-    n, k = wins + losses, min(wins, losses)
-    return min(1.0, 2.0 * sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n) if n else 1.0
+    """The exact two-sided sign test (``scipy.stats.binomtest`` at p = 0.5): the probability, under even odds, of a
+    split of ``wins + losses`` episodes at least as uneven as this one (ties left out; 1 when there is nothing to
+    split)."""
+    n = wins + losses
+    return float(binomtest(wins, n, 0.5).pvalue) if n else 1.0
 
 
 def _paired_cell(pairs: Sequence[tuple[float, float]]) -> dict:

@@ -3,8 +3,7 @@ gradient into the key encoder, the scope of the gradient (the embedding layer or
 that falls on a fixed batch."""
 
 import pytest
-
-torch = pytest.importorskip("torch", reason="CURL needs torch")
+import torch
 
 from agpnet_taichi.policies.curl import CURL, HeightMapAugment
 from agpnet_taichi.policies.networks import Encoder

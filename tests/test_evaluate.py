@@ -4,6 +4,7 @@ and the ``agpnet evaluate / render / collect`` commands. Light backend and short
 import csv
 import dataclasses
 import json
+import math
 import sys
 import types
 
@@ -325,6 +326,10 @@ def test_sign_test_is_the_exact_binomial_tail():
     assert sign_test(0, 5) == 2 / 32 and sign_test(5, 0) == 2 / 32
     assert sign_test(1, 9) == 2 * (1 + 10) / 1024 and sign_test(3, 3) == 1.0 and sign_test(0, 0) == 1.0
     assert sign_test(2, 3) == 1.0  # 2 * (1 + 5 + 10) / 32 > 1
+    for wins, losses in [(40, 60), (7, 23), (100, 101)]:   # against the tail summed exactly in integers
+        n, k = wins + losses, min(wins, losses)
+        assert sign_test(wins, losses) == pytest.approx(min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1))
+                                                            / 2 ** n), rel=1e-12)
 
 
 def test_paired_pools_seed_sets_and_pairs_episodes_by_seed():
@@ -427,7 +432,8 @@ def test_cli_figures_and_render(tmp_path, capsys, fake_figures):
 
 
 def test_cli_collect(tmp_path, capsys):
-    dataset = pytest.importorskip("agpnet_taichi.dataset")
+    from agpnet_taichi import dataset
+
     out = tmp_path / "snp.npz"
     assert main(["collect", "--policy", "snp", "--scenario", "init", "--episodes", "2", "--out", str(out),
                  "--backend", "light", "--arch", "cpu", "--max-actions", "2"]) == 0

@@ -6,8 +6,6 @@ import time
 
 import pytest
 
-serial = pytest.importorskip("serial")
-
 from agpnet_taichi.hardware import (Applied, DozerDriver, EStopLatched, FakeFirmware, HardwareError, Limits,
                                     LinkLost, OutsideSandbox, ProtocolError, Sandbox, SerialDozer, pty_link)
 from agpnet_taichi.hardware.protocol import Ack, HelloReply, SetVelocity, Stop, crc16, encode

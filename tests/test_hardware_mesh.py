@@ -3,8 +3,8 @@ trips, terrain import by vertical ray casting, and bad input refused before anyt
 
 import numpy as np
 import pytest
-
-trimesh = pytest.importorskip("trimesh")
+import rtree  # noqa: F401  (trimesh's ray engine, a test dependency)
+import trimesh
 
 from agpnet_taichi.hardware import mesh as hm
 from agpnet_taichi.hardware.mesh import (
@@ -166,7 +166,6 @@ def test_sphere_on_a_plane_takes_the_highest_hit():
 
 
 def test_matches_trimesh_ray_engine(rng):
-    pytest.importorskip("rtree")
     mesh = height_map_to_mesh(piles(rng, (10, 12)), DX)
     shape, dx = (23, 29), 0.021                              # centres off the mesh's vertices
     y, x = np.meshgrid((np.arange(shape[0]) + 0.5) * dx, (np.arange(shape[1]) + 0.5) * dx, indexing="ij")

@@ -12,8 +12,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
-torch = pytest.importorskip("torch", reason="PPO needs torch")
+import torch
 from torch import nn
 
 from agpnet_taichi import SimConfig

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..env import EnvConfig
 from ..io import atomic_write
@@ -107,8 +108,6 @@ def surface_points(h, cell_size: float) -> np.ndarray:
 
 def chamfer(sim, real, cell_size: float) -> float:
     """Symmetric mean nearest-neighbour distance (m) between the surfaces' cell-centre point clouds."""
-    from scipy.spatial import cKDTree
-
     a, b = _pair(sim, real)
     pa, pb = surface_points(a, cell_size), surface_points(b, cell_size)
     da, _ = cKDTree(pb).query(pa, k=1)
