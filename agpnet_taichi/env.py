@@ -30,7 +30,7 @@ from .config import SimConfig
 from .observation import ObservationConfig, pixel_centres
 from .planner import plan_action
 from .reward import RewardConfig
-from .scenarios import SCENARIOS, ScenarioConfig, apply_scenario, make_scenario
+from .scenarios import SCENARIOS, ScenarioConfig, apply_scenarios, make_scenario
 from .sim import SoilSim
 
 
@@ -102,23 +102,27 @@ class GradingCore:
         self.done = np.zeros(num_envs, bool)
         self.failed = np.zeros(num_envs, bool)
 
-    def reset_env(self, i: int, rng: np.random.Generator) -> None:
-        """A new episode in env i, drawn from ``rng`` (kept as env i's generator)."""
-        self.rngs[i] = rng
-        sc = make_scenario(self.scenario_name, self.config.sim, self.config.scenario, rng)
-        apply_scenario(self.sim, sc, env=i)
-        self.scenarios[i] = sc
-        self.pose[i] = sc.pose
-        self.actions[i], self.elapsed[i], self.total_reward[i] = 0, 0.0, 0.0
-        self.trajectories[i] = [self.pose[i].copy()]
-        self.volume[i], self.height[i] = self._metrics(i)
-        self.to_grade[i] = self.volume[i]
-        self.done[i] = self.failed[i] = False
+    def reset_envs(self, envs, rngs) -> None:
+        """New episodes in ``envs`` (distinct indices), env envs[k] drawn from ``rngs[k]`` (kept as its
+        generator), all in one batch (``scenarios.apply_scenarios``): each ends as it would reset alone."""
+        envs = np.asarray(envs, np.int64)
+        if not len(envs):
+            return
+        scenarios = [make_scenario(self.scenario_name, self.config.sim, self.config.scenario, rng) for rng in rngs]
+        apply_scenarios(self.sim, scenarios, envs)
+        for i, rng, sc in zip(envs, rngs, scenarios):
+            self.rngs[i], self.scenarios[i] = rng, sc
+            self.pose[i] = sc.pose
+            self.trajectories[i] = [self.pose[i].copy()]
+        self.actions[envs], self.elapsed[envs], self.total_reward[envs] = 0, 0.0, 0.0
+        volume, height = self._metrics()
+        self.volume[envs], self.height[envs] = volume[envs], height[envs]
+        self.to_grade[envs] = volume[envs]
+        self.done[envs] = self.failed[envs] = False
 
-    def _metrics(self, i=slice(None)):
-        """Volume and mean height left above the target (plus the grade tolerance)."""
-        volume, height = self.sim.left_above(tolerance=self.config.reward.grade_tolerance)
-        return volume[i], height[i]
+    def _metrics(self):
+        """Volume and mean height left above the target (plus the grade tolerance), per env."""
+        return self.sim.left_above(tolerance=self.config.reward.grade_tolerance)
 
     def believed_pose(self) -> np.ndarray:
         """The poses the agent believes in, kept inside the site (where the view can be cropped)."""
@@ -245,7 +249,7 @@ class GradingEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self.core.reset_env(0, self.np_random)
+        self.core.reset_envs([0], [self.np_random])
         self._started = True
         return self.core.observe()[0], self.core.info(0, [])
 
@@ -378,8 +382,8 @@ class GradingVectorEnv(gym.vector.VectorEnv):
             seeds = list(seed)
             if len(seeds) != b:
                 raise ValueError(f"seed must be an int, None or {b} seeds, got {len(seeds)}")
-        for i in np.flatnonzero(mask):
-            self.core.reset_env(i, gym.utils.seeding.np_random(seeds[i])[0])
+        envs = np.flatnonzero(mask)
+        self.core.reset_envs(envs, [gym.utils.seeding.np_random(seeds[i])[0] for i in envs])
         self._clear_ended(mask)
         self._started = True
         infos = [self.core.info(i, []) if mask[i] or self._final_infos[i] is None else self._final_infos[i]
@@ -399,8 +403,8 @@ class GradingVectorEnv(gym.vector.VectorEnv):
             info["final_obs"] = np.where(ended[:, None, None, None], obs, 0).astype(np.float32)
             info["_final_obs"] = ended
             info["final_info"] = [infos[i] if ended[i] else {} for i in range(self.num_envs)]
-            for i in np.flatnonzero(ended):
-                self.core.reset_env(i, self.core.rngs[i])
+            envs = np.flatnonzero(ended)
+            self.core.reset_envs(envs, [self.core.rngs[i] for i in envs])
             obs = self.core.observe()
         return obs, reward.astype(np.float64), terminated, truncated, info
 

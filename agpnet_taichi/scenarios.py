@@ -1,8 +1,9 @@
 """Scenarios: the first state of a grading episode and the dumper's schedule, seeded, in pure numpy.
 
 ``make_scenario(name, sim_config, config, rng)`` builds a :class:`Scenario` (natural ground, target, Gaussian
-piles, the dozer's start pose, the dumper's drops); ``apply_scenario`` puts it into a ``SoilSim`` and
-``apply_dump`` performs one drop of the dumper through ``SoilSim.drop``. All randomness comes from the numpy
+piles, the dozer's start pose, the dumper's drops); ``apply_scenario`` puts it into a ``SoilSim``
+(``apply_scenarios``: one scenario per environment, in one batch) and ``apply_dump`` performs one drop of the
+dumper through ``SoilSim.drop``. All randomness comes from the numpy
 ``Generator`` passed in: the same seed gives the same scenario, bit for bit.
 
 Geometry (all scenarios). x runs along the site's columns, y along its rows, in metres from the site's corner.
@@ -443,34 +444,49 @@ def _env_index(sim, env) -> None:
 
 
 def apply_scenario(sim, scenario: Scenario, env: int | None = None, settle: bool = True) -> np.ndarray:
-    """Put ``scenario`` into ``sim`` (a ``SoilSim``): heights to ``base``, target to ``target``, then the piles,
-    in environment ``env`` (every environment when None; the others keep their state). Returns the pile volume
-    added per environment (m^3), exactly the piles' volumes rounded to whole quanta.
-
-    With ``settle`` the soil then relaxes to the angle of repose (``SoilSim.settle``, in ``env`` only; mass
-    exact, a no-op in the light backend): a Gaussian pile of volume V and sigma s is steeper than repose where
-    V > 2 pi s^3 tan(repose) e^0.5, as most default piles are. The dozer's pose and the dumps are the caller's
-    (the environment's) to use. Particles in flight, if any, are left as they are."""
-    if not isinstance(scenario, Scenario):
-        _fail("scenario", "a Scenario", type(scenario).__name__)
-    if scenario.base.shape != sim.config.shape:
-        _fail("scenario", f"made for the simulator's site shape {sim.config.shape}", scenario.base.shape)
+    """Put ``scenario`` into ``sim`` (a ``SoilSim``) in environment ``env`` (every environment when None; the
+    others keep their state): ``apply_scenarios`` with one scenario."""
     _env_index(sim, env)
-    if env is None:
-        sim.set_heights(scenario.base)
-        sim.set_target(scenario.target)
-        envs = None
-    else:
-        h, t = sim.heights(), sim.target()
-        h[env], t[env] = scenario.base, scenario.target
-        sim.set_heights(h)
-        sim.set_target(t)
-        envs = np.full(len(scenario.volumes), env)
+    envs = list(range(sim.num_envs)) if env is None else [env]
+    return apply_scenarios(sim, [scenario] * len(envs), envs, settle)
+
+
+def apply_scenarios(sim, scenarios, envs, settle: bool = True) -> np.ndarray:
+    """Put scenario k of ``scenarios`` into environment ``envs[k]`` of ``sim`` (a ``SoilSim``), all at once: heights
+    to ``base``, target to ``target`` (one upload each), then every pile in one deposit. The other environments
+    keep their state. Returns the pile volume added per environment (m^3), exactly the piles' volumes rounded to
+    whole quanta.
+
+    With ``settle`` the soil then relaxes to the angle of repose (``SoilSim.settle``, in ``envs`` only, in one
+    batched settle; mass exact, a no-op in the light backend): a Gaussian pile of volume V and sigma s is steeper
+    than repose where V > 2 pi s^3 tan(repose) e^0.5, as most default piles are. Environments settle
+    independently, so each ends exactly as it would alone. The dozer's pose and the dumps are the caller's (the
+    environment's) to use. Particles in flight, if any, are left as they are."""
+    scenarios = list(scenarios)
+    if not scenarios:
+        _fail("scenarios", "a non-empty list of Scenario", scenarios)
+    for sc in scenarios:
+        if not isinstance(sc, Scenario):
+            _fail("scenarios", "a list of Scenario", type(sc).__name__)
+        if sc.base.shape != sim.config.shape:
+            _fail("scenarios", f"made for the simulator's site shape {sim.config.shape}", sc.base.shape)
+    envs = list(envs)
+    if len(envs) != len(scenarios):
+        _fail("envs", f"one environment index per scenario ({len(scenarios)})", envs)
+    for env in envs:
+        _env_index(sim, env)
+    if len(set(envs)) != len(envs):
+        _fail("envs", "distinct environment indices", envs)
+    sim.set_heights(np.stack([sc.base for sc in scenarios]), envs=envs)
+    sim.set_target(np.stack([sc.target for sc in scenarios]), envs=envs)
     added = np.zeros(sim.num_envs)
-    if len(scenario.volumes):
-        added = sim.deposit_piles(scenario.centers, scenario.covariances, scenario.volumes, envs=envs)
+    pile_envs = np.concatenate([np.full(len(sc.volumes), env) for sc, env in zip(scenarios, envs)])
+    if len(pile_envs):
+        added = sim.deposit_piles(np.concatenate([sc.centers for sc in scenarios]),
+                                  np.concatenate([sc.covariances for sc in scenarios]),
+                                  np.concatenate([sc.volumes for sc in scenarios]), envs=pile_envs)
     if settle:
-        sim.settle(envs=None if env is None else [env])
+        sim.settle(envs=envs)
     return added
 
 
@@ -488,5 +504,5 @@ def apply_dump(sim, dump: Dump, env: int | None = None, seed: int = 0, parcels: 
                     envs=None if env is None else [env], parcels=int(parcels), seed=seed)
 
 
-__all__ = ["SCENARIOS", "Dump", "Scenario", "ScenarioConfig", "apply_dump", "apply_scenario", "machine_corners",
-           "make_scenario", "pose_fits"]
+__all__ = ["SCENARIOS", "Dump", "Scenario", "ScenarioConfig", "apply_dump", "apply_scenario", "apply_scenarios",
+           "machine_corners", "make_scenario", "pose_fits"]

@@ -80,13 +80,15 @@ class SoilSim:
         return self._impl.arch
 
     # ---- conversion and validation ----------------------------------------------------------------------
-    def _to_quanta(self, h, name: str) -> np.ndarray:
+    def _to_quanta(self, h, name: str, n: int | None = None) -> np.ndarray:
+        """(n, H, W) int32 quanta of heights ``h`` (m) given as (H, W) or (n, H, W); n is B by default."""
+        n = self.num_envs if n is None else n
         a = np.asarray(h, dtype=np.float64)
         shape = self.config.shape
         if a.shape == shape:
-            a = np.broadcast_to(a, (self.num_envs, *shape))
-        if a.shape != (self.num_envs, *shape):
-            raise ValueError(f"{name} must have shape {shape} or {(self.num_envs, *shape)}, got {a.shape}")
+            a = np.broadcast_to(a, (n, *shape))
+        if a.shape != (n, *shape):
+            raise ValueError(f"{name} must have shape {shape} or {(n, *shape)}, got {a.shape}")
         if not np.all(np.isfinite(a)):
             raise ValueError(f"{name} must be finite (no NaN or infinity)")
         q = np.rint(a / self.config.quantum)
@@ -106,6 +108,15 @@ class SoilSim:
             raise ValueError(f"{name} must lie in the site: x in [0, {width:g}] m and y in [0, {height:g}] m")
         return np.ascontiguousarray(p)
 
+    def _env_set(self, envs) -> np.ndarray:
+        """Distinct environment indices ``envs`` (every environment when None), in the caller's order."""
+        if envs is None:
+            return np.arange(self.num_envs)
+        e = self._envs(envs, np.size(envs))
+        if len(np.unique(e)) != len(e):
+            raise ValueError(f"envs must not repeat an environment, got {envs!r}")
+        return e
+
     def _envs(self, envs, n: int) -> np.ndarray:
         e = np.broadcast_to(np.asarray(envs), (n,)).astype(np.int64)
         if np.any(e < 0) or np.any(e >= self.num_envs):
@@ -113,17 +124,21 @@ class SoilSim:
         return e
 
     # ---- heights ----------------------------------------------------------------------------------------
-    def set_heights(self, h) -> None:
-        """Set the soil heights (m): shape (H, W) for every environment or (B, H, W)."""
-        self._impl.set_quanta(self._to_quanta(h, "heights"))
+    def set_heights(self, h, envs=None) -> None:
+        """Set the soil heights (m) of environments ``envs`` (distinct indices, K of them; every environment when
+        None): shape (H, W) for each of them or (K, H, W). The other environments keep theirs."""
+        e = self._env_set(envs)
+        self._impl.set_quanta(self._to_quanta(h, "heights", len(e)), e)
 
     def heights(self) -> np.ndarray:
         """Soil heights (m), shape (B, H, W), exact multiples of the quantum."""
         return self._impl.get_quanta().astype(np.float64) * self.config.quantum
 
-    def set_target(self, h) -> None:
-        """Set the target grade H_des (m): the blade never cuts below it. Default 0."""
-        self._impl.set_target(self._to_quanta(h, "target"))
+    def set_target(self, h, envs=None) -> None:
+        """Set the target grade H_des (m), the blade never cutting below it (default 0), of ``envs`` as in
+        ``set_heights``."""
+        e = self._env_set(envs)
+        self._impl.set_target(self._to_quanta(h, "target", len(e)), e)
 
     def target(self) -> np.ndarray:
         return self._impl.get_target().astype(np.float64) * self.config.quantum
@@ -136,8 +151,9 @@ class SoilSim:
         expected = (self.num_envs, *self.config.shape)
         if not isinstance(state, dict) or state.get("heights") is None or state["heights"].shape != expected:
             raise ValueError(f"state must come from get_state() of a simulator with heights {expected}")
-        self._impl.set_quanta(state["heights"])
-        self._impl.set_target(state["target"])
+        every = np.arange(self.num_envs)
+        self._impl.set_quanta(state["heights"], every)
+        self._impl.set_target(state["target"], every)
         self._impl.load_particle_state(state)
 
     # ---- soil in ----------------------------------------------------------------------------------------

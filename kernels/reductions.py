@@ -1,11 +1,12 @@
-"""Per-environment reductions over the height field, in 64-bit integers (exact), and stamp deposition."""
+"""Per-environment reductions over the height field, in 64-bit integers (exact), stamp deposition, and whole
+grids written into some environments."""
 
 import functools
 from types import SimpleNamespace
 
 import taichi as ti
 
-from .types import GRIDS, Heights, Table, Totals
+from .types import GRIDS, Heights, PerEnvI, Table, Totals
 
 
 @functools.cache
@@ -62,7 +63,14 @@ def build(storage: str) -> SimpleNamespace:
             if ii < place[k, 3] and jj < place[k, 4]:
                 ti.atomic_add(h[place[k, 0], place[k, 1] + ii, place[k, 2] + jj], stamps[k, ii, jj])
 
-    return SimpleNamespace(sum_quanta=sum_quanta, sum_above=sum_above, max_slope=max_slope, add_stamps=add_stamps)
+    @ti.kernel
+    def put_envs(dst: g.i32, src: Heights, envs: PerEnvI):
+        """dst[envs[k]] = src[k]: the grids of some environments in one upload, the others untouched."""
+        for k, i, j in ti.ndrange(src.shape[0], src.shape[1], src.shape[2]):
+            dst[envs[k], i, j] = src[k, i, j]
+
+    return SimpleNamespace(sum_quanta=sum_quanta, sum_above=sum_above, max_slope=max_slope, add_stamps=add_stamps,
+                           put_envs=put_envs)
 
 
 _ND = build("ndarray")
@@ -70,3 +78,4 @@ sum_quanta = _ND.sum_quanta
 sum_above = _ND.sum_above
 max_slope = _ND.max_slope
 add_stamps = _ND.add_stamps
+put_envs = _ND.put_envs

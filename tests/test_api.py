@@ -32,6 +32,17 @@ def test_heights_round_trip_exactly(sim):
     assert np.array_equal(sim.heights()[0], sim.heights()[1])
 
 
+def test_set_heights_and_target_of_some_envs_keep_the_others(sim):
+    h, t = sim.heights(), sim.target()
+    grid = np.linspace(0, 0.05, CFG.shape[0] * CFG.shape[1]).reshape(CFG.shape)
+    sim.set_heights(grid[None], envs=[1])
+    sim.set_target(np.full(CFG.shape, 0.02), envs=[1])
+    assert np.array_equal(sim.heights()[0], h[0]) and np.array_equal(sim.target()[0], t[0])
+    assert np.allclose(sim.heights()[1], grid, atol=CFG.quantum / 2) and np.all(sim.target()[1] == 0.02)
+    sim.set_heights(np.stack([h[0], h[1]]), envs=[1, 0])        # in the caller's order
+    assert np.array_equal(sim.heights(), h[::-1])
+
+
 def test_pile_volume_is_exact_and_per_env(sim):
     sim.set_heights(np.zeros(CFG.shape))
     added = sim.deposit_piles([[0.2, 0.2], [0.4, 0.4]], [np.eye(2) * 0.002, [[0.003, 0.001], [0.001, 0.002]]],
@@ -149,6 +160,9 @@ def test_bad_constructor_arguments():
     (lambda s: s.set_heights(np.full(CFG.shape, np.inf)), "heights"),
     (lambda s: s.set_heights(np.zeros((5, 5))), "heights"),
     (lambda s: s.set_target(np.zeros((3, *CFG.shape))), "target"),
+    (lambda s: s.set_heights(np.zeros((2, *CFG.shape)), envs=[1]), "heights"),
+    (lambda s: s.set_heights(np.zeros(CFG.shape), envs=[1, 1]), "envs"),
+    (lambda s: s.set_target(np.zeros(CFG.shape), envs=[2]), "envs"),
     (lambda s: s.drive([-1.0, 0.3, 0.0], [0.3, 0.3, 0.0]), "start"),
     (lambda s: s.drive([0.1, 0.3, 0.0], [0.3, 9.0, 0.0]), "end"),
     (lambda s: s.drive([0.1, 0.3, np.nan], [0.3, 0.3, 0.0]), "start"),

@@ -11,6 +11,7 @@ from agpnet_taichi.scenarios import (
     ScenarioConfig,
     apply_dump,
     apply_scenario,
+    apply_scenarios,
     make_scenario,
     pose_fits,
 )
@@ -159,6 +160,35 @@ def test_apply_scenario_to_one_env_keeps_the_others():
     one = SoilSim(SITE, num_envs=1, backend="light")
     apply_scenario(one, edge)
     assert np.array_equal(h[1], one.heights()[0]) and np.array_equal(t[1], edge.target)
+
+
+def test_apply_scenarios_in_one_batch_equals_each_alone(taichi_sim):
+    """Three envs reset together (envs 2 and 0 of a batch of 3, env 1 kept) end bit for bit as each alone."""
+    sim = SoilSim(SITE, num_envs=3, backend="taichi", arch="cpu")
+    apply_scenario(sim, make("random", 9))
+    kept = sim.heights()[1].copy()
+    batch = [make("init", 5), make("edge", 6)]
+    added = apply_scenarios(sim, batch, [2, 0])
+    h, t = sim.heights(), sim.target()
+    assert np.array_equal(h[1], kept)
+    for env, sc in zip([2, 0], batch):
+        apply_scenario(taichi_sim, sc)
+        assert np.array_equal(h[env], taichi_sim.heights()[0]) and np.array_equal(t[env], sc.target)
+        assert added[env] == pytest.approx(np.rint(sc.volumes / SITE.quantum_volume).sum() * SITE.quantum_volume,
+                                           abs=len(sc.volumes) * SITE.quantum_volume)
+    assert added[1] == 0.0
+
+
+def test_apply_scenarios_bad_input_changes_nothing():
+    sim = SoilSim(SITE, num_envs=2, backend="light")
+    apply_scenario(sim, make("init", 1))
+    before = sim.heights()
+    for scenarios, envs, match in (([make("init")] * 2, [0, 0], "envs"), ([make("init")], [0, 1], "envs"),
+                                   ([], [], "scenarios"), ([make("init")], [2], "env"),
+                                   (["init"], [0], "scenarios")):
+        with pytest.raises(ValueError, match=match):
+            apply_scenarios(sim, scenarios, envs)
+    assert np.array_equal(sim.heights(), before)
 
 
 @pytest.mark.parametrize("backend", ["taichi", "light"])

@@ -25,14 +25,14 @@ class LightBackend:
         self.h = np.zeros((num_envs, *config.shape), np.int64)
         self.target = np.zeros_like(self.h)
 
-    def set_quanta(self, q: np.ndarray) -> None:
-        self.h[...] = q
+    def set_quanta(self, q: np.ndarray, envs: np.ndarray) -> None:
+        self.h[envs] = q
 
     def get_quanta(self) -> np.ndarray:
         return self.h.astype(np.int32)
 
-    def set_target(self, q: np.ndarray) -> None:
-        self.target[...] = q
+    def set_target(self, q: np.ndarray, envs: np.ndarray) -> None:
+        self.target[envs] = q
 
     def get_target(self) -> np.ndarray:
         return self.target.astype(np.int32)

@@ -76,14 +76,23 @@ class TaichiBackend:
         return fields
 
     # ---- state -------------------------------------------------------------------------------------------
-    def set_quanta(self, q: np.ndarray) -> None:
-        self.h.from_numpy(np.ascontiguousarray(q, dtype=np.int32))
+    def _put(self, dst, q: np.ndarray, envs: np.ndarray) -> None:
+        """Grids q (K, H, W) into environments ``envs`` (K,): a whole upload when they are all of them in order,
+        else one scatter launch (no read-back of the others)."""
+        q = np.ascontiguousarray(q, dtype=np.int32)
+        if len(envs) == self.num_envs and np.array_equal(envs, np.arange(self.num_envs)):
+            dst.from_numpy(q)
+        else:
+            self.k.put_envs(dst, q, np.ascontiguousarray(envs, np.int32))
+
+    def set_quanta(self, q: np.ndarray, envs: np.ndarray) -> None:
+        self._put(self.h, q, envs)
 
     def get_quanta(self) -> np.ndarray:
         return self.h.to_numpy()
 
-    def set_target(self, q: np.ndarray) -> None:
-        self.target.from_numpy(np.ascontiguousarray(q, dtype=np.int32))
+    def set_target(self, q: np.ndarray, envs: np.ndarray) -> None:
+        self._put(self.target, q, envs)
 
     def get_target(self) -> np.ndarray:
         return self.target.to_numpy()
