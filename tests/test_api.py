@@ -7,6 +7,8 @@ import pytest
 from agpnet_taichi.kernels import runtime
 
 from agpnet_taichi import BladeSpec, MachineSpec, SimConfig, SoilSim
+from agpnet_taichi.backends.light import PILE_AHEAD, pile_sigma
+from agpnet_taichi.piles import _REACH_SIGMAS
 
 from .conftest import small_config
 
@@ -81,7 +83,11 @@ def test_leg_moves_soil_above_target_only(sim):
     swept = slice(int((0.02 + m.blade_offset) / dx) + 1, int((0.3 + m.blade_offset) / dx) - 3)
     graded = after[:, rows, swept]
     if sim.backend == "light":
-        assert np.all(graded == 0.01)  # the paper's model: everything above target rides ahead
+        # The paper's model: everything above target rides ahead, left as a Gaussian pile PILE_AHEAD sigma ahead
+        # of the blade's edge, as far inside the site, that reaches 3.5 sigma (sigma at most the whole pile's).
+        sigma = pile_sigma(CFG, 2e-3)
+        centre = min(0.3 + m.blade_offset + PILE_AHEAD * sigma, CFG.extent[0] - PILE_AHEAD * sigma)
+        assert np.all(graded[..., : int((centre - _REACH_SIGMAS * sigma) / dx) - swept.start] == 0.01)
     else:
         assert np.median(graded) == 0.01  # a little spill may land behind the blade
     ahead = after[:, rows, int((0.3 + m.blade_offset) / dx):]
@@ -101,14 +107,13 @@ def test_turn_and_reverse_take_machine_time(sim):
     assert np.array_equal(sim.heights(), before)
 
 
-def test_light_speed_is_constant_taichi_slows_with_load():
-    durations = {}
+def test_both_backends_slow_with_load():
+    m = CFG.machine
     for backend in ("taichi", "light"):
         s = SoilSim(CFG, backend=backend, arch="cpu")
         s.set_heights(np.full(CFG.shape, 0.02))
-        durations[backend] = s.drive([0.05, 0.3, 0.0], [0.5, 0.3, 0.0]).duration[0]
-    assert durations["light"] == pytest.approx(0.45 / CFG.machine.forward_speed)
-    assert durations["taichi"] > durations["light"]
+        duration = s.drive([0.05, 0.3, 0.0], [0.5, 0.3, 0.0]).duration[0]
+        assert 0.45 / m.forward_speed < duration < 0.45 / m.loaded_speed
 
 
 def test_state_round_trip(sim):
