@@ -51,7 +51,7 @@ def test_both_backends_deposit_the_same_piles_and_light_can_start_from_taichis_s
     alike = replay_actions(actions, "init", 5, CONFIG, backend="light", arch="cpu", start=t.start)
     assert np.array_equal(alike.start, t.start)
     assert compare_traces(t, alike)["rmse"][0] == 0.0
-    # the light model itself is constant-speed: grading time is distance / forward_speed, whatever the load
+    # both slow with the load; light counts what its blade carries, taichi also the soil just ahead of it
     assert np.all(light.durations > 0) and np.all(t.durations >= light.durations - 1e-9)
 
 
