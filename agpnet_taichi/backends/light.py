@@ -61,8 +61,11 @@ class LightBackend:
         return np.zeros(self.num_envs, np.int64)
 
     def sum_above(self, target_q: np.ndarray | None, offset: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        excess = np.maximum(self.h - (self.target if target_q is None else target_q) - offset, 0)
-        return excess.sum(axis=(1, 2)), (excess > 0).sum(axis=(1, 2)).astype(np.int64)
+        excess = self.h - (self.target if target_q is None else target_q)  # one temporary, clipped in place
+        excess -= offset
+        np.maximum(excess, 0, out=excess)
+        flat = excess.reshape(self.num_envs, -1)
+        return flat.sum(axis=1), np.count_nonzero(flat, axis=1).astype(np.int64)
 
     def max_slope(self) -> np.ndarray:
         h = self.h
