@@ -18,7 +18,7 @@ from types import SimpleNamespace
 
 import taichi as ti
 
-from .types import BLADE, GRIDS, Counts, Totals, Windows
+from .types import BLADE, GRIDS, Counts, Stamps, Totals, Windows
 
 
 @ti.func
@@ -85,16 +85,40 @@ def _apply(src: ti.template(), wall: ti.template(), rate: ti.template(), b, i, j
     return hc + delta, out_c
 
 
+BAND_ROWS = 8
+"""Activity bands: a sweep visits only the rows of the window with a change within a band of them in the previous
+sweep."""
+ALL_AWAKE = -(2**31)
+"""``since`` for the first sweep of a sequence: every row of the window is visited."""
+
+
+@ti.func
+def _awake(stamp: ti.template(), b, band, since):
+    """Whether band ``band`` or a neighbouring one changed in a sweep numbered ``since`` or later.
+
+    Why that suffices: a cell's new height depends on the heights within two cells of it (its neighbours' rates
+    depend on theirs), so a cell none of whose 2-neighbourhood changed in the last sweep changes no more in this
+    one (its transfers are those of the last sweep, which left it as it was); bands are at least 2 rows high. A
+    stored rate stays valid for the same reason, and a buffer of the ping-pong is not written where it already
+    equals the other. So the visited rows give exactly the full sweep."""
+    awake = False
+    for a in ti.static(range(-1, 2)):
+        if 0 <= band + a < stamp.shape[1]:
+            if stamp[b, band + a] >= since:
+                awake = True
+    return awake
+
+
 @ti.func
 def rates_pass(src: ti.template(), wall: ti.template(), win: ti.template(), wh, ww, thr_axis, thr_diag,
-               rate: ti.template()):
-    """Pass 1: the shedding rate r_a of every cell in each env's window. The window's first and last rows and
-    each row's first and last cells take the clamped path; the interior of a row is a loop of its own, free of
-    clamps and flags."""
+               rate: ti.template(), stamp: ti.template(), since):
+    """Pass 1: the shedding rate r_a of every cell of the awake rows (``_awake``) of each env's window. The
+    window's first and last rows and each row's first and last cells take the clamped path; the interior of a row
+    is a loop of its own, free of clamps and flags, which LLVM vectorizes (why activity goes by whole rows)."""
     for b, ii in ti.ndrange(src.shape[0], wh):
         i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
         i = i0 + ii
-        if i < i1:
+        if i < i1 and _awake(stamp, b, i // BAND_ROWS, since):
             jend = ti.min(j0 + ww, j1)
             if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
                 rate[b, i, j0] = _rate(src, wall, b, i, j0, _clamped(i, j0, i0, i1, j0, j1), thr_axis, thr_diag)
@@ -109,31 +133,39 @@ def rates_pass(src: ti.template(), wall: ti.template(), win: ti.template(), wh, 
 
 @ti.func
 def apply_pass(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(), win: ti.template(),
-               wh, ww, thr_axis, thr_diag, moved: ti.template(), sweep):
-    """Pass 2: dst = src + inflows - outflows over each env's window; adds the quanta moved to moved[b, sweep]."""
+               wh, ww, thr_axis, thr_diag, moved: ti.template(), sweep, stamp: ti.template(), since, sweep_id):
+    """Pass 2: dst = src + inflows - outflows over the awake rows of each env's window; adds the quanta moved to
+    moved[b, sweep] and stamps the bands with a changed cell with ``sweep_id``."""
     for b, ii in ti.ndrange(src.shape[0], wh):
         i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
         i = i0 + ii
-        if i < i1:
+        if i < i1 and _awake(stamp, b, i // BAND_ROWS, since):
             jend = ti.min(j0 + ww, j1)
             out_row = ti.i64(0)
+            churn = 0  # the bits of every cell's change: 0 when none changed
             if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
                 first, o = _apply(src, wall, rate, b, i, j0, _clamped(i, j0, i0, i1, j0, j1), thr_axis, thr_diag)
                 dst[b, i, j0] = first
+                churn |= first - src[b, i, j0]
                 out_row += o
                 for j in range(j0 + 1, jend - 1):
                     mid, o2 = _apply(src, wall, rate, b, i, j, _interior(i, j), thr_axis, thr_diag)
                     dst[b, i, j] = mid
+                    churn |= mid - src[b, i, j]
                     out_row += o2
                 last = jend - 1
                 end, o3 = _apply(src, wall, rate, b, i, last, _clamped(i, last, i0, i1, j0, j1), thr_axis, thr_diag)
                 dst[b, i, last] = end
+                churn |= end - src[b, i, last]
                 out_row += o3
             else:
                 for j in range(j0, jend):
                     edge, o4 = _apply(src, wall, rate, b, i, j, _clamped(i, j, i0, i1, j0, j1), thr_axis, thr_diag)
                     dst[b, i, j] = edge
+                    churn |= edge - src[b, i, j]
                     out_row += o4
+            if churn != 0:  # the band's rows may all write it: the same value
+                stamp[b, i // BAND_ROWS] = sweep_id
             if out_row != 0:
                 ti.atomic_add(moved[b, sweep], out_row)
 
@@ -156,23 +188,27 @@ def build(storage: str) -> SimpleNamespace:
 
     @ti.kernel
     def slip_rates(src: g.i32, wall: g.u8, win: Windows, wh: ti.i32, ww: ti.i32, thr_axis: ti.i32,
-                   thr_diag: ti.i32, rate: g.f32):
-        rates_pass(src, wall, win, wh, ww, thr_axis, thr_diag, rate)
+                   thr_diag: ti.i32, rate: g.f32, stamp: Stamps, since: ti.i32):
+        rates_pass(src, wall, win, wh, ww, thr_axis, thr_diag, rate, stamp, since)
 
     @ti.kernel
     def slip_apply(src: g.i32, dst: g.i32, wall: g.u8, rate: g.f32, win: Windows, wh: ti.i32, ww: ti.i32,
-                   thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, sweep: ti.i32):
-        apply_pass(src, dst, wall, rate, win, wh, ww, thr_axis, thr_diag, moved, sweep)
+                   thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, sweep: ti.i32, stamp: Stamps, since: ti.i32,
+                   sweep_id: ti.i32):
+        apply_pass(src, dst, wall, rate, win, wh, ww, thr_axis, thr_diag, moved, sweep, stamp, since, sweep_id)
 
     @ti.kernel
     def slip_pair(h: g.i32, scratch: g.i32, wall: g.u8, rate: g.f32, win: Windows, wh: ti.i32, ww: ti.i32,
-                  thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, first: ti.i32):
-        """Two sweeps in one launch, h -> scratch -> h; their transfers are counted in moved[b, first (+ 1)].
-        (More sweeps per kernel would save launches but Taichi's compile time grows steeply with kernel size.)"""
-        rates_pass(h, wall, win, wh, ww, thr_axis, thr_diag, rate)
-        apply_pass(h, scratch, wall, rate, win, wh, ww, thr_axis, thr_diag, moved, first)
-        rates_pass(scratch, wall, win, wh, ww, thr_axis, thr_diag, rate)
-        apply_pass(scratch, h, wall, rate, win, wh, ww, thr_axis, thr_diag, moved, first + 1)
+                  thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, first: ti.i32, stamp: Stamps, since: ti.i32,
+                  sweep_id: ti.i32):
+        """Two sweeps in one launch, h -> scratch -> h, numbered sweep_id and sweep_id + 1; their transfers are
+        counted in moved[b, first (+ 1)]. (More sweeps per kernel would save launches but Taichi's compile time
+        grows steeply with kernel size.)"""
+        rates_pass(h, wall, win, wh, ww, thr_axis, thr_diag, rate, stamp, since)
+        apply_pass(h, scratch, wall, rate, win, wh, ww, thr_axis, thr_diag, moved, first, stamp, since, sweep_id)
+        rates_pass(scratch, wall, win, wh, ww, thr_axis, thr_diag, rate, stamp, sweep_id)
+        apply_pass(scratch, h, wall, rate, win, wh, ww, thr_axis, thr_diag, moved, first + 1, stamp, sweep_id,
+                   sweep_id + 1)
 
     @ti.kernel
     def copy_window(src: g.i32, dst: g.i32, win: Windows, wh: ti.i32, ww: ti.i32):

@@ -17,6 +17,8 @@ loop, but every simulator's fields compile the kernels anew (template arguments)
 Windows = ti.types.ndarray(dtype=ti.i32, ndim=2)
 """(B, 4) per-env cell windows [i0, i1, j0, j1), half-open; kernels loop over a common (wh, ww) extent."""
 Counts = ti.types.ndarray(dtype=ti.i64, ndim=2)
+Stamps = ti.types.ndarray(dtype=ti.i32, ndim=2)
+"""(B, rows / BAND_ROWS) the number of the last sweep that changed each activity band of rows (``slippage``)."""
 Totals = ti.types.ndarray(dtype=ti.i64, ndim=1)
 PerEnvF = ti.types.ndarray(dtype=ti.f32, ndim=1)
 PerEnvI = ti.types.ndarray(dtype=ti.i32, ndim=1)

@@ -41,7 +41,8 @@ import time
 import numpy as np
 import taichi as ti
 from agpnet_taichi.kernels import slippage as slip_k
-from agpnet_taichi.kernels.types import BLADE, LOAD
+from agpnet_taichi.kernels.slippage import ALL_AWAKE, BAND_ROWS
+from agpnet_taichi.kernels.types import BLADE, LOAD, Stamps
 
 try:
     import numba
@@ -312,40 +313,42 @@ class NumpySlip:
 # ---------------------------------------------------------------------------------------------------------
 @ti.kernel
 def fl_rates(src: ti.template(), wall: ti.template(), win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32,
-             td: ti.i32, rate: ti.template()):
+             td: ti.i32, rate: ti.template(), stamp: Stamps, since: ti.i32):
     """``slip_rates`` on fields."""
-    slip_k.rates_pass(src, wall, win, wh, ww, ta, td, rate)
+    slip_k.rates_pass(src, wall, win, wh, ww, ta, td, rate, stamp, since)
 
 
 @ti.kernel
 def fl_apply(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(), win: ti.template(),
-             wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32, moved: ti.template(), sweep: ti.i32):
+             wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32, moved: ti.template(), sweep: ti.i32, stamp: Stamps,
+             since: ti.i32, sweep_id: ti.i32):
     """``slip_apply`` on fields."""
-    slip_k.apply_pass(src, dst, wall, rate, win, wh, ww, ta, td, moved, sweep)
+    slip_k.apply_pass(src, dst, wall, rate, win, wh, ww, ta, td, moved, sweep, stamp, since, sweep_id)
 
 
 @ti.kernel
 def nd_empty_rates(src: Heights, wall: Mask, win: Windows, wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32,
-                   rate: Rates):
+                   rate: Rates, stamp: Stamps, since: ti.i32):
     """The arguments of ``slip_rates`` and no work: the launch cost."""
 
 
 @ti.kernel
 def nd_empty_apply(src: Heights, dst: Heights, wall: Mask, rate: Rates, win: Windows, wh: ti.i32, ww: ti.i32,
-                   ta: ti.i32, td: ti.i32, moved: Counts, sweep: ti.i32):
+                   ta: ti.i32, td: ti.i32, moved: Counts, sweep: ti.i32, stamp: Stamps, since: ti.i32,
+                   sweep_id: ti.i32):
     pass
 
 
 @ti.kernel
 def fl_empty_rates(src: ti.template(), wall: ti.template(), win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32,
-                   td: ti.i32, rate: ti.template()):
+                   td: ti.i32, rate: ti.template(), stamp: Stamps, since: ti.i32):
     pass
 
 
 @ti.kernel
 def fl_empty_apply(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(),
                    win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32, moved: ti.template(),
-                   sweep: ti.i32):
+                   sweep: ti.i32, stamp: Stamps, since: ti.i32, sweep_id: ti.i32):
     pass
 
 
@@ -362,6 +365,8 @@ class TaichiSlip:
                  empty: bool = False):
         assert not (pair and (fields or empty)), "slip_pair is an ndarray kernel"
         self.ta, self.td, self.pair, self.tree = ta, td, pair, None
+        # Sweeps visit every row (since = ALL_AWAKE; slip_pair's second sweep those that changed in its first).
+        self.stamp = ti.ndarray(ti.i32, (h0.shape[0], -(-h0.shape[1] // BAND_ROWS)))
         if fields:
             self._make_fields(h0.shape)
             self.rates, self.apply = (fl_empty_rates, fl_empty_apply) if empty else (fl_rates, fl_apply)
@@ -412,11 +417,12 @@ class TaichiSlip:
             assert n % 2 == 0
             for s in range(0, n, 2):
                 slip_k.slip_pair(self.h, self.scratch, self.wall, self.rate, self.window, wh, ww, ta, td,
-                                 self.counts, s % 32)
+                                 self.counts, s % 32, self.stamp, ALL_AWAKE, s)
         else:
             for s in range(n):
-                self.rates(self.a, self.wall, self.window, wh, ww, ta, td, self.rate)
-                self.apply(self.a, self.b, self.wall, self.rate, self.window, wh, ww, ta, td, self.counts, s % 32)
+                self.rates(self.a, self.wall, self.window, wh, ww, ta, td, self.rate, self.stamp, ALL_AWAKE)
+                self.apply(self.a, self.b, self.wall, self.rate, self.window, wh, ww, ta, td, self.counts, s % 32,
+                           self.stamp, ALL_AWAKE, s)
                 self.a, self.b = self.b, self.a
         ti.sync()
 

@@ -8,7 +8,7 @@ import weakref
 import numpy as np
 import taichi as ti
 
-from agpnet_taichi.kernels import kernel_set, runtime
+from agpnet_taichi.kernels import kernel_set, runtime, slippage
 
 from ..config import SimConfig
 from ..legs import LegPlan
@@ -56,6 +56,10 @@ class TaichiBackend:
         self._line_cells, self._hull_x = ti.ndarray(ti.i32, (b, line)), ti.ndarray(ti.i32, (b, line))
         self._hull_y = ti.ndarray(ti.i64, (b, line))
         self._slope = ti.ndarray(ti.f32, (b, 1))
+        self._stamp = ti.ndarray(ti.i32, (b, -(-nrow // slippage.BAND_ROWS)))
+        """The slippage's activity stamps (``kernels.slippage``), numbered by ``_sweep_id``."""
+        self._stamp.fill(slippage.ALL_AWAKE)
+        self._sweep_id = 0
         self.full_window = np.tile(np.array([0, nrow, 0, ncol], np.int32), (b, 1))
         for arr in (self.h, self.scratch, self.target, self.before, self.aux, self.rate, self.parts, self.quanta,
                     self.state, self.cursor):
@@ -163,18 +167,33 @@ class TaichiBackend:
         return out
 
     # ---- slippage ----------------------------------------------------------------------------------------
-    def _sweeps(self, n: int, window: np.ndarray, extent: tuple[int, int], counts: ti.Ndarray) -> None:
+    def _sweeps(self, n: int, window: np.ndarray, extent: tuple[int, int], counts: ti.Ndarray,
+                fresh: bool = True) -> None:
         """n Jacobi sweeps in ``window``, in pairs (one launch each) and a last single sweep; sweep k's
-        transfers are counted in counts[:, k % SETTLE_CHUNK]."""
+        transfers are counted in counts[:, k % SETTLE_CHUNK]. Only rows with a change nearby in the previous
+        sweep are visited (``kernels.slippage``); ``fresh`` (the heights, mask or window changed since the last
+        sweep) visits the whole window first."""
         ta, td = self.thresholds
         for k in range(0, n - 1, 2):
             self.k.slip_pair(self.h, self.scratch, self.wall, self.rate, window, *extent, ta, td, counts,
-                             k % SETTLE_CHUNK)
+                             k % SETTLE_CHUNK, self._stamp, self._since(fresh and k == 0), self._sweep_id)
+            self._sweep_id += 2
         if n % 2:
-            self.k.slip_rates(self.h, self.wall, window, *extent, ta, td, self.rate)
+            since = self._since(fresh and n == 1)
+            self.k.slip_rates(self.h, self.wall, window, *extent, ta, td, self.rate, self._stamp, since)
             self.k.slip_apply(self.h, self.scratch, self.wall, self.rate, window, *extent, ta, td, counts,
-                              (n - 1) % SETTLE_CHUNK)
+                              (n - 1) % SETTLE_CHUNK, self._stamp, since, self._sweep_id)
+            self._sweep_id += 1
             self.k.copy_window(self.scratch, self.h, window, *extent)
+
+    def _since(self, fresh: bool) -> int:
+        """The ``since`` of the next sweep: every row when ``fresh``, else those changed in the last sweep. The
+        sweep numbers start again (and the stamps are cleared) long before they could overflow."""
+        if self._sweep_id > 2**30:
+            self._stamp.fill(slippage.ALL_AWAKE)
+            self._sweep_id = 0
+            return slippage.ALL_AWAKE
+        return slippage.ALL_AWAKE if fresh else self._sweep_id - 1
 
     def settle(self, max_sweeps: int, window: np.ndarray | None = None) -> int:
         window = self.full_window if window is None else window
@@ -183,7 +202,7 @@ class TaichiBackend:
         while done < max_sweeps:
             chunk = min(SETTLE_CHUNK, max_sweeps - done)
             self._counts.fill(0)
-            self._sweeps(chunk, window, extent, self._counts)
+            self._sweeps(chunk, window, extent, self._counts, fresh=done == 0)
             moved = self._counts.to_numpy()[:, :chunk].any(axis=0)
             if not moved.all():
                 return done + int(np.argmin(moved))
