@@ -6,10 +6,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import warnings
 
 import taichi as ti
+from taichi.lang.kernel_impl import Kernel
 from taichi.lang.misc import is_arch_supported
 
 ARCHS = ("auto", "cpu", "cuda", "vulkan", "metal")
@@ -70,3 +72,21 @@ def init(arch: str = "auto", cpu_threads: int | None = None) -> str:
 def current_arch() -> str | None:
     """The architecture Taichi was initialized on, or None before the first simulator exists."""
     return _state["arch"]
+
+
+@contextlib.contextmanager
+def count_launches():
+    """Count the Taichi kernel launches in a ``with`` block, Taichi's own (fill, copies to and from numpy)
+    included: ``with count_launches() as n: ...; n[0]``. For tests and benchmarks of the launch budget."""
+    counter = [0]
+    launch = Kernel.launch_kernel
+
+    def counted(self, *args, **kwargs):
+        counter[0] += 1
+        return launch(self, *args, **kwargs)
+
+    Kernel.launch_kernel = counted
+    try:
+        yield counter
+    finally:
+        Kernel.launch_kernel = launch

@@ -1,29 +1,45 @@
-"""Benchmark: environment actions per second (each a full six-leg action), single env against vector env.
+"""Benchmark: environment actions per second of the vector env, against an older commit in the same run.
 
-    python scripts/bench_env.py                  # small site (128^2 cells, 16^2-pixel view), B in 1, 16, 64
-    python scripts/bench_env.py --paper          # the paper's scale: 600^2-cell view down-sampled to 75^2
+    python scripts/bench_env.py                          # default EnvConfig, B in 1, 16, 64, against c53651c
+    python scripts/bench_env.py --envs 1,16 --baseline none --variants "taichi fields"
+    python scripts/bench_env.py --paper                  # the paper's scale: 600^2-cell view down-sampled to 75^2
 
-Each action pushes 2 m straight ahead and comes back 0.5 m to the side (a working pattern, not random pixels,
-which mostly fail at once and would flatter the figures). Prints a Markdown table and the ratio of the Taichi
-vector env at B = 64 to the single lightweight env (the target is 10).
+Each configuration (backend and storage, B, kind of actions) runs in a child process, once on this checkout and
+once on the baseline commit, one after the other (never two at once), so that both see the same machine. The
+baseline is checked out with ``git worktree`` into a temporary folder and installed there with ``pip install
+--no-deps --target`` (this checkout's dependencies serve both); it is removed at the end.
+
+Actions: ``valid`` pushes 2 m straight ahead and comes back 0.5 m to the side (every pixel inside the site, a
+working pattern); ``random`` draws both pixels uniformly from the view, so most actions fail at once and
+episodes end early: a reset-heavy load, as under a young policy. Episodes follow the default EnvConfig
+(``max_actions`` 40) with SAME_STEP autoreset, so resets are part of the figures. Per configuration it prints
+actions/s (B x steps / s over the timed steps, after one untimed step that compiles the kernels), the warm
+batched reset of all B envs (s), and Taichi kernel launches per step (``kernels.runtime.count_launches``; the
+baseline's are counted the same way). The load average is printed before every measurement.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import shutil
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
-from agpnet_taichi import SimConfig
-from agpnet_taichi.env import EnvConfig, GradingCore, GradingEnv, GradingVectorEnv
-from agpnet_taichi.observation import ObservationConfig, world_to_pixel
-from agpnet_taichi.scenarios import ScenarioConfig
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def working_actions(core: GradingCore) -> np.ndarray:
+# ---- one measurement (in a child process) --------------------------------------------------------------------
+def working_actions(core) -> np.ndarray:
     """Per env: p 2 m ahead, s 0.5 m to the left of where the machine stands."""
+    from agpnet_taichi.observation import world_to_pixel
+
     pose = core.believed_pose()
     f = np.column_stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])])
     left = np.column_stack([-f[:, 1], f[:, 0]])
@@ -32,50 +48,147 @@ def working_actions(core: GradingCore) -> np.ndarray:
     return np.where(px < 0, 0, px)
 
 
-def rate(env, core: GradingCore, actions: int, vector: bool) -> float:
-    env.reset(seed=0)
-    env.step(working_actions(core) if vector else working_actions(core)[0])  # compile
+def _launch_counter():
+    """``count_launches`` where the checkout has it, else the same count made here (an older commit)."""
+    try:
+        from agpnet_taichi.kernels.runtime import count_launches
+        return count_launches
+    except ImportError:
+        import contextlib
+
+        from taichi.lang.kernel_impl import Kernel
+
+        @contextlib.contextmanager
+        def count_launches():
+            counter, launch = [0], Kernel.launch_kernel
+
+            def counted(self, *args, **kwargs):
+                counter[0] += 1
+                return launch(self, *args, **kwargs)
+
+            Kernel.launch_kernel = counted
+            try:
+                yield counter
+            finally:
+                Kernel.launch_kernel = launch
+        return count_launches
+
+
+def measure(spec: dict) -> dict:
+    import agpnet_taichi
+    from agpnet_taichi import SimConfig
+    from agpnet_taichi.env import EnvConfig, GradingVectorEnv
+    from agpnet_taichi.observation import ObservationConfig
+
+    config = EnvConfig()
+    if spec["paper"]:
+        config = EnvConfig(sim=SimConfig.small_dozer(shape=(600, 600)), observation=ObservationConfig(view=(600, 600)))
+    b, steps = spec["envs"], spec["steps"]
+    venv = GradingVectorEnv(b, "init", config, backend=spec["backend"], arch=spec["arch"], storage=spec["storage"])
+    rng = np.random.default_rng(0)
+    pixels = venv.single_action_space.nvec[0]
+
+    def actions():
+        if spec["actions"] == "valid":
+            return working_actions(venv.core)
+        return rng.integers(0, pixels, size=(b, 2))
+
+    venv.reset(seed=0)
+    venv.step(actions())                       # compiles the kernels
     t0 = time.perf_counter()
-    for _ in range(actions):
-        a = working_actions(core)
-        env.step(a if vector else a[0])
-    return actions * core.num_envs / (time.perf_counter() - t0)
+    venv.reset(seed=1000)
+    reset_s = time.perf_counter() - t0
+    count_launches = _launch_counter()
+    with count_launches() as launches:
+        venv.step(actions())
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        venv.step(actions())
+    rate = steps * b / (time.perf_counter() - t0)
+    return {"code": str(Path(agpnet_taichi.__file__).parent), "actions_per_s": rate, "reset_s": reset_s,
+            "launches_per_step": launches[0]}
+
+
+# ---- the driver ----------------------------------------------------------------------------------------------
+def _baseline_site(commit: str, workdir: Path) -> Path:
+    tree, site = workdir / "tree", workdir / "site"
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), commit], check=True,
+                   capture_output=True)
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target",
+                    str(site), str(tree)], check=True, capture_output=True)
+    return site
+
+
+def _run_child(spec: dict, site: Path | None) -> dict:
+    env = dict(os.environ)
+    if site is not None:
+        env["PYTHONPATH"] = str(site)
+    out = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)], env=env, capture_output=True,
+                         text=True, cwd=tempfile.gettempdir())
+    if out.returncode:
+        raise RuntimeError(f"measurement {spec} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--paper", action="store_true", help="600^2-cell site and view, down-sampled 2^3 to 75^2")
     ap.add_argument("--envs", default="1,16,64", help="vector-env batch sizes")
-    ap.add_argument("--actions", type=int, default=4, help="timed actions per measurement")
+    ap.add_argument("--steps", type=int, default=3, help="timed steps per measurement")
     ap.add_argument("--variants", default="light,taichi ndarray,taichi fields",
-                    help="which of: light, taichi ndarray, taichi fields (the single light env always runs)")
+                    help="which of: light, taichi ndarray, taichi fields")
+    ap.add_argument("--actions", default="valid,random", help="which of: valid, random")
+    ap.add_argument("--baseline", default="c53651c", help="commit to compare with, or 'none'")
+    ap.add_argument("--arch", default="cpu", help="cpu, cuda, vulkan, metal or auto")
+    ap.add_argument("--paper", action="store_true", help="600^2-cell site and view, down-sampled 2^3 to 75^2")
+    ap.add_argument("--json", help="also write the raw figures to this file")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    n = 600 if args.paper else 128
-    config = EnvConfig(sim=SimConfig.small_dozer(shape=(n, n)), observation=ObservationConfig(view=(n, n)),
-                       scenario=ScenarioConfig() if not args.paper else ScenarioConfig().with_(rows=4, cols=8),
-                       max_actions=10_000, max_time=1e9)
-    print(f"site {n}^2 cells, view {config.observation.shape}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}")
-    rows, single = [], {}
-    wanted = {v.strip() for v in args.variants.split(",")}
-    for backend, storage in (("light", "ndarray"), ("taichi", "ndarray"), ("taichi", "fields")):
-        name = backend if backend == "light" else f"{backend} {storage}"
-        if name not in wanted and name != "light":
-            continue
-        env = GradingEnv("init", config, backend=backend, arch="cpu", storage=storage)
-        single[name] = rate(env, env.core, args.actions, vector=False)
-        rows.append((f"single {name}", 1, single[name]))
-        print(rows[-1], flush=True)
-        if name not in wanted:
-            continue
-        for b in (int(x) for x in args.envs.split(",")):
-            venv = GradingVectorEnv(b, "init", config, backend=backend, arch="cpu", storage=storage)
-            rows.append((f"vector {name}", b, rate(venv, venv.core, args.actions, vector=True)))
-            print(rows[-1], flush=True)
-    print("\n| env | B | actions/s | / single light |\n|---|---:|---:|---:|")
-    for name, b, r in rows:
-        print(f"| {name} | {b} | {r:.2f} | {r / single['light']:.2f} |")
-    best = max((r for name, b, r in rows if name.startswith("vector taichi") and b == 64), default=float("nan"))
-    print(f"\nTaichi vector env at B = 64 / single light env: {best / single['light']:.2f} (target >= 10)")
+    if args.child:
+        print(json.dumps(measure(json.loads(args.child))))
+        return 0
+    variants = [v.strip() for v in args.variants.split(",")]
+    workdir = Path(tempfile.mkdtemp(prefix="bench_env_"))
+    rows = []
+    try:
+        site = None if args.baseline == "none" else _baseline_site(args.baseline, workdir)
+        print(f"{os.cpu_count()} CPUs, arch {args.arch}, baseline {args.baseline}, "
+              f"{'paper scale' if args.paper else 'default EnvConfig'}", flush=True)
+        for variant in variants:
+            backend, _, storage = variant.partition(" ")
+            for kind in (a.strip() for a in args.actions.split(",")):
+                for b in (int(x) for x in args.envs.split(",")):
+                    spec = {"backend": backend, "storage": storage or "ndarray", "envs": b, "actions": kind,
+                            "steps": args.steps, "arch": args.arch, "paper": args.paper}
+                    row = {**spec, "variant": variant, "load": os.getloadavg()[0], "now": _run_child(spec, None)}
+                    if site is not None:
+                        row["base"] = _run_child(spec, site)
+                    rows.append(row)
+                    print(json.dumps(row), flush=True)
+    finally:
+        if args.baseline != "none":
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(workdir / "tree")],
+                           capture_output=True)
+        shutil.rmtree(workdir, ignore_errors=True)
+    print(f"\n| env | actions | B | load | actions/s | {args.baseline} | ratio | reset (s) | {args.baseline} | "
+          f"launches/step | {args.baseline} |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        now, base = r["now"], r.get("base")
+        ratio = f"{now['actions_per_s'] / base['actions_per_s']:.2f}" if base else "-"
+        print(f"| {r['variant']} | {r['actions']} | {r['envs']} | {r['load']:.2f} | {now['actions_per_s']:.2f} | "
+              f"{base['actions_per_s'] if base else float('nan'):.2f} | {ratio} | {now['reset_s']:.3f} | "
+              f"{base['reset_s'] if base else float('nan'):.3f} | {now['launches_per_step']} | "
+              f"{base['launches_per_step'] if base else '-'} |")
+    single_light = [r.get("base", r["now"])["actions_per_s"] for r in rows
+                    if r["variant"] == "light" and r["envs"] == 1 and r["actions"] == "valid"]
+    if single_light:
+        for r in rows:
+            if r["envs"] == 64 and r["actions"] == "valid":
+                print(f"{r['variant']} B = 64, valid: {r['now']['actions_per_s'] / single_light[0]:.1f} x the "
+                      f"single light env of {args.baseline if args.baseline != 'none' else 'this checkout'}")
+    if args.json:
+        tmp = Path(args.json).with_suffix(".tmp")
+        tmp.write_text(json.dumps(rows, indent=1))
+        tmp.replace(args.json)
     return 0
 
 
