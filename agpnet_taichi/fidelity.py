@@ -20,8 +20,8 @@ runs in both alike. The replay on the backend an
 episode came from reproduces it (``reproduces``: its final volume and total reward equal the closed-loop ones).
 
 Machine time: the Taichi backend's forward speed falls linearly with the blade's load, from
-``machine.forward_speed`` (empty) to ``machine.loaded_speed`` (at J1265 capacity); the light backend grades at the
-constant ``forward_speed``. Turns, reversing and blade-up driving take the same constant-speed time in both
+``machine.forward_speed`` (empty) to ``machine.loaded_speed`` (at J1265 capacity); the light backend uses the same
+formula on the load its lanes carry (``backends.light``). Turns, reversing and blade-up driving take the same constant-speed time in both
 (``legs.plan_leg``).
 
 ``FidelityReport.data`` is deterministic (the same seed gives the same data); the wall-clock timings are kept
@@ -99,7 +99,8 @@ def replay_actions(actions, scenario: str, seed: int, config=None, backend: str 
     if start is not None:
         core = env.core
         env.sim.set_heights(np.asarray(start, np.float64)[None])
-        core.volume[0], core.height[0] = core._metrics(0)
+        volume, height = core._metrics()
+        core.volume[0], core.height[0] = volume[0], height[0]
         core.to_grade[0] = core.volume[0]
         info = core.info(0, [])
     initial = env.sim.heights()[0].astype(np.float64)
@@ -257,7 +258,7 @@ def fidelity_report(policies=("snp", "agpnet"), scenarios=("init", "continuous",
                  "backends": list(BACKENDS), "arch": arch, "reverse": bool(reverse),
                  "max_actions": config.max_actions, "version": __version__, "format": FORMAT,
                  "speed": {"taichi": "load-dependent forward speed (forward_speed empty to loaded_speed at "
-                                     "capacity)", "light": "constant forward_speed"}},
+                                     "capacity)", "light": "the same formula on the load its lanes carry"}},
         "closed_loop": {b: closed[b].table for b in BACKENDS},
         "closed_loop_mean": means,
         "rankings": ranks,
@@ -283,8 +284,8 @@ def to_markdown(report: FidelityReport) -> str:
     lines = ["# Fidelity: taichi against light", "",
              f"{meta['episodes']} episodes per policy and scenario, seeds {meta['seed']} .. "
              f"{meta['seed'] + meta['episodes'] - 1}, max {meta['max_actions']} actions; RMSE, bias of the dH maps "
-             "(taichi - light, mm), volume left (m³), machine time per action (s; taichi: load-dependent speed, "
-             "light: constant)."]
+             "(taichi - light, mm), volume left (m³), machine time per action (s; both backends: load-dependent "
+             "speed)."]
     for key, title in (("same_actions", "Taichi's actions replayed on both"), ("reverse", "Light's actions "
                                                                                          "replayed on both")):
         if key not in d:
