@@ -235,28 +235,64 @@ def sampling_frame(poses, config: ObservationConfig, cell_size: float) -> np.nda
 def observe_numpy(heights_q: np.ndarray, target_q: np.ndarray, poses, config: ObservationConfig,
                   cell_size: float, quantum: float) -> np.ndarray:
     """The observation (B, 2, m >> N, n >> N) float32 of integer heights and targets (B, H, W) in quanta, in
-    numpy: the light backend's implementation and the Taichi kernel's reference."""
+    numpy: the light backend's implementation and the Taichi kernel's reference. Views whose axes run along the
+    site's (the dozer faces the piles after every action) take the integral-image path, the others the
+    per-sample one; both give the same integers, so the same floats."""
     h = np.asarray(heights_q)
-    t = np.asarray(target_q)
     frame = sampling_frame(poses, config, cell_size)
-    nb, nrow, ncol = h.shape
-    m, n = config.view
-    s = config.block
     lq = config.clip_quanta(quantum)
+    clipped = np.clip(h.astype(np.int64) - np.asarray(target_q), -lq, lq)
+    one = np.int64(1) << FRAC_BITS
+    aligned = np.all(np.isin(frame[:, 2:], (-one, 0, one)), axis=1) & \
+        (np.count_nonzero(frame[:, 2:], axis=1) == 2)
+    total = np.empty((h.shape[0], *config.pixel_grid), np.int64)
+    outside = np.empty_like(total)
+    for sel, block_sums in ((aligned, _aligned_block_sums), (~aligned, _sampled_block_sums)):
+        if sel.any():
+            total[sel], outside[sel] = block_sums(clipped[sel], frame[sel], config)
+    s = config.block
+    out = np.empty((h.shape[0], *config.shape), np.float32)
+    out[:, 0] = total.astype(np.float32) / np.float32(lq * s * s)
+    out[:, 1] = outside.astype(np.float32) / np.float32(s * s)
+    return out
+
+
+def _sampled_block_sums(clipped: np.ndarray, frame: np.ndarray, config: ObservationConfig):
+    """Per pixel, the sum of the clipped dH at its samples and the count of its samples outside the site: every
+    sample's cell gathered by flat index, with one extra cell of 0 for those outside."""
+    nb, nrow, ncol = clipped.shape
+    (m, n), s, (mh, nw) = config.view, config.block, config.pixel_grid
     a = np.arange(m, dtype=np.int64)[None, :, None]
     b = np.arange(n, dtype=np.int64)[None, None, :]
     f = [frame[:, k, None, None] for k in range(6)]
     j = (f[0] + a * f[2] + b * f[4]) >> FRAC_BITS
     i = (f[1] + a * f[3] + b * f[5]) >> FRAC_BITS
     inside = (i >= 0) & (i < nrow) & (j >= 0) & (j < ncol)
-    ii, jj = np.where(inside, i, 0), np.where(inside, j, 0)
+    flat = np.append(clipped.ravel(), 0)
+    i *= ncol
+    i += j
+    i += (np.arange(nb, dtype=np.int64) * (nrow * ncol))[:, None, None]
+    samples = flat[np.where(inside, i, flat.size - 1)]
+    return (samples.reshape(nb, mh, s, nw, s).sum(axis=(2, 4)),
+            (~inside).reshape(nb, mh, s, nw, s).sum(axis=(2, 4)))
+
+
+def _aligned_block_sums(clipped: np.ndarray, frame: np.ndarray, config: ObservationConfig):
+    """The same for views whose row and column steps are unit steps along the site's axes: a pixel's samples are
+    then a rectangle of s x s cells, summed over its part inside the site from an integral image."""
+    nb, nrow, ncol = clipped.shape
+    s, (mh, nw) = config.block, config.pixel_grid
+    integral = np.zeros((nb, nrow + 1, ncol + 1), np.int64)
+    np.cumsum(np.cumsum(clipped, axis=1), axis=2, out=integral[:, 1:, 1:])
+    origin = frame[:, :2] >> FRAC_BITS                         # the cell of sample (0, 0), (j, i)
+    down, right = frame[:, 2:4] >> FRAC_BITS, frame[:, 4:6] >> FRAC_BITS  # unit steps (dj, di)
+    first_a, first_b = np.arange(mh) * s, np.arange(nw) * s
+    corners = [origin[:, None, None, :] + down[:, None, None, :] * (first_a[:, None, None] + da)
+               + right[:, None, None, :] * (first_b[None, :, None] + db) for da in (0, s - 1) for db in (0, s - 1)]
+    lo, hi = np.minimum.reduce(corners), np.maximum.reduce(corners)    # (nb, mh, nw, 2): (j, i)
+    j0, i0 = np.clip(lo[..., 0], 0, ncol), np.clip(lo[..., 1], 0, nrow)
+    j1, i1 = np.clip(hi[..., 0] + 1, 0, ncol), np.clip(hi[..., 1] + 1, 0, nrow)
+    j1, i1 = np.maximum(j1, j0), np.maximum(i1, i0)
     env = np.arange(nb)[:, None, None]
-    dq = h[env, ii, jj].astype(np.int64) - t[env, ii, jj].astype(np.int64)
-    clipped = np.where(inside, np.clip(dq, -lq, lq), 0)
-    mh, nw = config.pixel_grid
-    total = clipped.reshape(nb, mh, s, nw, s).sum(axis=(2, 4))
-    outside = (~inside).reshape(nb, mh, s, nw, s).sum(axis=(2, 4))
-    out = np.empty((nb, *config.shape), np.float32)
-    out[:, 0] = total.astype(np.float32) / np.float32(lq * s * s)
-    out[:, 1] = outside.astype(np.float32) / np.float32(s * s)
-    return out
+    total = integral[env, i1, j1] - integral[env, i0, j1] - integral[env, i1, j0] + integral[env, i0, j0]
+    return total, s * s - (i1 - i0) * (j1 - j0)

@@ -48,6 +48,25 @@ def test_taichi_matches_numpy(rng, obs):
     assert np.abs(a[:, 0]).max() > 0.1 and a[0, 1].max() > 0.5
 
 
+@pytest.mark.parametrize("obs", [ObservationConfig(), ObservationConfig(view=(48, 80), downsample_log2=2,
+                                                                        dozer_row=0.0),
+                                 ObservationConfig(view=(7, 5), downsample_log2=0, dozer_row=1.0)])
+def test_aligned_views_sum_exactly_as_sampled(rng, obs):
+    """The integral-image path (views along the site's axes) gives the per-sample path's integers exactly, with
+    much of the view outside the site, on cell borders and at the four headings."""
+    from agpnet_taichi.observation import _aligned_block_sums, _sampled_block_sums
+
+    site = SimConfig(shape=(60, 90), cell_size=0.05)
+    poses = np.array([[x, y, yaw] for yaw in (0.0, math.pi / 2, math.pi, -math.pi / 2)
+                      for x, y in ((0.0, 0.0), (2.25, 1.5), (4.5, 3.0), (1.37, 2.91))])
+    frame = sampling_frame(poses, obs, site.cell_size)
+    assert np.all(np.isin(frame[:, 2:], (-(1 << FRAC_BITS), 0, 1 << FRAC_BITS)))
+    clipped = rng.integers(-500, 500, size=(len(poses), *site.shape)).astype(np.int64)
+    aligned, sampled = _aligned_block_sums(clipped, frame, obs), _sampled_block_sums(clipped, frame, obs)
+    assert np.array_equal(aligned[0], sampled[0]) and np.array_equal(aligned[1], sampled[1])
+    assert sampled[1].max() == obs.block ** 2 and sampled[1].min() == 0     # some pixels wholly outside, some in
+
+
 def test_fields_storage_and_repeated_calls_agree(rng):
     heights = rng.normal(0.0, 0.4, (3, *SITE.shape))
     fields = SoilSim(SITE, num_envs=3, backend="taichi", arch="cpu", storage="fields")
