@@ -130,8 +130,10 @@ class GradingCore:
         b = self.pose + self.belief_error
         return np.column_stack([np.clip(b[:, 0], 0, width), np.clip(b[:, 1], 0, height), b[:, 2]])
 
-    def observe(self) -> np.ndarray:
-        return self.sim.observe(self.believed_pose(), self.config.observation)
+    def observe(self, envs=None) -> np.ndarray:
+        """The observations of every env (B, ...), or of ``envs`` only (K, ...)."""
+        pose = self.believed_pose()
+        return self.sim.observe(pose if envs is None else pose[envs], self.config.observation, envs)
 
     def check_actions(self, actions) -> np.ndarray:
         a = np.asarray(actions)
@@ -212,20 +214,35 @@ class GradingCore:
                 "legs": [(leg.name, leg.start[i].copy(), leg.end[i].copy(), leg.blade_down) for leg in legs],
                 "trajectory": np.array(self.trajectories[i])}
 
-    def save_state(self) -> dict:
-        """A copy of everything the next steps depend on: soil, poses, counters, scenarios and generators."""
+    def peek_rewards(self, actions, frozen=None) -> np.ndarray:
+        """The rewards (B,) that ``actions`` would get from the current state, which is left exactly as it was:
+        the MDP step alone (no observation, no autoreset), its changes undone. The trajectories are cut back to
+        their lengths rather than copied."""
+        lengths = [len(t) for t in self.trajectories]
+        state = self.save_state(trajectories=False)
+        try:
+            return self.step(actions, frozen)[0]
+        finally:
+            self.restore_state(state)
+            for t, n in zip(self.trajectories, lengths):
+                del t[n:]
+
+    def save_state(self, trajectories: bool = True) -> dict:
+        """A copy of everything the next steps depend on: soil, poses, counters, scenarios and generators (and the
+        trajectories, unless told not to: ``restore_state`` then leaves them as they are)."""
         return {"soil": self.sim.get_state(), "pose": self.pose.copy(), "actions": self.actions.copy(),
                 "elapsed": self.elapsed.copy(), "total_reward": self.total_reward.copy(),
                 "volume": self.volume.copy(), "height": self.height.copy(), "to_grade": self.to_grade.copy(),
                 "done": self.done.copy(), "failed": self.failed.copy(),
-                "trajectories": [[p.copy() for p in t] for t in self.trajectories],
+                "trajectories": [[p.copy() for p in t] for t in self.trajectories] if trajectories else None,
                 "scenarios": list(self.scenarios), "rngs": [r.bit_generator.state if r else None for r in self.rngs]}
 
     def restore_state(self, state: dict) -> None:
         self.sim.set_state(state["soil"])
         for key in ("pose", "actions", "elapsed", "total_reward", "volume", "height", "to_grade", "done", "failed"):
             setattr(self, key, state[key].copy())
-        self.trajectories = [[p.copy() for p in t] for t in state["trajectories"]]
+        if state["trajectories"] is not None:
+            self.trajectories = [[p.copy() for p in t] for t in state["trajectories"]]
         self.scenarios = list(state["scenarios"])
         for r, saved in zip(self.rngs, state["rngs"]):
             if r is not None:
@@ -405,7 +422,7 @@ class GradingVectorEnv(gym.vector.VectorEnv):
             info["final_info"] = [infos[i] if ended[i] else {} for i in range(self.num_envs)]
             envs = np.flatnonzero(ended)
             self.core.reset_envs(envs, [self.core.rngs[i] for i in envs])
-            obs = self.core.observe()
+            obs[envs] = self.core.observe(envs)  # the others' observations stand
         return obs, reward.astype(np.float64), terminated, truncated, info
 
     def _step_disabled(self, actions):
@@ -430,6 +447,14 @@ class GradingVectorEnv(gym.vector.VectorEnv):
         out["legs"] = [d["legs"] for d in infos]
         out["trajectory"] = [d["trajectory"] for d in infos]
         return out
+
+    def peek_rewards(self, actions) -> np.ndarray:
+        """The rewards (B,) float64 that ``actions`` would get now, the state left exactly as it was: what ``step``
+        would return as rewards (0 for a frozen env in DISABLED mode), without its observation or autoreset."""
+        if not self._started:
+            raise RuntimeError("call reset() before peeking at rewards")
+        frozen = self._ended.copy() if self.autoreset_mode == gym.vector.AutoresetMode.DISABLED else None
+        return self.core.peek_rewards(actions, frozen).astype(np.float64)
 
     def save_state(self) -> dict:
         """The core's state plus which envs are frozen (DISABLED mode), with their final flags and infos."""

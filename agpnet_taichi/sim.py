@@ -97,12 +97,13 @@ class SoilSim:
             raise ValueError(f"{name} must lie within +-{limit:.6g} m (2^30 quanta of {self.config.quantum} m)")
         return q.astype(np.int32)
 
-    def _poses(self, pose, name: str) -> np.ndarray:
+    def _poses(self, pose, name: str, n: int | None = None) -> np.ndarray:
+        n = self.num_envs if n is None else n
         p = np.asarray(pose, dtype=np.float64)
         if p.shape == (3,):
-            p = np.broadcast_to(p, (self.num_envs, 3))
-        if p.shape != (self.num_envs, 3) or not np.all(np.isfinite(p)):
-            raise ValueError(f"{name} must be finite (x, y, yaw) of shape (3,) or ({self.num_envs}, 3)")
+            p = np.broadcast_to(p, (n, 3))
+        if p.shape != (n, 3) or not np.all(np.isfinite(p)):
+            raise ValueError(f"{name} must be finite (x, y, yaw) of shape (3,) or ({n}, 3)")
         width, height = self.config.extent
         if np.any(p[:, 0] < 0) or np.any(p[:, 0] > width) or np.any(p[:, 1] < 0) or np.any(p[:, 1] > height):
             raise ValueError(f"{name} must lie in the site: x in [0, {width:g}] m and y in [0, {height:g}] m")
@@ -262,9 +263,10 @@ class SoilSim:
         return LegResult(plan.fixed_time + graded_time, moved * qv, spilled * qv)
 
     # ---- observation -----------------------------------------------------------------------------------
-    def observe(self, poses, config=None) -> np.ndarray:
+    def observe(self, poses, config=None, envs=None) -> np.ndarray:
         """The agent's ego-centric view at ``poses`` ((x, y, yaw), shape (3,) or (B, 3), m and rad, in the site):
-        float32 (B, *config.shape), channel 0 the mean of clip((H - H_des) / dh_range, -1, 1) per down-sampled
+        float32 (B, *config.shape) (of environments ``envs`` only, K distinct indices, when given: poses (3,) or
+        (K, 3), the result (K, *config.shape)), channel 0 the mean of clip((H - H_des) / dh_range, -1, 1) per down-sampled
         pixel, channel 1 the fraction of it outside the site. ``config`` is an ``ObservationConfig`` (default
         when None); the geometry is documented in ``agpnet_taichi.observation``."""
         from .observation import ObservationConfig
@@ -273,7 +275,8 @@ class SoilSim:
         if not isinstance(config, ObservationConfig):
             raise ValueError(f"config must be an ObservationConfig, got {type(config).__name__}")
         config.clip_quanta(self.config.quantum)  # dh_range of at least one quantum
-        return self._impl.observe(self._poses(poses, "poses"), config)
+        e = self._env_set(envs)
+        return self._impl.observe(self._poses(poses, "poses", len(e)), config, e)
 
     # ---- measurements -----------------------------------------------------------------------------------
     def total_quanta(self) -> np.ndarray:

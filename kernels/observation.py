@@ -14,7 +14,7 @@ from types import SimpleNamespace
 
 import taichi as ti
 
-from .types import GRIDS
+from .types import GRIDS, PerEnvI
 
 Frames = ti.types.ndarray(dtype=ti.i64, ndim=2)
 """(B, 6) int64 sampling frames (Ox, Oy, Dx, Dy, Ex, Ey), fixed point."""
@@ -28,16 +28,17 @@ def build(storage: str) -> SimpleNamespace:
     g = GRIDS[storage]
 
     @ti.kernel
-    def observe(h: g.i32, target: g.i32, frame: Frames, out: Observations, block: ti.i32, frac: ti.i32,
-                clip: ti.i64, dh_scale: ti.f32, out_scale: ti.f32):
-        """out[b] for every env b: ``block`` = 2^N samples per pixel side, ``clip`` the clip range of dH in
+    def observe(h: g.i32, target: g.i32, envs: PerEnvI, frame: Frames, out: Observations, block: ti.i32,
+                frac: ti.i32, clip: ti.i64, dh_scale: ti.f32, out_scale: ti.f32):
+        """out[k] of env envs[k] for every k: ``block`` = 2^N samples per pixel side, ``clip`` the clip range of dH in
         quanta; channel 0 = sum(clipped dH) / dh_scale (dh_scale = clip * block^2), channel 1 = outside
         samples / out_scale (out_scale = block^2)."""
         nrow, ncol = h.shape[1], h.shape[2]
-        for b, pr, pc in ti.ndrange(out.shape[0], out.shape[2], out.shape[3]):
-            ox, oy = frame[b, 0], frame[b, 1]
-            drx, dry = frame[b, 2], frame[b, 3]
-            dcx, dcy = frame[b, 4], frame[b, 5]
+        for k, pr, pc in ti.ndrange(out.shape[0], out.shape[2], out.shape[3]):
+            b = envs[k]
+            ox, oy = frame[k, 0], frame[k, 1]
+            drx, dry = frame[k, 2], frame[k, 3]
+            dcx, dcy = frame[k, 4], frame[k, 5]
             total = ti.i64(0)
             outside = 0
             for u in range(block):
@@ -54,8 +55,8 @@ def build(storage: str) -> SimpleNamespace:
                         total += ti.min(ti.max(dq, -clip), clip)
                     else:
                         outside += 1
-            out[b, 0, pr, pc] = ti.f32(total) / dh_scale
-            out[b, 1, pr, pc] = ti.f32(outside) / out_scale
+            out[k, 0, pr, pc] = ti.f32(total) / dh_scale
+            out[k, 1, pr, pc] = ti.f32(outside) / out_scale
 
     return SimpleNamespace(observe=observe)
 

@@ -28,18 +28,10 @@ def _check_expert(expert) -> None:
 
 def peek_rewards(venv: GradingVectorEnv, actions) -> np.ndarray:
     """Rewards (B,) float64 that ``actions`` would get from ``venv``'s current state, which is left exactly as
-    it was. The step is the vector env's own ``step``, so frozen envs (DISABLED) give 0 and an ending episode's
-    reward is the one the env would give; its autoreset is undone with the rest."""
+    it was (``GradingVectorEnv.peek_rewards``: the MDP step alone, no observation or autoreset, so frozen envs
+    (DISABLED) give 0 and an ending episode's reward is the one the env would give)."""
     _check_venv(venv)
-    if not venv._started:
-        raise RuntimeError("call reset() before peeking at rewards")
-    actions = venv.core.check_actions(actions)  # a ValueError here, before anything changes
-    state = venv.save_state()
-    try:
-        rewards = venv.step(actions)[1]
-    finally:
-        venv.restore_state(state)
-    return np.asarray(rewards, np.float64).copy()
+    return venv.peek_rewards(venv.core.check_actions(actions))  # a ValueError before anything changes
 
 
 def expert_rewards(venv: GradingVectorEnv, expert, obs: np.ndarray | None = None) -> np.ndarray:

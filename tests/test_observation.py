@@ -67,6 +67,19 @@ def test_aligned_views_sum_exactly_as_sampled(rng, obs):
     assert sampled[1].max() == obs.block ** 2 and sampled[1].min() == 0     # some pixels wholly outside, some in
 
 
+@pytest.mark.parametrize("backend", ["taichi", "light"])
+def test_observe_some_envs_equals_their_rows(rng, backend):
+    sim = SoilSim(SITE, num_envs=4, backend=backend, arch="cpu")
+    sim.set_heights(rng.normal(0.0, 0.3, (4, *SITE.shape)))
+    poses = _random_poses(rng, 4, SITE)
+    every = sim.observe(poses)
+    assert np.array_equal(sim.observe(poses[[3, 1]], envs=[3, 1]), every[[3, 1]])
+    with pytest.raises(ValueError, match="poses"):
+        sim.observe(poses, envs=[3, 1])
+    with pytest.raises(ValueError, match="envs"):
+        sim.observe(poses[:2], envs=[1, 1])
+
+
 def test_fields_storage_and_repeated_calls_agree(rng):
     heights = rng.normal(0.0, 0.4, (3, *SITE.shape))
     fields = SoilSim(SITE, num_envs=3, backend="taichi", arch="cpu", storage="fields")

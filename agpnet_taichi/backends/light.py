@@ -75,12 +75,14 @@ class LightBackend:
              np.abs(h[:, 1:, :-1] - h[:, :-1, 1:]).max(axis=(1, 2), initial=0) / np.sqrt(2)]
         return np.max(d, axis=0).astype(np.float32)
 
-    def observe(self, poses: np.ndarray, obs_config) -> np.ndarray:
-        """The ego-centric observation (B, 2, m >> N, n >> N) float32 at poses (B, 3), in numpy (the
-        reference implementation of the Taichi kernel)."""
+    def observe(self, poses: np.ndarray, obs_config, envs: np.ndarray) -> np.ndarray:
+        """The ego-centric observation (K, 2, m >> N, n >> N) float32 of envs (K,) at their poses (K, 3), in
+        numpy (the reference implementation of the Taichi kernel)."""
         from ..observation import observe_numpy
 
-        return observe_numpy(self.h, self.target, poses, obs_config, self.config.cell_size, self.config.quantum)
+        every = len(envs) == self.num_envs and np.array_equal(envs, np.arange(self.num_envs))
+        h, t = (self.h, self.target) if every else (self.h[envs], self.target[envs])
+        return observe_numpy(h, t, poses, obs_config, self.config.cell_size, self.config.quantum)
 
     def settle(self, max_sweeps: int, window=None) -> int:
         return 0  # the paper's model has no slippage

@@ -154,16 +154,17 @@ class TaichiBackend:
         return self._slope.to_numpy()[:, 0]
 
     # ---- observation -------------------------------------------------------------------------------------
-    def observe(self, poses: np.ndarray, obs_config) -> np.ndarray:
-        """The ego-centric observation (B, 2, m >> N, n >> N) float32 at poses (B, 3), via the kernel."""
+    def observe(self, poses: np.ndarray, obs_config, envs: np.ndarray) -> np.ndarray:
+        """The ego-centric observation (K, 2, m >> N, n >> N) float32 of envs (K,) at their poses (K, 3), via the
+        kernel."""
         from ..observation import FRAC_BITS, sampling_frame
 
         c, s = self.config, obs_config.block
         frame = sampling_frame(poses, obs_config, c.cell_size)
         clip = obs_config.clip_quanta(c.quantum)
-        out = np.zeros((self.num_envs, *obs_config.shape), np.float32)
-        self.k.observe(self.h, self.target, frame, out, s, FRAC_BITS, clip, float(np.float32(clip * s * s)),
-                       float(s * s))
+        out = np.zeros((len(envs), *obs_config.shape), np.float32)
+        self.k.observe(self.h, self.target, np.ascontiguousarray(envs, np.int32), frame, out, s, FRAC_BITS, clip,
+                       float(np.float32(clip * s * s)), float(s * s))
         return out
 
     # ---- slippage ----------------------------------------------------------------------------------------
