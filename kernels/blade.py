@@ -13,7 +13,8 @@ import taichi as ti
 
 from .particles import advance_pass, alloc_slot, deposit_pass, emit
 from .slippage import fill_pass
-from .types import BLADE, GRIDS, LOAD, Counts, ParticleInts, Particles, PerEnvF, PerEnvI, Table, Totals, Windows
+from .types import (BLADE, GRIDS, LOAD, Counts, ParticleInts, Particles, PerEnvF, PerEnvI, PlanTables, PlanWindows,
+                    Table, Totals, Windows)
 
 WALL_DEPTH = 1.5
 """Thickness of the blade wall behind the edge, in cells: enough to block 8-neighbour flow at any angle."""
@@ -220,10 +221,17 @@ def build(storage: str) -> SimpleNamespace:
     g = GRIDS[storage]
 
     @ti.kernel
-    def push(h: g.i32, target: g.i32, wall: g.u8, blade: Table, win: Windows, wh: ti.i32, ww: ti.i32, dx: ti.f32,
-             half_width: ti.f32, load_half_width: ti.f32, front_length: ti.f32, max_cut_q: ti.i32, thr_axis: ti.i32,
-             thr_diag: ti.i32, floor_q: PerEnvI, cells: ParticleInts, hull_x: ParticleInts, hull_y: Counts):
-        """A sub-step's first half: the edge height, the cut, and the load carried forward."""
+    def push(h: g.i32, target: g.i32, wall: g.u8, tables: PlanTables, windows: PlanWindows, k: ti.i32, blade: Table,
+             win: Windows, wh: ti.i32, ww: ti.i32, dx: ti.f32, half_width: ti.f32, load_half_width: ti.f32,
+             front_length: ti.f32, max_cut_q: ti.i32, thr_axis: ti.i32, thr_diag: ti.i32, floor_q: PerEnvI,
+             cells: ParticleInts, hull_x: ParticleInts, hull_y: Counts):
+        """A sub-step's first half: sub-step k's blade rows and windows taken from the leg's plan (on the device:
+        the slippage and ``spill`` read them from ``blade`` and ``win``), the edge height, the cut, and the load
+        carried forward."""
+        for b, c in ti.ndrange(blade.shape[0], 8):
+            blade[b, c] = tables[k, b, c]
+            if c < 4:
+                win[b, c] = windows[k, b, c]
         edge_floor_pass(h, blade, dx, max_cut_q, floor_q)
         cut_pass(h, target, wall, blade, win, wh, ww, dx, half_width, load_half_width, front_length, floor_q)
         carry_forward_pass(h, wall, blade, dx, load_half_width, front_length, thr_axis, thr_diag, cells, hull_x,

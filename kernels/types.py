@@ -23,6 +23,10 @@ Totals = ti.types.ndarray(dtype=ti.i64, ndim=1)
 PerEnvF = ti.types.ndarray(dtype=ti.f32, ndim=1)
 PerEnvI = ti.types.ndarray(dtype=ti.i32, ndim=1)
 Table = ti.types.ndarray(dtype=ti.f32, ndim=2)
+PlanTables = ti.types.ndarray(dtype=ti.f32, ndim=3)
+"""(n, B, 8) a leg's blade table rows, sub-step by sub-step (``legs.LegPlan.substeps``), uploaded once per leg."""
+PlanWindows = ti.types.ndarray(dtype=ti.i32, ndim=3)
+"""(n, B, 4) a leg's per-sub-step windows (``legs.LegPlan.windows``), uploaded once per leg."""
 Particles = ti.types.ndarray(dtype=ti.f32, ndim=3)
 """(B, N, 6) particle position (x, y, z) and velocity (vx, vy, vz), SI units."""
 ParticleInts = ti.types.ndarray(dtype=ti.i32, ndim=2)

@@ -60,6 +60,10 @@ class TaichiBackend:
         """The slippage's activity stamps (``kernels.slippage``), numbered by ``_sweep_id``."""
         self._stamp.fill(slippage.ALL_AWAKE)
         self._sweep_id = 0
+        self._plan: tuple[ti.Ndarray, ti.Ndarray] | None = None
+        """A leg's plan on the device (``_upload``)."""
+        self._blade_now, self._window_now = ti.ndarray(ti.f32, (b, 8)), ti.ndarray(ti.i32, (b, 4))
+        """The sub-step's blade rows and windows, written on the device by ``blade.push``."""
         self.full_window = np.tile(np.array([0, nrow, 0, ncol], np.int32), (b, 1))
         for arr in (self.h, self.scratch, self.target, self.before, self.aux, self.rate, self.parts, self.quanta,
                     self.state, self.cursor):
@@ -233,6 +237,21 @@ class TaichiBackend:
         self.k.steps(*args, 1, moving)
 
     # ---- the blade ---------------------------------------------------------------------------------------
+    def _upload(self, plan: LegPlan) -> tuple[ti.Ndarray, ti.Ndarray]:
+        """The leg's blade rows and windows on the device, padded to a capacity that only grows: two copies per
+        leg, none per sub-step (``blade.push`` takes sub-step k's rows from them)."""
+        n = plan.substeps.shape[0]
+        if self._plan is None or self._plan[0].shape[0] < n:
+            cap = max(n, 2 * self._plan[0].shape[0] if self._plan else 64)
+            self._plan = (ti.ndarray(ti.f32, (cap, self.num_envs, 8)), ti.ndarray(ti.i32, (cap, self.num_envs, 4)))
+        tables, windows = self._plan
+        padded_t = np.zeros(tables.shape, np.float32)
+        padded_w = np.zeros(windows.shape, np.int32)
+        padded_t[:n], padded_w[:n] = plan.substeps, plan.windows
+        tables.from_numpy(padded_t)
+        windows.from_numpy(padded_w)
+        return tables, windows
+
     def drive(self, plan: LegPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Run the leg's sub-steps; returns the graded time, the quanta that changed place and the quanta
         spilled per env."""
@@ -246,11 +265,11 @@ class TaichiBackend:
         floor = self._per_env_i["floor"]
         geometry = (c.cell_size, half, c.load_half_width, c.load_length)
         self.k.copy_window(self.h, self.before, plan.leg_window, *_extent(plan.leg_window))
+        tables, windows = self._upload(plan)
+        blade, win = self._blade_now, self._window_now
         for k in range(plan.substeps.shape[0]):
-            blade, win = plan.substeps[k], plan.windows[k]
-            self.k.push(self.h, self.target, self.wall, blade, win, *plan.extent, *geometry,
-                         c.quanta(m.max_cut_depth), ta, td, floor, self._line_cells, self._hull_x,
-                         self._hull_y)
+            self.k.push(self.h, self.target, self.wall, tables, windows, k, blade, win, *plan.extent, *geometry,
+                        c.quanta(m.max_cut_depth), ta, td, floor, self._line_cells, self._hull_x, self._hull_y)
             self._sweeps(c.slip_sweeps_per_substep, win, plan.extent, self._counts)
             self.k.spill(self.h, self.target, self.wall, blade, win, *plan.extent, c.cell_size, c.quantum, half,
                           c.load_half_width, c.load_length, c.quanta(m.blade.height), ta, c.quantum_volume,
