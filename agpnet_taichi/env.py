@@ -12,8 +12,8 @@
   ``max_actions`` actions or ``max_time`` seconds. The volume and height left are measured above H_des plus
   ``reward.grade_tolerance``.
 - ``info``: the paper's four metrics (``volume`` left above the target in m^3, mean ``height`` left in m,
-  ``time`` in s, ``total_reward``), plus ``legs`` (name, start, end, blade) and ``trajectory`` (the poses the
-  legs passed through) of the last action, and ``done``, ``failed``, ``to_grade``.
+  ``time`` in s, ``total_reward``), plus ``legs`` (name, start, end, blade) of the last action, ``trajectory``
+  (the list of (3,) poses the episode's legs passed through), and ``done``, ``failed``, ``to_grade``.
 
 Randomness comes only from ``self.np_random`` (seeded by ``reset(seed=...)``).
 """
@@ -207,12 +207,14 @@ class GradingCore:
                           envs=[i for i, _ in due], seed=seeds)
 
     def info(self, i: int, legs) -> dict:
-        """Env i's metrics (the paper's four) and its last action's legs and trajectory."""
+        """Env i's metrics (the paper's four) and its last action's legs and trajectory. The trajectory is a list of
+        (3,) poses, not an array: its length differs from env to env, and ``VectorEnv._add_info`` (what a
+        ``SyncVectorEnv`` of ``GradingEnv``s batches infos with) stacks arrays of one shape only."""
         return {"volume": float(self.volume[i]), "height": float(self.height[i]), "time": float(self.elapsed[i]),
                 "total_reward": float(self.total_reward[i]), "actions": int(self.actions[i]),
                 "done": bool(self.done[i]), "failed": bool(self.failed[i]), "to_grade": float(self.to_grade[i]),
                 "legs": [(leg.name, leg.start[i].copy(), leg.end[i].copy(), leg.blade_down) for leg in legs],
-                "trajectory": np.array(self.trajectories[i])}
+                "trajectory": list(np.array(self.trajectories[i]))}
 
     def peek_rewards(self, actions, frozen=None) -> np.ndarray:
         """The rewards (B,) that ``actions`` would get from the current state, which is left exactly as it was:
@@ -326,41 +328,50 @@ def render_site(dh: np.ndarray, config: SimConfig, pose: np.ndarray, trajectory:
     return img
 
 
-_AUTORESET_MODES = {"same_step": gym.vector.AutoresetMode.SAME_STEP, "disabled": gym.vector.AutoresetMode.DISABLED}
+_AUTORESET = gym.vector.AutoresetMode
+_AUTORESET_NAMES = {m.name.lower(): m for m in _AUTORESET} | {m.value: m for m in _AUTORESET}
 
 
 def _autoreset_mode(mode) -> gym.vector.AutoresetMode:
-    if isinstance(mode, str) and mode in _AUTORESET_MODES:
-        return _AUTORESET_MODES[mode]
-    if isinstance(mode, gym.vector.AutoresetMode) and mode in _AUTORESET_MODES.values():
+    if isinstance(mode, _AUTORESET):
         return mode
-    raise ValueError("autoreset_mode must be AutoresetMode.SAME_STEP, AutoresetMode.DISABLED, 'same_step' or "
-                     f"'disabled', got {mode!r}")
+    if isinstance(mode, str) and mode in _AUTORESET_NAMES:
+        return _AUTORESET_NAMES[mode]
+    raise ValueError(f"autoreset_mode must be a gym.vector.AutoresetMode or one of {sorted(_AUTORESET_NAMES)}, "
+                     f"got {mode!r}")
+
+
+def _is_seed(value) -> bool:
+    return value is None or isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0
 
 
 class GradingVectorEnv(gym.vector.VectorEnv):
     """B grading sites stepped together through the batched kernels: one simulator, one launch per stage.
 
-    ``autoreset_mode`` SAME_STEP (the default): an env that terminates or truncates is reset within the same
-    ``step``; the observation returned is the new episode's first, and the last one of the episode that ended is
-    kept in ``infos["final_obs"]`` (with ``infos["final_info"]``; ``infos["_final_obs"]`` marks the envs), for
-    bootstrapping.
+    A drop-in for ``gym.vector.SyncVectorEnv`` of B ``GradingEnv``s with the same ``autoreset_mode``: the same
+    observations, rewards, flags and infos (a dict of arrays, each key with its ``_key`` mask, built by
+    ``VectorEnv._add_info``), only faster. Every step resets its envs in one batch and observes once.
 
-    DISABLED: an env whose episode ended is frozen. Later ``step`` calls do not run its action (no legs, no
-    soil change, reward 0), and repeat its terminated and truncated flags, observation and info as they were at
-    the end, until ``reset(seed=..., options={"reset_mask": mask})`` starts a new episode in the envs of the
-    (B,) bool ``mask``. Evaluation queues episodes through the slots this way (``rollout.run_episodes``).
+    - NEXT_STEP (the default, as in Gymnasium): an env that ended is reset by the next ``step``, which ignores
+      its action and returns the new episode's first observation and info, reward 0, both flags False.
+    - SAME_STEP: an ended env is reset within the same ``step``; the ended episode's last observation and info
+      are in ``infos["final_obs"]`` (an object array) and ``infos["final_info"]`` (masked by ``_final_obs`` and
+      ``_final_info``), for bootstrapping (``policies.ppo``).
+    - DISABLED: ``reset(options={"reset_mask": mask})`` starts new episodes in the masked envs only. Where
+      ``SyncVectorEnv`` would fail, an ended env that is stepped again is frozen: its action is not run (no
+      legs, no soil change, reward 0) and its flags, observation and info repeat as they were at the end
+      (``rollout.run_episodes`` queues episodes through the slots this way).
 
-    ``reset(seed=S)`` seeds env i with S + i (also with a mask: the masked envs get S + i), or takes a list of
-    B seeds (with a mask, only the masked ones are used), so env i behaves exactly as ``GradingEnv`` reset with
-    that seed.
+    ``reset(seed=S)`` seeds env i with S + i, or takes a list of B seeds (None entries, and the unmasked ones
+    with a mask, unused), so that env i behaves exactly as ``GradingEnv`` reset with that seed; an unseeded
+    reset keeps each env's generator (fresh entropy only on its first reset), as ``gym.Env.reset`` does.
     """
 
-    metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP, "render_modes": []}
+    metadata = {"autoreset_mode": _AUTORESET.NEXT_STEP, "render_modes": []}
 
     def __init__(self, num_envs: int, scenario: str = "random", config: EnvConfig | None = None,
                  backend: str = "taichi", arch: str = "auto", storage: str = "ndarray",
-                 autoreset_mode: gym.vector.AutoresetMode | str = gym.vector.AutoresetMode.SAME_STEP):
+                 autoreset_mode: gym.vector.AutoresetMode | str = gym.vector.AutoresetMode.NEXT_STEP):
         if not (isinstance(num_envs, int) and 1 <= num_envs <= 4096):
             raise ValueError(f"num_envs must be an integer in [1, 4096], got {num_envs!r}")
         self.autoreset_mode = _autoreset_mode(autoreset_mode)
@@ -373,97 +384,116 @@ class GradingVectorEnv(gym.vector.VectorEnv):
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
         self._started = False
-        # DISABLED mode: which envs have ended (frozen), with their final flags and infos.
-        self._ended, self._terminated, self._truncated = (np.zeros(num_envs, bool) for _ in range(3))
+        # The envs whose episode ended at the last step and that no reset has started again (SyncVectorEnv's
+        # _autoreset_envs): NEXT_STEP resets them at the next step, DISABLED freezes them with their final info.
+        self._terminated, self._truncated = np.zeros(num_envs, bool), np.zeros(num_envs, bool)
         self._final_infos: list[dict | None] = [None] * num_envs
 
-    def _clear_ended(self, envs: np.ndarray) -> None:
-        """Forget the ended episodes of ``envs``: they run again."""
-        for i in np.flatnonzero(envs):
-            self._ended[i] = self._terminated[i] = self._truncated[i] = False
-            self._final_infos[i] = None
+    @property
+    def _ended(self) -> np.ndarray:
+        return self._terminated | self._truncated
 
-    def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
+    def _check_reset(self, seed, options) -> tuple[np.ndarray, list]:
+        """The reset's mask and per-env seeds, or a ValueError before anything changes."""
         b = self.num_envs
+        if options is not None and not isinstance(options, dict):
+            raise ValueError(f"options must be None or a dict, got {options!r}")
         mask = np.ones(b, bool)
         if options is not None and options.get("reset_mask") is not None:
-            mask = np.asarray(options["reset_mask"])
-            if mask.shape != (b,) or mask.dtype != bool or not mask.any():
+            mask = options["reset_mask"]
+            if not (isinstance(mask, np.ndarray) and mask.shape == (b,) and mask.dtype == bool and mask.any()):
                 raise ValueError(f"options['reset_mask'] must be a bool array of shape ({b},) with at least one "
                                  f"True, got {options['reset_mask']!r}")
             if not self._started and not mask.all():
                 raise ValueError("options['reset_mask'] must select every env on the first reset")
-        if seed is None or isinstance(seed, (int, np.integer)):
-            seeds = [None if seed is None else int(seed) + i for i in range(b)]
+        if _is_seed(seed) and seed is not None:
+            seeds = [int(seed) + i for i in range(b)]
+        elif seed is None:
+            seeds = [None] * b
+        elif isinstance(seed, (list, tuple)) and len(seed) == b and all(map(_is_seed, seed)):
+            seeds = [None if s is None else int(s) for s in seed]
         else:
-            seeds = list(seed)
-            if len(seeds) != b:
-                raise ValueError(f"seed must be an int, None or {b} seeds, got {len(seeds)}")
+            raise ValueError(f"seed must be None, an integer >= 0 or a list of {b} such integers or None, "
+                             f"got {seed!r}")
+        return mask, seeds
+
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
+        mask, seeds = self._check_reset(seed, options)
         envs = np.flatnonzero(mask)
-        self.core.reset_envs(envs, [gym.utils.seeding.np_random(seeds[i])[0] for i in envs])
-        self._clear_ended(mask)
+        rngs = self.core.rngs
+        self.core.reset_envs(envs, [rngs[i] if seeds[i] is None and rngs[i] is not None
+                                    else gym.utils.seeding.np_random(seeds[i])[0] for i in envs])
+        self._terminated[envs] = self._truncated[envs] = False
+        for i in envs:
+            self._final_infos[i] = None
         self._started = True
-        infos = [self.core.info(i, []) if mask[i] or self._final_infos[i] is None else self._final_infos[i]
-                 for i in range(b)]
-        return self.core.observe(), self._stack(infos)
+        return self.core.observe(), self._batch_infos((i, self.core.info(i, [])) for i in envs)
 
     def step(self, actions):
         if not self._started:
             raise RuntimeError("call reset() before step()")
-        if self.autoreset_mode == gym.vector.AutoresetMode.DISABLED:
-            return self._step_disabled(actions)
-        reward, terminated, truncated, infos = self.core.step(actions)
+        actions = self.core.check_actions(actions)  # before the NEXT_STEP resets change anything
+        mode, ended = self.autoreset_mode, self._ended
+        if mode == _AUTORESET.NEXT_STEP and ended.any():
+            self._autoreset(np.flatnonzero(ended))
+        # The ended envs (reset now in NEXT_STEP, frozen in DISABLED, none in SAME_STEP) sit this step out.
+        reward, terminated, truncated, infos = self.core.step(actions, frozen=ended)
+        if mode == _AUTORESET.DISABLED:
+            terminated = np.where(ended, self._terminated, terminated)
+            truncated = np.where(ended, self._truncated, truncated)
+            for i in range(self.num_envs):
+                if ended[i]:
+                    infos[i] = self._final_infos[i]
+                elif terminated[i] or truncated[i]:
+                    self._final_infos[i] = infos[i]
+        else:
+            terminated &= ~ended
+            truncated &= ~ended
         obs = self.core.observe()
-        ended = terminated | truncated
-        info = self._stack(infos)
-        if ended.any():
-            info["final_obs"] = np.where(ended[:, None, None, None], obs, 0).astype(np.float32)
-            info["_final_obs"] = ended
-            info["final_info"] = [infos[i] if ended[i] else {} for i in range(self.num_envs)]
-            envs = np.flatnonzero(ended)
-            self.core.reset_envs(envs, [self.core.rngs[i] for i in envs])
-            obs[envs] = self.core.observe(envs)  # the others' observations stand
-        return obs, reward.astype(np.float64), terminated, truncated, info
+        finals = {}
+        if mode != _AUTORESET.SAME_STEP:
+            self._terminated, self._truncated = terminated.copy(), truncated.copy()
+        elif (terminated | truncated).any():
+            done = np.flatnonzero(terminated | truncated)
+            finals = {i: {"final_obs": obs[i].copy(), "final_info": infos[i]} for i in done}
+            self._autoreset(done)
+            obs[done] = self.core.observe(done)  # the others' observations stand
+            for i in done:
+                infos[i] = self.core.info(i, [])
+        items = []
+        for i, info in enumerate(infos):  # in SyncVectorEnv's order: an env's final obs and info, then its info
+            items += [(i, finals[i]), (i, info)] if i in finals else [(i, info)]
+        return obs, reward.astype(np.float64), terminated, truncated, self._batch_infos(items)
 
-    def _step_disabled(self, actions):
-        """One step with the ended envs frozen: they keep their last flags and info until a masked reset."""
-        frozen = self._ended.copy()
-        reward, terminated, truncated, infos = self.core.step(actions, frozen=frozen)
-        terminated = np.where(frozen, self._terminated, terminated)
-        truncated = np.where(frozen, self._truncated, truncated)
-        for i in range(self.num_envs):
-            if frozen[i]:
-                infos[i] = self._final_infos[i]
-            elif terminated[i] or truncated[i]:
-                self._ended[i], self._terminated[i], self._truncated[i] = True, terminated[i], truncated[i]
-                self._final_infos[i] = infos[i]
-        return self.core.observe(), reward.astype(np.float64), terminated, truncated, self._stack(infos)
+    def _autoreset(self, envs: np.ndarray) -> None:
+        """New episodes in ``envs``, in one batch, each from its own generator (an unseeded ``reset``)."""
+        self.core.reset_envs(envs, [self.core.rngs[i] for i in envs])
 
-    @staticmethod
-    def _stack(infos: list[dict]) -> dict:
-        """Per-env infos as arrays of the paper's metrics, and lists of the rest."""
-        out = {k: np.array([d[k] for d in infos]) for k in ("volume", "height", "time", "total_reward", "actions",
-                                                             "done", "failed", "to_grade")}
-        out["legs"] = [d["legs"] for d in infos]
-        out["trajectory"] = [d["trajectory"] for d in infos]
+    def _batch_infos(self, items) -> dict:
+        """(env, info) pairs, in order, as Gymnasium's vector info: a dict of arrays with ``_key`` masks."""
+        out = {}
+        for i, info in items:
+            out = self._add_info(out, info, i)
         return out
 
     def peek_rewards(self, actions) -> np.ndarray:
         """The rewards (B,) float64 that ``actions`` would get now, the state left exactly as it was: what ``step``
-        would return as rewards (0 for a frozen env in DISABLED mode), without its observation or autoreset."""
+        would return as rewards (0 for an env that ended at the last step in NEXT_STEP or DISABLED mode: it
+        sits the step out), without its observation or autoreset."""
         if not self._started:
             raise RuntimeError("call reset() before peeking at rewards")
-        frozen = self._ended.copy() if self.autoreset_mode == gym.vector.AutoresetMode.DISABLED else None
-        return self.core.peek_rewards(actions, frozen).astype(np.float64)
+        return self.core.peek_rewards(actions, self._ended).astype(np.float64)
 
     def save_state(self) -> dict:
-        """The core's state plus which envs are frozen (DISABLED mode), with their final flags and infos."""
-        return {**self.core.save_state(), "ended": (self._ended.copy(), self._terminated.copy(),
-                                                   self._truncated.copy(), list(self._final_infos))}
+        """The core's state plus the envs that ended at the last step (to reset next, or frozen), with their
+        flags and final infos."""
+        return {**self.core.save_state(), "autoreset": (self._terminated.copy(), self._truncated.copy(),
+                                                        list(self._final_infos))}
 
     def restore_state(self, state: dict) -> None:
+        """Also takes a state without the vector env's part (a core's, or a checkpoint's from before it): then no
+        env has ended."""
         self.core.restore_state(state)
-        if "ended" in state:
-            ended, terminated, truncated, final_infos = state["ended"]
-            self._ended, self._terminated, self._truncated = ended.copy(), terminated.copy(), truncated.copy()
-            self._final_infos = list(final_infos)
+        b = self.num_envs
+        terminated, truncated, final_infos = state.get("autoreset", (np.zeros(b, bool), np.zeros(b, bool), [None] * b))
+        self._terminated, self._truncated, self._final_infos = terminated.copy(), truncated.copy(), list(final_infos)

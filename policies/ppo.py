@@ -395,7 +395,7 @@ def train_ppo(config: PPOConfig, env_config: EnvConfig | None, policy_net: nn.Mo
     torch.manual_seed(config.seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
     envs = GradingVectorEnv(config.num_envs, config.scenario, env_config, backend=config.backend, arch=config.arch,
-                            storage=config.storage)
+                            storage=config.storage, autoreset_mode="same_step")  # final_obs for the bootstrap
     try:
         if wrap_env is not None:
             envs = wrap_env(envs)
@@ -465,11 +465,11 @@ def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, val
                 final_values[t] = 0.0
                 if trunc.any():
                     with torch.no_grad():
-                        final = torch.as_tensor(info["final_obs"][trunc], device=device)
+                        final = torch.as_tensor(np.stack(info["final_obs"][trunc]), device=device)
                         final_values[t, torch.as_tensor(trunc, device=device)] = value_net(final)
                 for i in np.flatnonzero(term | trunc):
-                    episode_returns.append(info["final_info"][i]["total_reward"])
-                    episode_lengths.append(info["final_info"][i]["actions"])
+                    episode_returns.append(float(info["final_info"]["total_reward"][i]))
+                    episode_lengths.append(int(info["final_info"]["actions"][i]))
                 obs = torch.as_tensor(obs_np, device=device)
 
             with torch.no_grad():

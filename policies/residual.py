@@ -28,8 +28,9 @@ def _check_expert(expert) -> None:
 
 def peek_rewards(venv: GradingVectorEnv, actions) -> np.ndarray:
     """Rewards (B,) float64 that ``actions`` would get from ``venv``'s current state, which is left exactly as
-    it was (``GradingVectorEnv.peek_rewards``: the MDP step alone, no observation or autoreset, so frozen envs
-    (DISABLED) give 0 and an ending episode's reward is the one the env would give)."""
+    it was (``GradingVectorEnv.peek_rewards``: the MDP step alone, no observation or autoreset, so an env that
+    sits the step out, reset there (NEXT_STEP) or frozen (DISABLED), gives 0, and an ending episode's reward is
+    the one the env would give)."""
     _check_venv(venv)
     return venv.peek_rewards(venv.core.check_actions(actions))  # a ValueError before anything changes
 
@@ -51,7 +52,9 @@ class ResidualReward:
     ``reset`` and the spaces are the env's; ``step(actions)`` checks the actions, peeks at the expert's reward
     (``peek_rewards`` of its action on the last observation returned), then steps the agent's actions and returns
     reward - expert_reward. ``info["env_reward"]`` keeps the env's own reward, ``info["expert_reward"]`` the
-    expert's and ``info["expert_action"]`` its action, so that the paper's metrics stay measurable."""
+    expert's and ``info["expert_action"]`` its action (each with its ``_key`` mask, all True), so that the paper's
+    metrics stay measurable. In NEXT_STEP and DISABLED mode an env that sits the step out (reset, or frozen) gets
+    0 from both, a residual of 0."""
 
     def __init__(self, venv: GradingVectorEnv, expert):
         _check_venv(venv)
@@ -77,7 +80,9 @@ class ResidualReward:
         expert_reward = peek_rewards(self.env, expert_action)
         obs, reward, terminated, truncated, info = self.env.step(actions)
         self._obs = obs
-        info = {**info, "env_reward": reward.copy(), "expert_reward": expert_reward, "expert_action": expert_action}
+        every = np.ones(self.num_envs, bool)  # Gymnasium's vector info: each key with its _key mask
+        info = {**info, "env_reward": reward.copy(), "_env_reward": every, "expert_reward": expert_reward,
+                "_expert_reward": every.copy(), "expert_action": expert_action, "_expert_action": every.copy()}
         return obs, reward - expert_reward, terminated, truncated, info
 
     def save_state(self) -> dict:

@@ -107,7 +107,8 @@ def test_vector_env_matches_single_envs(backend):
     """Env i of a vector env reset with seed S is the single env reset with seed S + i, step by step."""
     b, seed, steps = 3, 11, 3
     cfg = EnvConfig(max_actions=2)  # short episodes, so that an autoreset happens within the run
-    venv = agpnet_taichi.GradingVectorEnv(num_envs=b, scenario="init", config=cfg, backend=backend, arch="cpu")
+    venv = agpnet_taichi.GradingVectorEnv(num_envs=b, scenario="init", config=cfg, backend=backend, arch="cpu",
+                                          autoreset_mode="same_step")
     singles = [GradingEnv("init", cfg, backend=backend, arch="cpu") for _ in range(b)]
     obs, _ = venv.reset(seed=seed)
     single_obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(singles)]

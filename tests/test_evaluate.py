@@ -40,14 +40,14 @@ def _fail_env0(venv: GradingVectorEnv, obs: np.ndarray) -> np.ndarray:
 
 
 def test_autoreset_mode_argument():
-    assert GradingVectorEnv(1, "init", CFG, **LIGHT).metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+    assert GradingVectorEnv(1, "init", CFG, **LIGHT).metadata["autoreset_mode"] == gym.vector.AutoresetMode.NEXT_STEP
     venv = GradingVectorEnv(1, "init", CFG, autoreset_mode="disabled", **LIGHT)
     assert venv.metadata["autoreset_mode"] == gym.vector.AutoresetMode.DISABLED
-    assert GradingVectorEnv.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP  # per instance
+    assert GradingVectorEnv.metadata["autoreset_mode"] == gym.vector.AutoresetMode.NEXT_STEP  # per instance
     assert GradingVectorEnv(1, "init", CFG, autoreset_mode="same_step", **LIGHT).autoreset_mode \
         == gym.vector.AutoresetMode.SAME_STEP
-    for bad in ("next_step", gym.vector.AutoresetMode.NEXT_STEP, None):
-        with pytest.raises(ValueError, match="autoreset_mode.*same_step.*disabled"):
+    for bad in ("next", "NEXT_STEP", None):
+        with pytest.raises(ValueError, match="autoreset_mode.*disabled.*next_step.*same_step"):
             GradingVectorEnv(1, "init", CFG, autoreset_mode=bad, **LIGHT)
 
 
@@ -127,7 +127,7 @@ def test_masked_reset_bad_input():
 
 def test_same_step_mode_is_unchanged_by_the_frozen_mechanism():
     """With nothing frozen, the core steps exactly as before: the SAME_STEP env against single envs."""
-    venv = GradingVectorEnv(2, "continuous", CFG, **LIGHT)
+    venv = GradingVectorEnv(2, "continuous", CFG, autoreset_mode="same_step", **LIGHT)
     singles = [GradingEnv("continuous", CFG, **LIGHT) for _ in range(2)]
     obs, _ = venv.reset(seed=3)
     assert all(np.array_equal(obs[i], env.reset(seed=3 + i)[0]) for i, env in enumerate(singles))
