@@ -146,9 +146,10 @@ class GradingCore:
     def step(self, actions, frozen=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
         """Run one action per env; returns rewards, terminated, truncated and the per-env infos.
 
-        ``frozen`` (B,) bool marks envs that sit this step out (the vector env's DISABLED autoreset): their
-        action is treated like a failed one, not run, but without the penalty, and nothing about them changes
-        (no legs, no soil, no dumper, no counters, reward 0); their flags and info are the caller's to keep."""
+        ``frozen`` (B,) bool marks envs that sit this step out (the vector env's ended ones: just reset in
+        NEXT_STEP autoreset, frozen in DISABLED): their action is treated like a failed one, not run, but without
+        the penalty, and nothing about them changes (no legs, no soil, no dumper, no counters, reward 0); their
+        flags and info are the caller's to keep."""
         a = self.check_actions(actions)
         if frozen is None:
             frozen = np.zeros(self.num_envs, bool)

@@ -60,8 +60,8 @@ def _same(a, b, path="info"):
 
 
 def _run(venv, sync, steps, seed=5):
-    """Step both alike; returns the number of episode ends and the info keys seen. DISABLED: the ended envs are reset with a mask
-    (what SyncVectorEnv demands), by seed every other time."""
+    """Step both alike; returns the number of episode ends and the info keys seen. DISABLED: the ended envs are
+    reset with a mask (what SyncVectorEnv demands), by seed every other time."""
     rng = np.random.default_rng(seed)
     obs, info = venv.reset(seed=seed)
     s_obs, s_info = sync.reset(seed=seed)
