@@ -41,7 +41,7 @@ import time
 import numpy as np
 import taichi as ti
 from agpnet_taichi.kernels import slippage as slip_k
-from agpnet_taichi.kernels.slippage import ALL_AWAKE, BAND_ROWS
+from agpnet_taichi.kernels.slippage import ALL_AWAKE, BAND_ROWS, FAR, LOW, ONE, SHARE_BITS
 from agpnet_taichi.kernels.types import BLADE, LOAD, Stamps
 
 try:
@@ -52,8 +52,9 @@ except ImportError:  # pragma: no cover - the message is the point
 
 MEMORY_LIMIT = 4 * 2**30
 """Skip a combination whose estimated memory exceeds this (bytes)."""
-SLIP_BYTES_PER_CELL = 72
-"""Taichi buffers (h, scratch, rate, wall: 13 B, twice), the initial field, numpy temporaries, numba buffers."""
+SLIP_BYTES_PER_CELL = 80
+"""Taichi buffers (h, scratch, rate, share, wall: 17 B, twice), the initial field, numpy temporaries, numba
+buffers."""
 LEG_BYTES_PER_CELL = 40
 """Taichi backend buffers (21 B) and the light backend's int64 heights, target and copies."""
 TARGETS = {"numba": 0.8, "numpy": 5.0, "leg_b64": 10.0}
@@ -92,6 +93,12 @@ def _closed_pairs(wall: np.ndarray | None) -> dict:
     return closed
 
 
+def _numpy_scale(offered: np.ndarray, drop: np.ndarray) -> np.ndarray:
+    """``kernels.slippage._scale``: the share of ``offered`` quanta that moves at most drop // 2, in ONE-ths."""
+    cap = (drop // 2).astype(np.int64)
+    return np.where(offered <= cap, ONE, (cap << SHARE_BITS) // np.maximum(offered, 1)).astype(np.int64)
+
+
 def numpy_sweep(h: np.ndarray, ta: int, td: int, wall: np.ndarray | None = None):
     """One Jacobi sweep of ``kernels.slippage`` over the whole site: returns the new heights and the quanta
     moved per env. Neighbours outside the site contribute no flow, nor do pairs closed by the mask ``wall``."""
@@ -111,24 +118,29 @@ def numpy_sweep(h: np.ndarray, ta: int, td: int, wall: np.ndarray | None = None)
     rate = np.float32(0.5) * largest.astype(np.float32)
     np.divide(rate, total.astype(np.float32), out=rate, where=total > 0)
     rate[total <= 0] = 0
+    offers = {}  # per direction: the offers floor(e * r) of the cells a to their neighbours n
+    offered, drop = np.zeros((2, *h.shape), np.int64), np.full((2, *h.shape), FAR, np.int64)  # out, in
+    for di, dj in NEIGHBOURS:
+        a, n = _slices(di, dj, nrow, ncol)
+        d = h[a] - h[n]
+        e = np.maximum(d - (td if di and dj else ta), 0)
+        if closed:
+            e[closed[di, dj]] = 0
+        q = np.floor(e.astype(np.float32) * rate[a]).astype(np.int32)
+        offers[di, dj] = q
+        offered[0][a] += q
+        offered[1][n] += q
+        np.minimum(drop[0][a], np.where(q > 0, d, FAR), out=drop[0][a])
+        np.minimum(drop[1][n], np.where(q > 0, d, FAR), out=drop[1][n])
+    s_out, s_in = _numpy_scale(offered[0], drop[0]), _numpy_scale(offered[1], drop[1])
     delta = np.zeros(h.shape, np.int32)
     moved = np.zeros(h.shape[0], np.int64)
     for di, dj in NEIGHBOURS:
         a, n = _slices(di, dj, nrow, ncol)
-        thr = td if di and dj else ta
-        d = h[a] - h[n]
-        out, inflow = np.maximum(d - thr, 0), np.maximum(-d - thr, 0)
-        if closed:
-            out[closed[di, dj]] = 0
-            inflow[closed[di, dj]] = 0
-        out = out.astype(np.float32)
-        out *= rate[a]
-        out = np.floor(out).astype(np.int32)
-        inflow = inflow.astype(np.float32)
-        inflow *= rate[n]
-        inflow = np.floor(inflow).astype(np.int32)
-        delta[a] += inflow - out
-        moved += out.sum(axis=(1, 2), dtype=np.int64)
+        t = ((offers[di, dj] * np.minimum(s_out[a], s_in[n])) >> SHARE_BITS).astype(np.int32)
+        delta[a] -= t
+        delta[n] += t
+        moved += t.sum(axis=(1, 2), dtype=np.int64)
     return h + delta, moved
 
 
@@ -164,10 +176,44 @@ if numba is not None:
         return np.int32(math.floor(np.float32(e) * r))
 
     @njit(inline="always")
-    def _pair(c, n, r, rn, thr):
-        """(inflow - outflow, outflow) of a cell (height c, rate r) with a neighbour (height n, rate rn)."""
-        o = _flow(_ex(c, n, thr), r)
-        return _flow(_ex(n, c, thr), rn) - o, o
+    def _offers(c, n, r, rn, thr):
+        """(q out, q in) of a cell (height c, rate r) with a neighbour (height n, rate rn)."""
+        return _flow(_ex(c, n, thr), r), _flow(_ex(n, c, thr), rn)
+
+    @njit(inline="always")
+    def _scale(offered, drop):
+        cap = np.int64(drop // 2)
+        return np.int64(ONE) if offered <= cap else (cap << SHARE_BITS) // offered
+
+    @njit(inline="always")
+    def _cell(src, rate, share, b, i, j, nrow, ncol, ta, td, border, apply):
+        """``apply`` False: the packed share of cell (i, j); True: (new height, outflow). ``border``: check
+        that each neighbour lies in the site (a literal, so that the interior's calls drop the checks)."""
+        c, r = src[b, i, j], rate[b, i, j]
+        offered_out, offered_in, drop_out, drop_in = 0, 0, FAR, FAR
+        delta, out = 0, 0
+        s_c = share[b, i, j] if apply else 0
+        for di in range(-1, 2):
+            for dj in range(-1, 2):
+                ni, nj = i + di, j + dj
+                if (di != 0 or dj != 0) and (not border or (0 <= ni < nrow and 0 <= nj < ncol)):
+                    n = src[b, ni, nj]
+                    q_out, q_in = _offers(c, n, r, rate[b, ni, nj], td if (di != 0 and dj != 0) else ta)
+                    if apply:
+                        s_n = share[b, ni, nj]
+                        o = (np.int64(q_out) * min(s_c & LOW, s_n >> 16)) >> SHARE_BITS
+                        delta += ((np.int64(q_in) * min(s_n & LOW, s_c >> 16)) >> SHARE_BITS) - o
+                        out += o
+                    else:
+                        offered_out += q_out
+                        offered_in += q_in
+                        if q_out > 0:
+                            drop_out = min(drop_out, c - n)
+                        if q_in > 0:
+                            drop_in = min(drop_in, n - c)
+        if apply:
+            return c + delta, out
+        return _scale(offered_out, drop_out) | (_scale(offered_in, drop_in) << 16), 0
 
     @njit(inline="always")
     def _rate_border(src, b, i, j, nrow, ncol, ta, td):
@@ -182,22 +228,6 @@ if numba is not None:
                     largest = max(largest, e)
                     total += e
         return _rate_of(largest, total)
-
-    @njit(inline="always")
-    def _apply_border(src, rate, b, i, j, nrow, ncol, ta, td):
-        """(new height, outflow) of a cell on the site's border."""
-        c = src[b, i, j]
-        delta = 0
-        out = 0
-        for di in range(-1, 2):
-            for dj in range(-1, 2):
-                ni, nj = i + di, j + dj
-                if (di != 0 or dj != 0) and 0 <= ni < nrow and 0 <= nj < ncol:
-                    d, o = _pair(c, src[b, ni, nj], rate[b, i, j], rate[b, ni, nj],
-                                 td if (di != 0 and dj != 0) else ta)
-                    delta += d
-                    out += o
-        return c + delta, out
 
     @njit(parallel=True)
     def numba_rates(src, ta, td, rate):
@@ -220,35 +250,30 @@ if numba is not None:
             rate[b, i, ncol - 1] = _rate_border(src, b, i, ncol - 1, nrow, ncol, ta, td)
 
     @njit(parallel=True)
-    def numba_apply(src, rate, ta, td, dst, row_out):
+    def numba_shares(src, rate, ta, td, share):
         nb, nrow, ncol = src.shape
         for t in prange(nb * nrow):
             b, i = t // nrow, t % nrow
+            edge = i == 0 or i == nrow - 1
+            for j in range(ncol):
+                if edge or j == 0 or j == ncol - 1:
+                    share[b, i, j] = _cell(src, rate, share, b, i, j, nrow, ncol, ta, td, True, False)[0]
+                else:
+                    share[b, i, j] = _cell(src, rate, share, b, i, j, nrow, ncol, ta, td, False, False)[0]
+
+    @njit(parallel=True)
+    def numba_apply(src, rate, share, ta, td, dst, row_out):
+        nb, nrow, ncol = src.shape
+        for t in prange(nb * nrow):
+            b, i = t // nrow, t % nrow
+            edge = i == 0 or i == nrow - 1
             acc = 0
-            if i == 0 or i == nrow - 1:
-                for j in range(ncol):
-                    dst[b, i, j], o = _apply_border(src, rate, b, i, j, nrow, ncol, ta, td)
-                    acc += o
-                row_out[t] = acc
-                continue
-            up, mid, dn = src[b, i - 1], src[b, i], src[b, i + 1]
-            rup, rmid, rdn = rate[b, i - 1], rate[b, i], rate[b, i + 1]
-            for j in (0, ncol - 1):
-                dst[b, i, j], o = _apply_border(src, rate, b, i, j, nrow, ncol, ta, td)
+            for j in range(ncol):
+                if edge or j == 0 or j == ncol - 1:
+                    dst[b, i, j], o = _cell(src, rate, share, b, i, j, nrow, ncol, ta, td, True, True)
+                else:
+                    dst[b, i, j], o = _cell(src, rate, share, b, i, j, nrow, ncol, ta, td, False, True)
                 acc += o
-            for j in range(1, ncol - 1):
-                c = mid[j]
-                r = rmid[j]
-                d0, o0 = _pair(c, up[j - 1], r, rup[j - 1], td)
-                d1, o1 = _pair(c, up[j], r, rup[j], ta)
-                d2, o2 = _pair(c, up[j + 1], r, rup[j + 1], td)
-                d3, o3 = _pair(c, mid[j - 1], r, rmid[j - 1], ta)
-                d4, o4 = _pair(c, mid[j + 1], r, rmid[j + 1], ta)
-                d5, o5 = _pair(c, dn[j - 1], r, rdn[j - 1], td)
-                d6, o6 = _pair(c, dn[j], r, rdn[j], ta)
-                d7, o7 = _pair(c, dn[j + 1], r, rdn[j + 1], td)
-                dst[b, i, j] = c + d0 + d1 + d2 + d3 + d4 + d5 + d6 + d7
-                acc += o0 + o1 + o2 + o3 + o4 + o5 + o6 + o7
             row_out[t] = acc
 
 
@@ -258,7 +283,7 @@ class NumbaSlip:
     def __init__(self, h0: np.ndarray, ta: int, td: int):
         self.h0, self.ta, self.td = h0, ta, td
         self.a, self.b = h0.copy(), np.empty_like(h0)
-        self.rate = np.zeros(h0.shape, np.float32)
+        self.rate, self.share = np.zeros(h0.shape, np.float32), np.zeros(h0.shape, np.int32)
         self.row_out = np.zeros(h0.shape[0] * h0.shape[1], np.int64)
         self.log: list[np.ndarray] = []
 
@@ -269,7 +294,8 @@ class NumbaSlip:
     def sweeps(self, n: int):
         for _ in range(n):
             numba_rates(self.a, self.ta, self.td, self.rate)
-            numba_apply(self.a, self.rate, self.ta, self.td, self.b, self.row_out)
+            numba_shares(self.a, self.rate, self.ta, self.td, self.share)
+            numba_apply(self.a, self.rate, self.share, self.ta, self.td, self.b, self.row_out)
             self.log.append(self.row_out.reshape(self.h0.shape[:2]).sum(axis=1))
             self.a, self.b = self.b, self.a
 
@@ -313,42 +339,42 @@ class NumpySlip:
 # ---------------------------------------------------------------------------------------------------------
 @ti.kernel
 def fl_rates(src: ti.template(), wall: ti.template(), win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32,
-             td: ti.i32, rate: ti.template(), stamp: Stamps, since: ti.i32):
+             td: ti.i32, rate: ti.template(), share: ti.template(), stamp: Stamps, since: ti.i32):
     """``slip_rates`` on fields."""
-    slip_k.rates_pass(src, wall, win, wh, ww, ta, td, rate, stamp, since)
+    slip_k.rates_pass(src, wall, win, wh, ww, ta, td, rate, share, stamp, since)
 
 
 @ti.kernel
-def fl_apply(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(), win: ti.template(),
-             wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32, moved: ti.template(), sweep: ti.i32, stamp: Stamps,
-             since: ti.i32, sweep_id: ti.i32):
+def fl_apply(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(),
+             share: ti.template(), win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32,
+             moved: ti.template(), sweep: ti.i32, stamp: Stamps, since: ti.i32, sweep_id: ti.i32):
     """``slip_apply`` on fields."""
-    slip_k.apply_pass(src, dst, wall, rate, win, wh, ww, ta, td, moved, sweep, stamp, since, sweep_id)
+    slip_k.apply_pass(src, dst, wall, rate, share, win, wh, ww, ta, td, moved, sweep, stamp, since, sweep_id)
 
 
 @ti.kernel
 def nd_empty_rates(src: Heights, wall: Mask, win: Windows, wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32,
-                   rate: Rates, stamp: Stamps, since: ti.i32):
+                   rate: Rates, share: Heights, stamp: Stamps, since: ti.i32):
     """The arguments of ``slip_rates`` and no work: the launch cost."""
 
 
 @ti.kernel
-def nd_empty_apply(src: Heights, dst: Heights, wall: Mask, rate: Rates, win: Windows, wh: ti.i32, ww: ti.i32,
-                   ta: ti.i32, td: ti.i32, moved: Counts, sweep: ti.i32, stamp: Stamps, since: ti.i32,
+def nd_empty_apply(src: Heights, dst: Heights, wall: Mask, rate: Rates, share: Heights, win: Windows, wh: ti.i32,
+                   ww: ti.i32, ta: ti.i32, td: ti.i32, moved: Counts, sweep: ti.i32, stamp: Stamps, since: ti.i32,
                    sweep_id: ti.i32):
     pass
 
 
 @ti.kernel
 def fl_empty_rates(src: ti.template(), wall: ti.template(), win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32,
-                   td: ti.i32, rate: ti.template(), stamp: Stamps, since: ti.i32):
+                   td: ti.i32, rate: ti.template(), share: ti.template(), stamp: Stamps, since: ti.i32):
     pass
 
 
 @ti.kernel
 def fl_empty_apply(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(),
-                   win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32, moved: ti.template(),
-                   sweep: ti.i32, stamp: Stamps, since: ti.i32, sweep_id: ti.i32):
+                   share: ti.template(), win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32,
+                   moved: ti.template(), sweep: ti.i32, stamp: Stamps, since: ti.i32, sweep_id: ti.i32):
     pass
 
 
@@ -373,6 +399,7 @@ class TaichiSlip:
         else:
             self.h, self.scratch = ti.ndarray(ti.i32, h0.shape), ti.ndarray(ti.i32, h0.shape)
             self.rate, self.wall = ti.ndarray(ti.f32, h0.shape), ti.ndarray(ti.u8, h0.shape)
+            self.share = ti.ndarray(ti.i32, h0.shape)
             self.counts = ti.ndarray(ti.i64, (h0.shape[0], 32))
             self.window = None
             self.rates, self.apply = (nd_empty_rates, nd_empty_apply) if empty else (slip_k.slip_rates,
@@ -382,8 +409,9 @@ class TaichiSlip:
     def _make_fields(self, shape: tuple[int, int, int]):
         fb = ti.FieldsBuilder()
         self.h, self.scratch, self.rate = ti.field(ti.i32), ti.field(ti.i32), ti.field(ti.f32)
-        self.wall, self.counts, self.window = ti.field(ti.u8), ti.field(ti.i64), ti.field(ti.i32)
-        for f in (self.h, self.scratch, self.rate, self.wall):  # one dense array each (SoA), like ndarrays
+        self.share, self.wall = ti.field(ti.i32), ti.field(ti.u8)
+        self.counts, self.window = ti.field(ti.i64), ti.field(ti.i32)
+        for f in (self.h, self.scratch, self.rate, self.share, self.wall):  # one dense array each (SoA), like ndarrays
             fb.dense(ti.ijk, shape).place(f)
         fb.dense(ti.ij, (shape[0], 32)).place(self.counts)
         fb.dense(ti.ij, (shape[0], 4)).place(self.window)
@@ -416,13 +444,14 @@ class TaichiSlip:
         if self.pair:
             assert n % 2 == 0
             for s in range(0, n, 2):
-                slip_k.slip_pair(self.h, self.scratch, self.wall, self.rate, self.window, wh, ww, ta, td,
+                slip_k.slip_pair(self.h, self.scratch, self.wall, self.rate, self.share, self.window, wh, ww, ta, td,
                                  self.counts, s % 32, self.stamp, ALL_AWAKE, s)
         else:
             for s in range(n):
-                self.rates(self.a, self.wall, self.window, wh, ww, ta, td, self.rate, self.stamp, ALL_AWAKE)
-                self.apply(self.a, self.b, self.wall, self.rate, self.window, wh, ww, ta, td, self.counts, s % 32,
-                           self.stamp, ALL_AWAKE, s)
+                self.rates(self.a, self.wall, self.window, wh, ww, ta, td, self.rate, self.share, self.stamp,
+                           ALL_AWAKE)
+                self.apply(self.a, self.b, self.wall, self.rate, self.share, self.window, wh, ww, ta, td,
+                           self.counts, s % 32, self.stamp, ALL_AWAKE, s)
                 self.a, self.b = self.b, self.a
         ti.sync()
 

@@ -40,10 +40,10 @@ class TaichiBackend:
         self.num_envs = b
         grids = self._grids(storage, (b, nrow, ncol), {"h": ti.i32, "scratch": ti.i32, "target": ti.i32,
                                                        "before": ti.i32, "aux": ti.i32, "rate": ti.f32,
-                                                       "wall": ti.u8})
+                                                       "share": ti.i32, "wall": ti.u8})
         self.h, self.scratch, self.target, self.before, self.aux = (grids[k] for k in
                                                                     ("h", "scratch", "target", "before", "aux"))
-        self.rate, self.wall = grids["rate"], grids["wall"]
+        self.rate, self.share, self.wall = grids["rate"], grids["share"], grids["wall"]
         self.parts = ti.ndarray(ti.f32, (b, n, 6))
         self.quanta = ti.ndarray(ti.i32, (b, n))
         self.state = ti.ndarray(ti.i32, (b, n))
@@ -65,8 +65,8 @@ class TaichiBackend:
         self._blade_now, self._window_now = ti.ndarray(ti.f32, (b, 8)), ti.ndarray(ti.i32, (b, 4))
         """The sub-step's blade rows and windows, written on the device by ``blade.push``."""
         self.full_window = np.tile(np.array([0, nrow, 0, ncol], np.int32), (b, 1))
-        for arr in (self.h, self.scratch, self.target, self.before, self.aux, self.rate, self.parts, self.quanta,
-                    self.state, self.cursor):
+        for arr in (self.h, self.scratch, self.target, self.before, self.aux, self.rate, self.share, self.parts,
+                    self.quanta, self.state, self.cursor):
             arr.fill(0)
         self.wall.from_numpy(np.zeros((b, nrow, ncol), np.uint8))  # fill() would warn of an i32 -> u8 cast
         self.thresholds = config.repose_thresholds()
@@ -180,14 +180,14 @@ class TaichiBackend:
         sweep) visits the whole window first."""
         ta, td = self.thresholds
         for k in range(0, n - 1, 2):
-            self.k.slip_pair(self.h, self.scratch, self.wall, self.rate, window, *extent, ta, td, counts,
-                             k % SETTLE_CHUNK, self._stamp, self._since(fresh and k == 0), self._sweep_id)
+            self.k.slip_pair(self.h, self.scratch, self.wall, self.rate, self.share, window, *extent, ta, td,
+                             counts, k % SETTLE_CHUNK, self._stamp, self._since(fresh and k == 0), self._sweep_id)
             self._sweep_id += 2
         if n % 2:
             since = self._since(fresh and n == 1)
-            self.k.slip_rates(self.h, self.wall, window, *extent, ta, td, self.rate, self._stamp, since)
-            self.k.slip_apply(self.h, self.scratch, self.wall, self.rate, window, *extent, ta, td, counts,
-                              (n - 1) % SETTLE_CHUNK, self._stamp, since, self._sweep_id)
+            self.k.slip_rates(self.h, self.wall, window, *extent, ta, td, self.rate, self.share, self._stamp, since)
+            self.k.slip_apply(self.h, self.scratch, self.wall, self.rate, self.share, window, *extent, ta, td,
+                              counts, (n - 1) % SETTLE_CHUNK, self._stamp, since, self._sweep_id)
             self._sweep_id += 1
             self.k.copy_window(self.scratch, self.h, window, *extent)
 
