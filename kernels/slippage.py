@@ -1,28 +1,31 @@
-"""8-neighbour angle-of-repose slippage, Jacobi style, in three passes over a snapshot; monotone, exact in quanta.
+"""8-neighbour angle-of-repose slippage, Jacobi style, in two passes over a snapshot; monotone, exact in quanta.
 
 The excess of cell a over neighbour n is ``e_an = h_a - h_n - thr`` (thr the stable height difference at the
-neighbour's distance: dx along axes, sqrt(2) dx along diagonals) and its drop ``d_an = h_a - h_n``.
+neighbour's distance: dx along axes, sqrt(2) dx along diagonals) and its drop ``d_an = h_a - h_n``; a's
+receivers are the n with e_an > 0, its donors the n with e_na > 0.
 
-1. Rates: each cell gets ``r_a = (max_n e_an / 2) / sum_n e_an`` over its neighbours with e_an > 0: it offers
-   half of its largest excess, shared in proportion to the excesses (thermal-erosion relaxation), so a tall
-   column falls in a few sweeps. The offer along a pair is ``q_an = floor(e_an * r_a)`` whole quanta.
-2. Shares: each cell c caps what it gives and what it takes to half of its smallest drop along a pair that
-   offers anything: ``cap_out = floor(min d_cn / 2)`` over its receivers (q_cn > 0), ``cap_in =
-   floor(min d_ac / 2)`` over its donors (q_ac > 0), and stores the integer scales ``S = ONE`` where the offers'
-   sum Q is within the cap, else ``floor(cap * ONE / Q)`` (both packed in one int32, ``ONE = 2**SHARE_BITS``).
-3. Apply: the pair moves ``t_an = floor(q_an * min(S_out_a, S_in_n) / ONE)``; each cell gathers its inflows
-   and outflows from that same integer expression, so no atomics are needed, mass is exact, and the result
-   does not depend on the order of cells or threads. Where no cap binds, t_an = q_an (the plain rule).
+1. Rates and shares, from the heights within one cell. A cell's rate is ``r_a = (m_a / 2) / sum_n e_an`` with
+   ``m_a = min(max_n e_an, min_n d_an)`` over its receivers (m shrunk a little, ``_shrunk``): it offers half of
+   its largest excess (thermal-erosion relaxation, so a tall column falls in a few sweeps) but never more than
+   half of its smallest drop, shared in proportion to the excesses; the offer along a pair is ``q_an =
+   floor(e_an * r_a)`` whole quanta. A cell's share is ``S_n = ONE`` where ``U_n = sum_a floor(e_an / 2)`` over
+   its donors is within ``cap_n = floor(min_a d_an / 2)``, else ``floor(cap_n * ONE / U_n)`` (``ONE =
+   2**SHARE_BITS``): as a receiver it takes at most half of its smallest drop to a donor.
+2. Apply: the pair moves ``t_an = floor(q_an * S_n / ONE)``; each cell gathers its inflows and outflows from
+   that same integer expression, so no atomics are needed, mass is exact, and the result does not depend on the
+   order of cells or threads. Where neither cap binds this is the plain rule floor(e_an r_a).
 
-Why it is monotone (no cell passes a cell it traded with): sum_n t_an <= floor(S_out_a sum_n q_an / ONE) <=
-cap_out_a and likewise sum_a t_an <= cap_in_n (floors only lower, min only lowers). If t_an > 0 then q_an > 0,
-so n is among a's receivers and a among n's donors: the outflow of a and the inflow of n are each at most
-d_an / 2. Hence h'_a - h'_n = d_an - out_a - in_n + in_a + out_n >= 0: the donor ends no lower than the
-receiver. (The plain rule breaks this both ways: a pit with 8 donors takes half of each one's excess and
-becomes a spike; a cell with one slightly lower and one much lower neighbour sheds past the first.)
+Why it is monotone (no cell passes a cell it traded with). The donor: with m shrunk, the float products stay
+below their exact values however they round, so ``out_a <= sum_n q_an < m_a / 2 <= d_an / 2`` for each of its
+receivers, and r_a < 1/2, so ``q_an <= floor(e_an / 2)``. The receiver, in integers: ``in_n = sum_a floor(q_an
+S_n / ONE) <= S_n U_n / ONE <= cap_n <= d_an / 2`` for each of its donors. If t_an > 0, n is one of a's
+receivers and a one of n's donors, so out_a + in_n <= d_an and h'_a - h'_n = d_an - out_a - in_n + in_a + out_n
+>= 0: the donor ends no lower than the receiver. (The plain rule, r = half the largest excess over the sum,
+broke this both ways: a one-cell pit took half of each of its 8 donors' excess and became a spike; a cell with a
+slightly lower and a much lower neighbour shed past the first.)
 
 Why a settle terminates: every transfer t > 0 runs from a higher to a lower cell (d > thr >= 0) and the pair does
-not cross, so each changes sum h^2 by t ((h'_n + h_n) - (h'_a + h_a)) < 0: the integer sum h^2 falls with every
+not cross, so it changes sum h^2 by t ((h'_n + h_n) - (h'_a + h_a)) < 0: the integer sum h^2 falls with every
 sweep that moves soil, and no state repeats.
 
 Neighbours are clamped to the active window: no flow crosses its border, which keeps a local step exact when
@@ -56,103 +59,90 @@ def _interior(i, j):
         ti.Vector([True, True, True])
 
 
-SHARE_BITS = 14
-"""Fixed-point bits of the shares: ONE = 2**14 means no scaling; two shares fit in an int32's 16-bit halves."""
+SHARE_BITS = 15
+"""Fixed-point bits of the receivers' shares: S = ONE takes every offer whole. 15 bits, so that floor(q S / ONE)
+splits into int32 products that cannot overflow (``_apply``; int64 products are slower)."""
 ONE = 1 << SHARE_BITS
-LOW = (1 << 16) - 1
-RADIUS = 3
-"""A cell's new height depends on the heights within RADIUS cells: its neighbours' shares read their
-neighbours' rates, which read theirs."""
+SLACK_BITS = 15
+"""The rates' numerator m is shrunk to m - (m >> SLACK_BITS) - 1 (``_shrunk``), in integers so that no float
+reordering can undo it: then no rounding of the float operations (each within 2**-18 relative, approximate
+division included) lifts an offer over its exact bound."""
+RADIUS = 2
+"""A cell's new height depends on the heights within RADIUS cells (its neighbours' rates and shares)."""
 FAR = 2**30
-"""A drop larger than any (the smallest drop of a cell that trades with nobody)."""
-
-
-@ti.func
-def _excess(src: ti.template(), wall: ti.template(), b, hc, wc, ni, nj, thr, inside):
-    """e_an of the centre (height hc, mask wc) over neighbour (ni, nj); 0 where the neighbour is outside the
-    window, either cell is the blade, only one is in the blade's load, or the slope is stable."""
-    open_pair = inside & (wc == wall[b, ni, nj]) & (wc != BLADE)
-    return ti.select(open_pair, ti.max(hc - src[b, ni, nj] - thr, 0), 0)
-
-
-@ti.func
-def _offers(src: ti.template(), wall: ti.template(), rate: ti.template(), b, i, j, ni, nj, thr, inside):
-    """(q out, q in, drop) of cell (i, j) with neighbour (ni, nj): the offers floor(e * r) of each side to the
-    other (at most one is nonzero) and h_c - h_n. The one expression both sides of a pair evaluate."""
-    hc, wc, hn = src[b, i, j], wall[b, i, j], src[b, ni, nj]
-    open_pair = inside & (wc == wall[b, ni, nj]) & (wc != BLADE)
-    d = hc - hn
-    q_out = ti.cast(ti.floor(ti.select(open_pair, ti.max(d - thr, 0), 0) * rate[b, i, j]), ti.i32)
-    q_in = ti.cast(ti.floor(ti.select(open_pair, ti.max(-d - thr, 0), 0) * rate[b, ni, nj]), ti.i32)
-    return q_out, q_in, d
-
-
-@ti.func
-def _rate(src: ti.template(), wall: ti.template(), rate: ti.template(), b, i, j, nb: ti.template(), thr_axis,
-          thr_diag):
-    """r_a of cell (i, j) with neighbours ``nb`` = (rows, cols, row_in, col_in) (``rate`` is not read)."""
-    rows, cols, row_in, col_in = nb
-    hc, wc = src[b, i, j], wall[b, i, j]
-    largest = 0
-    total = 0
-    for di, dj in ti.static(ti.ndrange(3, 3)):
-        if ti.static(di != 1 or dj != 1):
-            thr = thr_diag if ti.static(di != 1 and dj != 1) else thr_axis
-            e = _excess(src, wall, b, hc, wc, rows[di], cols[dj], thr, row_in[di] & col_in[dj])
-            largest = ti.max(largest, e)
-            total += e
-    return ti.select(total > 0, 0.5 * largest / ti.max(total, 1), 0.0)
+"""A drop larger than any (the smallest drop of a cell with no receiver or no donor)."""
 
 
 @ti.func
 def _scale(offered, drop):
-    """The share of ``offered`` quanta that moves at most floor(drop / 2) of them, in ONE-ths."""
-    cap = ti.cast(drop // 2, ti.i64)
-    return ti.select(offered <= cap, ONE, ti.cast((cap << SHARE_BITS) // ti.max(offered, 1), ti.i32))
+    """The share of ``offered`` quanta that moves at most cap = floor(drop / 2) of them, in ONE-ths: ONE, or
+    floor(cap ONE / offered) exactly: a float quotient (integer division does not vectorize; it is within a
+    unit) set right by integer checks either way."""
+    cap = ti.cast(drop // 2, ti.i64) << SHARE_BITS
+    over = ti.cast(ti.max(offered, 1), ti.i64)
+    s = ti.cast(ti.min(ti.floor(ti.cast(cap, ti.f32) / ti.cast(over, ti.f32)), ONE), ti.i64)
+    s += ti.select((s + 1) * over <= cap, 1, 0)
+    s -= ti.select(s * over > cap, 1, 0)
+    return ti.select(offered <= drop // 2, ONE, ti.cast(s, ti.i32))
 
 
 @ti.func
-def _share(src: ti.template(), wall: ti.template(), rate: ti.template(), b, i, j, nb: ti.template(), thr_axis,
-           thr_diag):
-    """S_out | S_in << 16 of cell (i, j) with neighbours ``nb``: the scales of its offers out and in that keep
-    each within half of its smallest drop along a pair that offers."""
+def _shrunk(m):
+    return m - (m >> SLACK_BITS) - 1
+
+
+@ti.func
+def _rate(src: ti.template(), wall: ti.template(), b, i, j, nb: ti.template(), thr_axis, thr_diag):
+    """(r, S) of cell (i, j) with neighbours ``nb`` = (rows, cols, row_in, col_in): its rate as a donor and its
+    share as a receiver. A pair is closed where the neighbour is outside the window, either cell is the blade,
+    or only one is in the blade's load."""
     rows, cols, row_in, col_in = nb
-    offered_out = 0
-    offered_in = 0
+    hc, wc = src[b, i, j], wall[b, i, j]
+    largest = 0
+    total = 0
     drop_out = FAR
+    offered_in = 0
     drop_in = FAR
     for di, dj in ti.static(ti.ndrange(3, 3)):
         if ti.static(di != 1 or dj != 1):
             thr = thr_diag if ti.static(di != 1 and dj != 1) else thr_axis
-            q_out, q_in, d = _offers(src, wall, rate, b, i, j, rows[di], cols[dj], thr, row_in[di] & col_in[dj])
-            offered_out += q_out
-            offered_in += q_in
-            drop_out = ti.select(q_out > 0, ti.min(drop_out, d), drop_out)
-            drop_in = ti.select(q_in > 0, ti.min(drop_in, -d), drop_in)
-    return _scale(offered_out, drop_out) | (_scale(offered_in, drop_in) << 16)
+            ni, nj = rows[di], cols[dj]
+            d = hc - src[b, ni, nj]
+            open_pair = row_in[di] & col_in[dj] & (wc == wall[b, ni, nj]) & (wc != BLADE)
+            e_out = ti.select(open_pair, ti.max(d - thr, 0), 0)
+            e_in = ti.select(open_pair, ti.max(-d - thr, 0), 0)
+            largest = ti.max(largest, e_out)
+            total += e_out
+            drop_out = ti.min(drop_out, ti.select(e_out > 0, d, FAR))
+            offered_in += e_in // 2
+            drop_in = ti.min(drop_in, ti.select(e_in > 0, -d, FAR))
+    r = ti.select(total > 0, 0.5 * _shrunk(ti.min(largest, drop_out)) / ti.max(total, 1), 0.0)
+    return r, _scale(offered_in, drop_in)
 
 
 @ti.func
 def _apply(src: ti.template(), wall: ti.template(), rate: ti.template(), share: ti.template(), b, i, j,
            nb: ti.template(), thr_axis, thr_diag):
     """(new height, quanta out) of cell (i, j) with neighbours ``nb``: both sides of every pair evaluate
-    floor(q * min(S_out of the giver, S_in of the taker) / ONE), so each transfer is counted once on each side."""
+    floor(floor(e r of the giver) S of the taker / ONE), so each transfer is counted once on each side."""
     rows, cols, row_in, col_in = nb
-    s_c = share[b, i, j]
-    out_c, in_c = s_c & LOW, s_c >> 16
+    hc, wc, s_c = src[b, i, j], wall[b, i, j], share[b, i, j]
     delta = 0
     moved = 0
     for di, dj in ti.static(ti.ndrange(3, 3)):
         if ti.static(di != 1 or dj != 1):
             thr = thr_diag if ti.static(di != 1 and dj != 1) else thr_axis
             ni, nj = rows[di], cols[dj]
-            q_out, q_in, _ = _offers(src, wall, rate, b, i, j, ni, nj, thr, row_in[di] & col_in[dj])
-            s_n = share[b, ni, nj]
-            o = ti.cast((ti.cast(q_out, ti.i64) * ti.min(out_c, s_n >> 16)) >> SHARE_BITS, ti.i32)
-            inflow = ti.cast((ti.cast(q_in, ti.i64) * ti.min(s_n & LOW, in_c)) >> SHARE_BITS, ti.i32)
-            delta += inflow - o
-            moved += o
-    return src[b, i, j] + delta, moved
+            d = hc - src[b, ni, nj]
+            open_pair = row_in[di] & col_in[dj] & (wc == wall[b, ni, nj]) & (wc != BLADE)
+            gives = d > 0
+            r = ti.select(gives, rate[b, i, j], rate[b, ni, nj])
+            q = ti.cast(ti.floor(ti.select(open_pair, ti.max(ti.abs(d) - thr, 0), 0) * r), ti.i32)
+            s = ti.select(gives, share[b, ni, nj], s_c)
+            t = (q >> SHARE_BITS) * s + (((q & (ONE - 1)) * s) >> SHARE_BITS)  # floor(q s / ONE), q's bits apart
+            delta += ti.select(gives, -t, t)
+            moved += ti.select(gives, t, 0)
+    return hc + delta, moved
 
 
 BAND_ROWS = 8
@@ -166,13 +156,12 @@ ALL_AWAKE = -(2**31)
 def _awake(stamp: ti.template(), b, band, since):
     """Whether band ``band`` or a neighbouring one changed in a sweep numbered ``since`` or later.
 
-    Why that suffices: a cell's new height depends on the heights within RADIUS = 3 cells of it (its neighbours'
-    shares read their neighbours' rates, which read theirs), so a cell none of whose 3-neighbourhood changed in
-    the last sweep changes no more in this one (its transfers are those of the last sweep, which left it as it
-    was); bands are at least 3 rows high, so the band and its two neighbours hold that neighbourhood. A stored
-    rate (1-neighbourhood) or share (2-neighbourhood) of a row not visited stays valid for the same reason, and a
-    buffer of the ping-pong is not written where it already equals the other. So the visited rows give exactly
-    the full sweep."""
+    Why that suffices: a cell's new height depends on the heights within RADIUS = 2 cells of it (its neighbours'
+    rates and shares depend on theirs), so a cell none of whose 2-neighbourhood changed in the last sweep changes
+    no more in this one (its transfers are those of the last sweep, which left it as it was); bands are at least
+    RADIUS rows high, so the band and its two neighbours hold that neighbourhood. A stored rate or share of a row
+    not visited (1-neighbourhood) stays valid for the same reason, and a buffer of the ping-pong is not written
+    where it already equals the other. So the visited rows give exactly the full sweep."""
     awake = False
     for a in ti.static(range(-1, 2)):
         if 0 <= band + a < stamp.shape[1]:
@@ -185,41 +174,38 @@ assert BAND_ROWS >= RADIUS, "_awake's argument needs bands at least RADIUS rows 
 
 
 @ti.func
-def _cell_pass(src: ti.template(), wall: ti.template(), rate: ti.template(), win: ti.template(), wh, ww, thr_axis,
-               thr_diag, out: ti.template(), stamp: ti.template(), since, cell: ti.template()):
-    """out = cell(...) for every cell of the awake rows (``_awake``) of each env's window. The window's first and
-    last rows and each row's first and last cells take the clamped path; the interior of a row is a loop of its
-    own, free of clamps and flags, which LLVM vectorizes (why activity goes by whole rows)."""
+def _put_rate(src: ti.template(), wall: ti.template(), rate: ti.template(), share: ti.template(), b, i, j,
+              nb: ti.template(), thr_axis, thr_diag):
+    rate[b, i, j], share[b, i, j] = _rate(src, wall, b, i, j, nb, thr_axis, thr_diag)
+
+
+@ti.func
+def rates_pass(src: ti.template(), wall: ti.template(), win: ti.template(), wh, ww, thr_axis, thr_diag,
+               rate: ti.template(), share: ti.template(), stamp: ti.template(), since):
+    """Pass 1: the rate and the share of every cell of the awake rows (``_awake``) of each env's window. The
+    window's first and last rows and each row's first and last cells take the clamped path; the interior of a row
+    is a loop of its own, free of clamps and flags, which LLVM vectorizes (why activity goes by whole rows)."""
     for b, ii in ti.ndrange(src.shape[0], wh):
         i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
         i = i0 + ii
         if i < i1 and _awake(stamp, b, i // BAND_ROWS, since):
             jend = ti.min(j0 + ww, j1)
             if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
-                out[b, i, j0] = cell(src, wall, rate, b, i, j0, _clamped(i, j0, i0, i1, j0, j1), thr_axis, thr_diag)
+                _put_rate(src, wall, rate, share, b, i, j0, _clamped(i, j0, i0, i1, j0, j1), thr_axis, thr_diag)
                 for j in range(j0 + 1, jend - 1):
-                    out[b, i, j] = cell(src, wall, rate, b, i, j, _interior(i, j), thr_axis, thr_diag)
+                    _put_rate(src, wall, rate, share, b, i, j, _interior(i, j), thr_axis, thr_diag)
                 last = jend - 1
-                out[b, i, last] = cell(src, wall, rate, b, i, last, _clamped(i, last, i0, i1, j0, j1), thr_axis,
-                                       thr_diag)
+                _put_rate(src, wall, rate, share, b, i, last, _clamped(i, last, i0, i1, j0, j1), thr_axis, thr_diag)
             else:
                 for j in range(j0, jend):
-                    out[b, i, j] = cell(src, wall, rate, b, i, j, _clamped(i, j, i0, i1, j0, j1), thr_axis, thr_diag)
-
-
-@ti.func
-def rates_pass(src: ti.template(), wall: ti.template(), win: ti.template(), wh, ww, thr_axis, thr_diag,
-               rate: ti.template(), share: ti.template(), stamp: ti.template(), since):
-    """Passes 1 and 2: the rate r_a, then the shares, of every cell of the awake rows of each env's window."""
-    _cell_pass(src, wall, rate, win, wh, ww, thr_axis, thr_diag, rate, stamp, since, _rate)
-    _cell_pass(src, wall, rate, win, wh, ww, thr_axis, thr_diag, share, stamp, since, _share)
+                    _put_rate(src, wall, rate, share, b, i, j, _clamped(i, j, i0, i1, j0, j1), thr_axis, thr_diag)
 
 
 @ti.func
 def apply_pass(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(),
                share: ti.template(), win: ti.template(), wh, ww, thr_axis, thr_diag, moved: ti.template(), sweep,
                stamp: ti.template(), since, sweep_id):
-    """Pass 3: dst = src + inflows - outflows over the awake rows of each env's window; adds the quanta moved to
+    """Pass 2: dst = src + inflows - outflows over the awake rows of each env's window; adds the quanta moved to
     moved[b, sweep] and stamps the bands with a changed cell with ``sweep_id``."""
     for b, ii in ti.ndrange(src.shape[0], wh):
         i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
@@ -277,7 +263,6 @@ def build(storage: str) -> SimpleNamespace:
     @ti.kernel
     def slip_rates(src: g.i32, wall: g.u8, win: Windows, wh: ti.i32, ww: ti.i32, thr_axis: ti.i32,
                    thr_diag: ti.i32, rate: g.f32, share: g.i32, stamp: Stamps, since: ti.i32):
-        """Passes 1 and 2 (rates and shares)."""
         rates_pass(src, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, since)
 
     @ti.kernel

@@ -41,7 +41,7 @@ import time
 import numpy as np
 import taichi as ti
 from agpnet_taichi.kernels import slippage as slip_k
-from agpnet_taichi.kernels.slippage import ALL_AWAKE, BAND_ROWS, FAR, LOW, ONE, SHARE_BITS
+from agpnet_taichi.kernels.slippage import ALL_AWAKE, BAND_ROWS, FAR, ONE, SHARE_BITS, SLACK_BITS
 from agpnet_taichi.kernels.types import BLADE, LOAD, Stamps
 
 try:
@@ -96,7 +96,7 @@ def _closed_pairs(wall: np.ndarray | None) -> dict:
 def _numpy_scale(offered: np.ndarray, drop: np.ndarray) -> np.ndarray:
     """``kernels.slippage._scale``: the share of ``offered`` quanta that moves at most drop // 2, in ONE-ths."""
     cap = (drop // 2).astype(np.int64)
-    return np.where(offered <= cap, ONE, (cap << SHARE_BITS) // np.maximum(offered, 1)).astype(np.int64)
+    return np.where(offered <= cap, ONE, (cap << SHARE_BITS) // np.maximum(offered, 1)).astype(np.int32)
 
 
 def numpy_sweep(h: np.ndarray, ta: int, td: int, wall: np.ndarray | None = None):
@@ -104,40 +104,33 @@ def numpy_sweep(h: np.ndarray, ta: int, td: int, wall: np.ndarray | None = None)
     moved per env. Neighbours outside the site contribute no flow, nor do pairs closed by the mask ``wall``."""
     nrow, ncol = h.shape[1:]
     closed = _closed_pairs(wall)
-    largest = np.zeros(h.shape, np.int32)
-    total = np.zeros(h.shape, np.int32)
-    for di, dj in NEIGHBOURS:
-        a, n = _slices(di, dj, nrow, ncol)
-        e = h[a] - h[n]
-        e -= td if di and dj else ta
-        np.maximum(e, 0, out=e)
-        if closed:
-            e[closed[di, dj]] = 0
-        np.maximum(largest[a], e, out=largest[a])
-        total[a] += e
-    rate = np.float32(0.5) * largest.astype(np.float32)
-    np.divide(rate, total.astype(np.float32), out=rate, where=total > 0)
-    rate[total <= 0] = 0
-    offers = {}  # per direction: the offers floor(e * r) of the cells a to their neighbours n
-    offered, drop = np.zeros((2, *h.shape), np.int64), np.full((2, *h.shape), FAR, np.int64)  # out, in
+    largest, total, offered_in = (np.zeros(h.shape, np.int32) for _ in range(3))
+    drop_out, drop_in = np.full(h.shape, FAR, np.int32), np.full(h.shape, FAR, np.int32)
+    excess = {}
     for di, dj in NEIGHBOURS:
         a, n = _slices(di, dj, nrow, ncol)
         d = h[a] - h[n]
         e = np.maximum(d - (td if di and dj else ta), 0)
         if closed:
             e[closed[di, dj]] = 0
-        q = np.floor(e.astype(np.float32) * rate[a]).astype(np.int32)
-        offers[di, dj] = q
-        offered[0][a] += q
-        offered[1][n] += q
-        np.minimum(drop[0][a], np.where(q > 0, d, FAR), out=drop[0][a])
-        np.minimum(drop[1][n], np.where(q > 0, d, FAR), out=drop[1][n])
-    s_out, s_in = _numpy_scale(offered[0], drop[0]), _numpy_scale(offered[1], drop[1])
+        excess[di, dj] = e  # of the cells a over their neighbours n, and so of n's donors
+        np.maximum(largest[a], e, out=largest[a])
+        total[a] += e
+        np.minimum(drop_out[a], np.where(e > 0, d, FAR), out=drop_out[a])
+        offered_in[n] += e // 2
+        np.minimum(drop_in[n], np.where(e > 0, d, FAR), out=drop_in[n])
+    m = np.minimum(largest, drop_out)
+    m -= (m >> SLACK_BITS) + 1
+    rate = np.float32(0.5) * m.astype(np.float32)
+    np.divide(rate, total.astype(np.float32), out=rate, where=total > 0)
+    rate[total <= 0] = 0
+    share = _numpy_scale(offered_in, drop_in)
     delta = np.zeros(h.shape, np.int32)
     moved = np.zeros(h.shape[0], np.int64)
     for di, dj in NEIGHBOURS:
         a, n = _slices(di, dj, nrow, ncol)
-        t = ((offers[di, dj] * np.minimum(s_out[a], s_in[n])) >> SHARE_BITS).astype(np.int32)
+        q = np.floor(excess[di, dj].astype(np.float32) * rate[a]).astype(np.int64)
+        t = ((q * share[n]) >> SHARE_BITS).astype(np.int32)
         delta[a] -= t
         delta[n] += t
         moved += t.sum(axis=(1, 2), dtype=np.int64)
@@ -161,105 +154,66 @@ def numpy_window_sweep(h: np.ndarray, wall: np.ndarray, win: np.ndarray, ta: int
 if numba is not None:
 
     @njit(inline="always")
-    def _ex(c, n, thr):
-        e = c - n - thr
-        return max(0, e)
-
-    @njit(inline="always")
-    def _rate_of(largest, total):
-        if total > 0:
-            return np.float32(0.5) * np.float32(largest) / np.float32(total)
-        return np.float32(0.0)
-
-    @njit(inline="always")
-    def _flow(e, r):
-        return np.int32(math.floor(np.float32(e) * r))
-
-    @njit(inline="always")
-    def _offers(c, n, r, rn, thr):
-        """(q out, q in) of a cell (height c, rate r) with a neighbour (height n, rate rn)."""
-        return _flow(_ex(c, n, thr), r), _flow(_ex(n, c, thr), rn)
-
-    @njit(inline="always")
     def _scale(offered, drop):
         cap = np.int64(drop // 2)
-        return np.int64(ONE) if offered <= cap else (cap << SHARE_BITS) // offered
+        return np.int32(ONE) if offered <= cap else np.int32((cap << SHARE_BITS) // offered)
 
     @njit(inline="always")
-    def _cell(src, rate, share, b, i, j, nrow, ncol, ta, td, border, apply):
-        """``apply`` False: the packed share of cell (i, j); True: (new height, outflow). ``border``: check
-        that each neighbour lies in the site (a literal, so that the interior's calls drop the checks)."""
-        c, r = src[b, i, j], rate[b, i, j]
-        offered_out, offered_in, drop_out, drop_in = 0, 0, FAR, FAR
-        delta, out = 0, 0
-        s_c = share[b, i, j] if apply else 0
+    def _rate_cell(src, b, i, j, nrow, ncol, ta, td, border):
+        """(rate, share) of cell (i, j). ``border``: check that each neighbour lies in the site (a literal, so
+        that the interior's calls drop the checks)."""
+        c = src[b, i, j]
+        largest, total, drop_out, offered_in, drop_in = 0, 0, FAR, 0, FAR
         for di in range(-1, 2):
             for dj in range(-1, 2):
                 ni, nj = i + di, j + dj
                 if (di != 0 or dj != 0) and (not border or (0 <= ni < nrow and 0 <= nj < ncol)):
-                    n = src[b, ni, nj]
-                    q_out, q_in = _offers(c, n, r, rate[b, ni, nj], td if (di != 0 and dj != 0) else ta)
-                    if apply:
-                        s_n = share[b, ni, nj]
-                        o = (np.int64(q_out) * min(s_c & LOW, s_n >> 16)) >> SHARE_BITS
-                        delta += ((np.int64(q_in) * min(s_n & LOW, s_c >> 16)) >> SHARE_BITS) - o
-                        out += o
-                    else:
-                        offered_out += q_out
-                        offered_in += q_in
-                        if q_out > 0:
-                            drop_out = min(drop_out, c - n)
-                        if q_in > 0:
-                            drop_in = min(drop_in, n - c)
-        if apply:
-            return c + delta, out
-        return _scale(offered_out, drop_out) | (_scale(offered_in, drop_in) << 16), 0
+                    thr = td if (di != 0 and dj != 0) else ta
+                    d = c - src[b, ni, nj]
+                    e_out, e_in = max(d - thr, 0), max(-d - thr, 0)
+                    largest = max(largest, e_out)
+                    total += e_out
+                    if e_out > 0:
+                        drop_out = min(drop_out, d)
+                    offered_in += e_in // 2
+                    if e_in > 0:
+                        drop_in = min(drop_in, -d)
+        m = min(largest, drop_out)
+        m -= (m >> SLACK_BITS) + 1
+        r = np.float32(0.5) * np.float32(m) / np.float32(total) if total > 0 else np.float32(0.0)
+        return r, _scale(offered_in, drop_in)
 
     @njit(inline="always")
-    def _rate_border(src, b, i, j, nrow, ncol, ta, td):
+    def _apply_cell(src, rate, share, b, i, j, nrow, ncol, ta, td, border):
+        """(new height, outflow) of cell (i, j)."""
         c = src[b, i, j]
-        largest = 0
-        total = 0
+        delta, out = 0, 0
         for di in range(-1, 2):
             for dj in range(-1, 2):
                 ni, nj = i + di, j + dj
-                if (di != 0 or dj != 0) and 0 <= ni < nrow and 0 <= nj < ncol:
-                    e = _ex(c, src[b, ni, nj], td if (di != 0 and dj != 0) else ta)
-                    largest = max(largest, e)
-                    total += e
-        return _rate_of(largest, total)
+                if (di != 0 or dj != 0) and (not border or (0 <= ni < nrow and 0 <= nj < ncol)):
+                    d = c - src[b, ni, nj]
+                    e = max(abs(d) - (td if (di != 0 and dj != 0) else ta), 0)
+                    if d > 0:
+                        o = (np.int64(math.floor(np.float32(e) * rate[b, i, j])) * share[b, ni, nj]) >> SHARE_BITS
+                        delta -= o
+                        out += o
+                    else:
+                        q = np.int64(math.floor(np.float32(e) * rate[b, ni, nj]))
+                        delta += (q * share[b, i, j]) >> SHARE_BITS
+        return c + delta, out
 
     @njit(parallel=True)
-    def numba_rates(src, ta, td, rate):
-        nb, nrow, ncol = src.shape
-        for t in prange(nb * nrow):
-            b, i = t // nrow, t % nrow
-            if i == 0 or i == nrow - 1:
-                for j in range(ncol):
-                    rate[b, i, j] = _rate_border(src, b, i, j, nrow, ncol, ta, td)
-                continue
-            up, mid, dn = src[b, i - 1], src[b, i], src[b, i + 1]
-            rate[b, i, 0] = _rate_border(src, b, i, 0, nrow, ncol, ta, td)
-            for j in range(1, ncol - 1):
-                c = mid[j]
-                e0, e1, e2 = _ex(c, up[j - 1], td), _ex(c, up[j], ta), _ex(c, up[j + 1], td)
-                e3, e4 = _ex(c, mid[j - 1], ta), _ex(c, mid[j + 1], ta)
-                e5, e6, e7 = _ex(c, dn[j - 1], td), _ex(c, dn[j], ta), _ex(c, dn[j + 1], td)
-                largest = max(max(max(e0, e1), max(e2, e3)), max(max(e4, e5), max(e6, e7)))
-                rate[b, i, j] = _rate_of(largest, e0 + e1 + e2 + e3 + e4 + e5 + e6 + e7)
-            rate[b, i, ncol - 1] = _rate_border(src, b, i, ncol - 1, nrow, ncol, ta, td)
-
-    @njit(parallel=True)
-    def numba_shares(src, rate, ta, td, share):
+    def numba_rates(src, ta, td, rate, share):
         nb, nrow, ncol = src.shape
         for t in prange(nb * nrow):
             b, i = t // nrow, t % nrow
             edge = i == 0 or i == nrow - 1
             for j in range(ncol):
                 if edge or j == 0 or j == ncol - 1:
-                    share[b, i, j] = _cell(src, rate, share, b, i, j, nrow, ncol, ta, td, True, False)[0]
+                    rate[b, i, j], share[b, i, j] = _rate_cell(src, b, i, j, nrow, ncol, ta, td, True)
                 else:
-                    share[b, i, j] = _cell(src, rate, share, b, i, j, nrow, ncol, ta, td, False, False)[0]
+                    rate[b, i, j], share[b, i, j] = _rate_cell(src, b, i, j, nrow, ncol, ta, td, False)
 
     @njit(parallel=True)
     def numba_apply(src, rate, share, ta, td, dst, row_out):
@@ -270,9 +224,9 @@ if numba is not None:
             acc = 0
             for j in range(ncol):
                 if edge or j == 0 or j == ncol - 1:
-                    dst[b, i, j], o = _cell(src, rate, share, b, i, j, nrow, ncol, ta, td, True, True)
+                    dst[b, i, j], o = _apply_cell(src, rate, share, b, i, j, nrow, ncol, ta, td, True)
                 else:
-                    dst[b, i, j], o = _cell(src, rate, share, b, i, j, nrow, ncol, ta, td, False, True)
+                    dst[b, i, j], o = _apply_cell(src, rate, share, b, i, j, nrow, ncol, ta, td, False)
                 acc += o
             row_out[t] = acc
 
@@ -293,8 +247,7 @@ class NumbaSlip:
 
     def sweeps(self, n: int):
         for _ in range(n):
-            numba_rates(self.a, self.ta, self.td, self.rate)
-            numba_shares(self.a, self.rate, self.ta, self.td, self.share)
+            numba_rates(self.a, self.ta, self.td, self.rate, self.share)
             numba_apply(self.a, self.rate, self.share, self.ta, self.td, self.b, self.row_out)
             self.log.append(self.row_out.reshape(self.h0.shape[:2]).sum(axis=1))
             self.a, self.b = self.b, self.a

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from agpnet_taichi import SimConfig, SoilSim
-from agpnet_taichi.kernels.slippage import LOW, SHARE_BITS
+from agpnet_taichi.kernels.slippage import SHARE_BITS
 from agpnet_taichi.kernels.types import BLADE, LOAD
 
 CFG = SimConfig.small_dozer(shape=(40, 56))
@@ -36,7 +36,7 @@ def _sweep(sim: SoilSim, wall: np.ndarray, window: np.ndarray) -> tuple[np.ndarr
         open_pair = inside & ip[nbr] & (wall == wp[nbr]) & (wall != BLADE)
         e = np.where(open_pair, np.maximum(before - hp[nbr] - (td if di and dj else ta), 0), 0)
         q = np.floor(e.astype(np.float32) * rate).astype(np.int64)
-        flows[di, dj] = (q * np.minimum(share & LOW, sp[nbr] >> 16)) >> SHARE_BITS
+        flows[di, dj] = (q * sp[nbr]) >> SHARE_BITS
     return before, after, flows
 
 
