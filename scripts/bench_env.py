@@ -9,8 +9,8 @@ once on the baseline commit, one after the other (never two at once), so that bo
 baseline is checked out with ``git worktree`` into a temporary folder and installed there with ``pip install
 --no-deps --target`` (this checkout's dependencies serve both); it is removed at the end.
 
-Actions: ``valid`` pushes 2 m straight ahead and comes back 0.5 m to the side (every pixel inside the site, a
-working pattern); ``random`` draws both pixels uniformly from the view, so most actions fail at once and
+Actions: ``valid`` pushes 2 m straight ahead and comes back 0.5 m to the side, towards the middle of the site
+(every pixel inside the site and no action fails: the measurement asserts it; a working pattern); ``random`` draws both pixels uniformly from the view, so most actions fail at once and
 episodes end early: a reset-heavy load, as under a young policy. Episodes follow the default EnvConfig
 (``max_actions`` 40) with SAME_STEP autoreset, so resets are part of the figures. Per configuration it prints
 actions/s (B x steps / s over the timed steps, after one untimed step that compiles the kernels), the warm
@@ -21,6 +21,7 @@ baseline's are counted the same way). The load average is printed before every m
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import shutil
@@ -37,41 +38,27 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # ---- one measurement (in a child process) --------------------------------------------------------------------
 def working_actions(core) -> np.ndarray:
-    """Per env: p 2 m ahead, s 0.5 m to the left of where the machine stands."""
+    """Per env: p 2 m ahead, s back at the episode's starting x, 0.5 m to the side towards the site's middle line,
+    so that the machine zig-zags across the piles and stays in the site (no action fails, and the view's pixel
+    rounding does not accumulate)."""
     from agpnet_taichi.observation import world_to_pixel
 
     pose = core.believed_pose()
     f = np.column_stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])])
-    left = np.column_stack([-f[:, 1], f[:, 0]])
-    targets = np.stack([pose[:, :2] + 2.0 * f, pose[:, :2] + 0.5 * left], axis=1)
+    start_x = np.array([sc.pose[0] for sc in core.scenarios])
+    side = np.where(pose[:, 1] < core.config.sim.extent[1] / 2, 0.5, -0.5)
+    targets = np.stack([pose[:, :2] + 2.0 * f, np.column_stack([start_x, pose[:, 1] + side])], axis=1)
     px = world_to_pixel(pose, targets, core.config.observation, core.config.sim.cell_size)
     return np.where(px < 0, 0, px)
 
 
 def _launch_counter():
-    """``count_launches`` where the checkout has it, else the same count made here (an older commit)."""
-    try:
-        from agpnet_taichi.kernels.runtime import count_launches
-        return count_launches
-    except ImportError:
-        import contextlib
-
-        from taichi.lang.kernel_impl import Kernel
-
-        @contextlib.contextmanager
-        def count_launches():
-            counter, launch = [0], Kernel.launch_kernel
-
-            def counted(self, *args, **kwargs):
-                counter[0] += 1
-                return launch(self, *args, **kwargs)
-
-            Kernel.launch_kernel = counted
-            try:
-                yield counter
-            finally:
-                Kernel.launch_kernel = launch
-        return count_launches
+    """This checkout's ``kernels.runtime.count_launches``, loaded from its file, so that a baseline commit's
+    launches are counted the same way (the module needs only taichi)."""
+    spec = importlib.util.spec_from_file_location("_bench_runtime", ROOT / "kernels" / "runtime.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.count_launches
 
 
 def measure(spec: dict) -> dict:
@@ -101,10 +88,12 @@ def measure(spec: dict) -> dict:
     count_launches = _launch_counter()
     with count_launches() as launches:
         venv.step(actions())
-    t0 = time.perf_counter()
+    t0, failed = time.perf_counter(), 0
     for _ in range(steps):
-        venv.step(actions())
+        failed += int(np.sum(venv.step(actions())[4]["failed"]))
     rate = steps * b / (time.perf_counter() - t0)
+    if spec["actions"] == "valid" and failed:
+        raise RuntimeError(f"{failed} valid actions failed")
     return {"code": str(Path(agpnet_taichi.__file__).parent), "actions_per_s": rate, "reset_s": reset_s,
             "launches_per_step": launches[0]}
 
