@@ -145,9 +145,10 @@ def _apply(src: ti.template(), wall: ti.template(), rate: ti.template(), share: 
     return hc + delta, moved
 
 
-BAND_ROWS = 8
+BAND_ROWS = 2
 """Activity bands: a sweep visits only the rows of the window with a change within a band of them in the previous
-sweep."""
+sweep. The smallest height that covers RADIUS: on an Init reset's settle, 43 % of the rows are awake on average
+against 71 % with bands of 8 (the band check is three reads per row)."""
 ALL_AWAKE = -(2**31)
 """``since`` for the first sweep of a sequence: every row of the window is visited."""
 
