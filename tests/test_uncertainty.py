@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from agpnet_taichi.env import EnvConfig, GradingEnv
-from agpnet_taichi.uncertainty import HeightNoise, PoseNoise
+from agpnet_taichi.env import EnvConfig, GradingEnv, GradingVectorEnv
+from agpnet_taichi.uncertainty import HeightNoise, PoseNoise, VectorHeightNoise, VectorPoseNoise
 
 
 def env():
@@ -53,3 +53,31 @@ def test_bad_parameters():
         PoseNoise(env(), sigma_xy=-1.0)
     with pytest.raises(ValueError, match="hole_rate"):
         HeightNoise(env(), hole_rate=1.5)
+    with pytest.raises(ValueError, match=r"hole_rate must be in \[0, 1\)"):
+        VectorHeightNoise(GradingVectorEnv(2, "init", backend="light"), hole_rate=1.0)
+    with pytest.raises(ValueError, match="sigma_yaw_deg"):
+        VectorPoseNoise(GradingVectorEnv(2, "init", backend="light"), sigma_yaw_deg=float("nan"))
+    with pytest.raises(ValueError, match="GradingVectorEnv"):
+        VectorPoseNoise(GradingEnv("init", backend="light"))
+
+
+@pytest.mark.parametrize("wrap, vector_wrap", [
+    (lambda e: PoseNoise(e, sigma_xy=0.2, sigma_yaw_deg=4.0), lambda v: VectorPoseNoise(v, 0.2, 4.0)),
+    (lambda e: HeightNoise(e, sigma=0.02, hole_rate=0.1), lambda v: VectorHeightNoise(v, 0.02, 0.1)),
+])
+def test_vector_wrappers_equal_single_ones_env_by_env(wrap, vector_wrap):
+    """Env i of a wrapped vector env reset with seed S sees, and gets, what the wrapped single env reset with seed
+    S + i does: the same noise from a generator of its own."""
+    config, seed, b = EnvConfig(max_actions=10), 4, 3
+    venv = vector_wrap(GradingVectorEnv(b, "init", config, backend="light"))
+    singles = [wrap(GradingEnv("init", config, backend="light")) for _ in range(b)]
+    obs, _ = venv.reset(seed=seed)
+    for i, e in enumerate(singles):
+        assert np.array_equal(obs[i], e.reset(seed=seed + i)[0])
+    rows, cols = config.observation.pixel_grid
+    action = np.array([(rows // 2 - 3) * cols + cols // 2, (rows // 2) * cols + cols // 2])  # ahead, then back
+    for _ in range(3):
+        obs, rewards, terminated, truncated, _ = venv.step(np.tile(action, (b, 1)))
+        for i, e in enumerate(singles):
+            o, r, te, tr, _ = e.step(action)
+            assert np.array_equal(obs[i], o) and r == rewards[i] and te == terminated[i] and tr == truncated[i]
