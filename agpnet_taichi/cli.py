@@ -48,6 +48,21 @@ def _config(args):
     return config if args.max_actions is None else dataclasses.replace(config, max_actions=args.max_actions)
 
 
+def _noise(args, default=None):
+    """The ``NoiseConfig`` of ``--pose-noise`` and ``--height-noise`` (each level already checked by
+    ``_noise_level``; here the hole rate's range), or ``default`` where neither was given (None: no noise); a bad
+    value stops with the parser's error, naming the flag, before anything runs."""
+    from .uncertainty import NO_NOISE, NoiseConfig
+
+    pose, height = getattr(args, "pose_noise", None), getattr(args, "height_noise", None)
+    if pose is None and height is None:
+        return NO_NOISE if default is None else default
+    try:
+        return NoiseConfig(*(pose or (0.0, 0.0)), *(height or (0.0, 0.0)))
+    except ValueError as err:
+        args.parser.error(str(err))
+
+
 def _evaluate(args) -> int:
     from .evaluate import evaluate, to_markdown, write_csv, write_json
 
@@ -56,7 +71,7 @@ def _evaluate(args) -> int:
     config = _config(args)
     result = evaluate(args.policy, args.scenario, args.episodes, seed=args.seed, config=config, backend=args.backend,
                       storage=args.storage, arch=args.arch, num_envs=args.num_envs, progress=True,
-                      record_maps=(0,) if args.figures else ())
+                      record_maps=(0,) if args.figures else (), noise=_noise(args))
     print(to_markdown(result))
     if args.json:
         print(f"json: {write_json(result, args.json)}")
@@ -110,7 +125,7 @@ def _collect(args) -> int:
     config = _config(args)
     path = collect_dataset(args.policy, args.scenario, args.episodes, seed=args.seed, config=config,
                            backend=args.backend, storage=args.storage, arch=args.arch, num_envs=args.num_envs,
-                           out=args.out, progress=True, label=args.label)
+                           out=args.out, progress=True, label=args.label, noise=_noise(args))
     data = load_dataset(path, config)
     print(f"dataset: {path}: {data.episodes()} episodes, {len(data)} steps "
           f"({int(data.episode_done.sum())} done, {int(data.episode_failed.sum())} failed, "
@@ -135,7 +150,7 @@ def _train(args) -> int:
                                             "cl_noise", "cl_momentum", "norm", "init")}
     if fields["dataset"] is not None:
         fields["dataset"] = fields["dataset"][0] if len(fields["dataset"]) == 1 else tuple(fields["dataset"])
-    config = TrainConfig(**fields)
+    config = TrainConfig(**fields, noise=_noise(args))
     try:
         prepared = check_config(config, args.resume)
     except ValueError as err:
@@ -150,13 +165,29 @@ def _train(args) -> int:
 def _reproduce(args) -> int:
     from . import reproduce
 
+    if args.reproduce == "noise":
+        options = {f: getattr(args, f) for f in ("backend", "storage", "arch", "seed")}
+        if args.lr is not None:
+            options["lr"] = args.lr
+        try:
+            plan = reproduce.plan_noise(args.out, noise=_noise(args, reproduce.NOISE), levels=args.levels,
+                                        scenarios=args.scenario, episodes=args.episodes, seed_eval=args.seed_eval,
+                                        dagger_episodes=args.dagger_episodes, finetune_steps=args.finetune_steps,
+                                        options=options)
+        except ValueError as err:
+            args.parser.error(str(err))
+        report = reproduce.run_noise(plan, progress=True)
+        print(report.markdown)
+        for path in report.paths:
+            print(f"wrote: {path}")
+        return 0
     options = {f: getattr(args, f) for f in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "backend",
                                              "storage", "arch", "seed", "max_actions", "policy_net", "value_net",
                                              "lambda_sigma", "outside_mask")}
     options["scenario"] = args.scenario_train
     common = dict(scenarios=args.scenario, episodes=args.episodes, seed_eval=args.seed_eval,
                   dataset_episodes=args.dataset_episodes, bc_steps=args.bc_steps, rl_steps=args.rl_steps,
-                  options=options, warm_start=args.warm_start)
+                  options=options, warm_start=args.warm_start, noise=_noise(args))
     try:
         if args.reproduce == "table":
             plan = reproduce.plan_table(args.out, algos=args.algos, dataset=args.dataset, **common)
@@ -238,6 +269,31 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _noise_level(text: str) -> float:
+    """A noise level: a finite number >= 0 (argparse names the flag in its error)."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return value
+
+
+def _noise_flags(parser, what: str, default: str = "none") -> None:
+    """``--pose-noise SIGMA_XY SIGMA_YAW_DEG`` and ``--height-noise SIGMA HOLE_RATE`` (``uncertainty.NoiseConfig``)."""
+    parser.add_argument("--pose-noise", nargs=2, type=_noise_level, metavar=("SIGMA_XY", "SIGMA_YAW_DEG"),
+                        help=f"{what} under localization noise: the believed pose off by Gaussian errors of SIGMA_XY "
+                             f"m (x and y) and SIGMA_YAW_DEG degrees, drawn anew for every observation (the view "
+                             f"and the action's pixels at the believed pose, the legs at the true one; default "
+                             f"{default})")
+    parser.add_argument("--height-noise", nargs=2, type=_noise_level, metavar=("SIGMA", "HOLE_RATE"),
+                        help=f"{what} under depth-camera noise: Gaussian noise of SIGMA m on the observed dH and a "
+                             f"share HOLE_RATE in [0, 1) of its pixels without a reading (default {default})")
+
+
 def _policy(text: str) -> str:
     """A policy name or the path of a checkpoint file (``make_policy`` reads the checkpoint itself)."""
     from .policies import NAMES, is_checkpoint_path
@@ -304,7 +360,8 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--csv", help="write the table as CSV (policy, scenario, metric, mean, std) to this file")
     ev.add_argument("--figures", help="write figures of episode 0 of every policy and scenario into this folder")
     _run_options(ev)
-    ev.set_defaults(run=_evaluate)
+    _noise_flags(ev, "run every episode")
+    ev.set_defaults(run=_evaluate, parser=ev)
     pair = sub.add_parser("paired", help="every policy of one or more evaluate --json files against a baseline, "
                                          "episode by episode: mean difference, its standard error, better / worse "
                                          "episodes and the sign test")
@@ -331,7 +388,8 @@ def main(argv: list[str] | None = None) -> int:
     collect.add_argument("--seed", type=int, default=0)
     collect.add_argument("--out", required=True, help="dataset file (.npz) to write")
     _run_options(collect)
-    collect.set_defaults(run=_collect)
+    _noise_flags(collect, "run the episodes (the dataset holds the noisy observations)")
+    collect.set_defaults(run=_collect, parser=collect)
     tr = sub.add_parser("train", help="train a learner (bc, rl, their hybrids) into a run folder: TensorBoard logs, "
                                       "checkpoints, --resume")
     tr.add_argument("--algo", required=True, help="bc, bc+cl, rl, rl+bc, rl+bc+cl, rl+bc+cl+res, rl+bc+res, rl+cl or "
@@ -379,6 +437,7 @@ def main(argv: list[str] | None = None) -> int:
     tr.add_argument("--stop-after", type=_positive_int, default=None,
                     help="stop (with a checkpoint) once the update counter reaches this; --resume continues")
     _run_options(tr, num_envs=False)
+    _noise_flags(tr, "rl*: train in envs")
     tr.set_defaults(run=_train, parser=tr)
     from .reproduce import BC_STEPS, RL_STEPS, SEED_EVAL, TABLES
 
@@ -427,7 +486,41 @@ def main(argv: list[str] | None = None) -> int:
                        help="start the rl algos with bc from a bc run (--bc-steps on the same data, group norm) "
                             "instead of from scratch (the paper's)")
         _run_options(p, num_envs=False)
+        _noise_flags(p, "collect the expert data, train the rl algos and evaluate")
         p.set_defaults(run=_reproduce, parser=p)
+    from .kernels import STORAGES
+    from .reproduce import DAGGER_EPISODES, FINETUNE_LR, FINETUNE_STEPS, NOISE, NOISE_EPISODES, NOISE_LEVELS
+
+    rep_noise = rep_sub.add_parser(
+        "noise", help="the uncertainty study: SnP, the shipped policy and the shipped policy fine-tuned by DAgger "
+                      "under noise, each evaluated with and without it; writes noise.md/.json/.csv and noise.png "
+                      "(reward against the noise level)")
+    rep_noise.add_argument("--out", required=True, help="folder for the DAgger data, the run, the evaluations and "
+                                                        "the tables")
+    _noise_flags(rep_noise, "the study's noise (level 1); collect the DAgger data and evaluate",
+                 default=f"{NOISE.pose_sigma_xy:g} {NOISE.pose_sigma_yaw_deg:g} and {NOISE.height_sigma:g} "
+                         f"{NOISE.hole_rate:g}; giving one flag sets the other to none")
+    rep_noise.add_argument("--levels", nargs="+", type=_noise_level, default=list(NOISE_LEVELS),
+                           help=f"noise levels of the figure, multiples of the study's noise (default "
+                                f"{' '.join(f'{v:g}' for v in NOISE_LEVELS)}; 0 and 1 are always run)")
+    rep_noise.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=paper,
+                           help="evaluation scenarios (default init continuous edge)")
+    rep_noise.add_argument("--episodes", type=_positive_int, default=NOISE_EPISODES,
+                           help=f"evaluation episodes per policy, scenario and level (default {NOISE_EPISODES})")
+    rep_noise.add_argument("--seed-eval", type=int, default=SEED_EVAL,
+                           help=f"evaluation episode k is reset with this + k (default {SEED_EVAL})")
+    rep_noise.add_argument("--dagger-episodes", type=_positive_int, default=DAGGER_EPISODES,
+                           help=f"episodes per scenario the shipped policy drives under the noise, labelled by SnP "
+                                f"(default {DAGGER_EPISODES})")
+    rep_noise.add_argument("--finetune-steps", type=_positive_int, default=FINETUNE_STEPS,
+                           help=f"bc gradient steps from the shipped net's weights (default {FINETUNE_STEPS})")
+    rep_noise.add_argument("--lr", type=float, default=None,
+                           help=f"the fine-tuning's learning rate (default {FINETUNE_LR:g})")
+    rep_noise.add_argument("--seed", type=int, default=0, help="the fine-tuning's seed (default 0)")
+    rep_noise.add_argument("--backend", choices=BACKENDS, default="taichi", help="soil simulator (default taichi)")
+    rep_noise.add_argument("--storage", choices=STORAGES, default="ndarray", help="height grids (default ndarray)")
+    rep_noise.add_argument("--arch", choices=ARCHS, default="auto")
+    rep_noise.set_defaults(run=_reproduce, parser=rep_noise)
     cmp = sub.add_parser("compare", help="replay a prototype session in the simulator from its first measured height "
                                          "map; print height RMSE, MAE, bias, p95, volume, graded IoU and Chamfer per "
                                          "step and backend, write compare.json and compare.png (Fig. 1)")

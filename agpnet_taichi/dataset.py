@@ -409,17 +409,22 @@ def relabel(episodes: Sequence[Episode], labeller, name: str) -> list[Episode]:
 
 def collect_dataset(policy, scenarios, episodes: int, seed: int = 0, config: EnvConfig | None = None,
                     backend: str = "taichi", storage: str = "ndarray", arch: str = "auto",
-                    num_envs: int | None = None, *, out, progress: bool = False, label=None) -> Path:
+                    num_envs: int | None = None, *, out, progress: bool = False, label=None, noise=None) -> Path:
     """Run ``policy`` for ``episodes`` episodes on each of ``scenarios`` (a name or a list of names) and write
     them to ``out``. Scenario i (in the order given) uses seeds ``seed + 1000 i + k``, k = 0 .. episodes - 1, so
     adding a scenario or more episodes (up to 1000) keeps the others' episodes as they were.
 
     ``label`` (a policy name or checkpoint path for ``policies.make_policy``, or None): record that policy's
     actions on the states ``policy`` visits instead of ``policy``'s own (``relabel``; DAgger with ``policy`` a
-    learner and ``label`` the expert). The file's policy is then ``"POLICY>LABEL"``."""
+    learner and ``label`` the expert). The file's policy is then ``"POLICY>LABEL"``.
+
+    ``noise`` (an ``uncertainty.NoiseConfig``, None: none): the episodes run under it, and the file holds the
+    observations the policy saw, noise included (the labeller, too, acts on them); it is recorded in
+    ``meta["user"]["collect"]["noise"]`` (``dataset_noise``)."""
     from .policies import make_policy
     from .rollout import run_episodes
     from .scenarios import SCENARIOS
+    from .uncertainty import noise_of
 
     names = [scenarios] if isinstance(scenarios, str) else list(scenarios) if isinstance(scenarios, Sequence) else None
     if not names or any(s not in SCENARIOS for s in names) or len(set(names)) != len(names):
@@ -433,18 +438,29 @@ def collect_dataset(policy, scenarios, episodes: int, seed: int = 0, config: Env
         raise ValueError(f"config must be an EnvConfig or None, got {type(config).__name__}")
     if not isinstance(out, (str, os.PathLike)) or Path(out).is_dir():  # known before the episodes run
         raise ValueError(f"out must be a file path (str or os.PathLike, not a folder), got {out!r}")
+    noise = noise_of(noise)
     labeller = None if label is None else make_policy(label, config, seed)  # refused before any episode runs
     collected: list[Episode] = []
     for i, name in enumerate(names):
         collected += run_episodes(policy, name, episodes, seed=seed + 1000 * i, config=config, backend=backend,
-                                  storage=storage, arch=arch, num_envs=num_envs, progress=progress)
+                                  storage=storage, arch=arch, num_envs=num_envs, progress=progress, noise=noise)
     meta = {"collect": {"seed": seed, "episodes_per_scenario": episodes, "backend": backend, "storage": storage,
-                        "arch": arch, "num_envs": num_envs, "seed_rule": "seed + 1000 * scenario index + k"}}
+                        "arch": arch, "num_envs": num_envs, "seed_rule": "seed + 1000 * scenario index + k",
+                        "noise": noise.to_dict()}}
     if labeller is not None:
         actor = collected[0].policy
         collected = relabel(collected, labeller, f"{actor}>{getattr(labeller, 'name', label)}")
         meta["collect"].update({"actor": actor, "label": str(label)})
     return write_dataset(out, collected, config, meta)
+
+
+def dataset_noise(data: Dataset):
+    """The ``uncertainty.NoiseConfig`` the dataset's episodes ran under (``collect_dataset``'s ``noise``); a file
+    without it was collected without noise (written before the setting existed, or not by ``collect_dataset``)."""
+    from .uncertainty import NoiseConfig
+
+    collect = data.user_meta.get("collect") if isinstance(data.user_meta, dict) else None
+    return NoiseConfig.from_dict(collect.get("noise") if isinstance(collect, dict) else None)
 
 
 def concat_datasets(datasets: Sequence[Dataset]) -> Dataset:
@@ -475,4 +491,4 @@ def concat_datasets(datasets: Sequence[Dataset]) -> Dataset:
 
 
 __all__ = ["ARRAYS", "FORMAT", "FORMAT_VERSION", "Dataset", "collect_dataset", "concat_datasets", "config_dict",
-           "config_difference", "load_dataset", "relabel", "write_dataset"]
+           "config_difference", "dataset_noise", "load_dataset", "relabel", "write_dataset"]

@@ -116,17 +116,51 @@ def summarize(episodes: Sequence[Episode]) -> dict[str, dict[str, float]]:
     return _stats(episode_values(episodes))
 
 
+def trained_noise(policy) -> dict | None:
+    """The noise a policy learned under, from its checkpoint: ``{"env": ..., "datasets": [...]}`` (the noise of
+    the env it stepped in, rl; of each dataset it cloned, bc), each a ``NoiseConfig.to_dict()``; None for the
+    rule-based policies. A checkpoint written before noise settings were recorded was trained without noise (no
+    command could add any then)."""
+    from .policies import POLICIES, SHIPPED
+    from .policies.checkpoint import load_checkpoint
+    from .uncertainty import NoiseConfig
+
+    if policy in POLICIES:
+        return None
+    user = load_checkpoint(SHIPPED.get(policy, policy))[1]["user"]
+    noise = user.get("noise", {})
+    return {"env": NoiseConfig.from_dict(noise.get("env")).to_dict(),
+            "datasets": [NoiseConfig.from_dict(d).to_dict() for d in noise.get("datasets", [])]}
+
+
+def noise_meta(noise, trained: dict) -> dict:
+    """The meta keys of an evaluation under ``noise`` of policies trained under ``trained`` ({policy: noise or
+    None}): ``noise`` and ``trained_noise``, written only where some noise is involved (an evaluation without them
+    ran, and its checkpoints were trained, without noise), so that files of clean evaluations stay as before."""
+    from .uncertainty import NoiseConfig, noise_of
+
+    noise = noise_of(noise)
+    involved = noise.active or any(
+        t is not None and any(NoiseConfig.from_dict(d).active for d in [t["env"], *t["datasets"]])
+        for t in trained.values())
+    return {"noise": noise.to_dict(), "trained_noise": trained} if involved else {}
+
+
 def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, backend: str = "taichi",
              storage: str = "ndarray", arch: str = "auto", num_envs: int | None = None, progress: bool = False,
-             record_maps=()) -> Evaluation:
+             record_maps=(), noise=None) -> Evaluation:
     """Run ``episodes`` episodes (seeds ``seed + k``) of every policy in ``policies`` (names from
     ``policies.NAMES``, or checkpoint paths) on every scenario in ``scenarios`` (names from
     ``scenarios.SCENARIOS``) and summarize them. ``record_maps`` (False, True or episode indices) keeps those
     episodes' dH maps in every cell, for the figures. Each (policy, scenario) gets a fresh policy from
-    ``make_policy(name, config, seed)``, so the random policy's draws repeat too."""
+    ``make_policy(name, config, seed)``, so the random policy's draws repeat too. ``noise``: a
+    ``uncertainty.NoiseConfig`` (None: none) every episode runs under, whatever noise a checkpoint was trained
+    under; both are recorded in the meta (``noise_meta``)."""
     from . import __version__
+    from .uncertainty import noise_of
 
     policy_names, scenario_names, episodes, seed, config = check_request(policies, scenarios, episodes, seed, config)
+    noise = noise_of(noise)
     # backend, storage and arch are checked by the first simulator, before any episode runs.
     if num_envs is not None and not (isinstance(num_envs, (int, np.integer)) and not isinstance(num_envs, bool)
                                      and 1 <= num_envs <= 4096):
@@ -141,12 +175,13 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
         for scenario in scenario_names:
             eps = run_episodes(policy, scenario, int(episodes), seed=int(seed), config=config, backend=backend,
                                storage=storage, arch=arch, num_envs=num_envs, record_maps=record_maps,
-                               progress=progress)
+                               progress=progress, noise=noise)
             runs[policy][scenario], values[policy][scenario] = eps, episode_values(eps)
             table[policy][scenario] = _stats(values[policy][scenario])
     meta = {"seed": int(seed), "episodes": int(episodes), "scenarios": scenario_names, "policies": policy_names,
             "backend": backend, "storage": storage, "config": _jsonable(dataclasses.asdict(config)),
-            "version": __version__, "format": FORMAT}
+            "version": __version__, "format": FORMAT,
+            **noise_meta(noise, {p: trained_noise(p) for p in policy_names})}
     return Evaluation(table, meta, runs, values)
 
 
@@ -166,8 +201,16 @@ def to_markdown(evaluation: Evaluation) -> str:
     meta = evaluation.meta
     lines.append("")
     lines.append(f"{meta['episodes']} episodes per cell, seeds {meta['seed']} .. {meta['seed'] + meta['episodes'] - 1}"
-                 f", {meta['backend']} backend; std over the episodes (ddof = 0).")
+                 f", {meta['backend']} backend; std over the episodes (ddof = 0).{noise_note(meta)}")
     return "\n".join(lines)
+
+
+def noise_note(meta: dict) -> str:
+    """The caption's note on the noise (" Under noise: ...") where the evaluation ran under noise, else ""."""
+    from .uncertainty import NoiseConfig
+
+    noise = NoiseConfig.from_dict(meta.get("noise"))
+    return f" Under noise: {noise.describe()}." if noise.active else ""
 
 
 def _check_finite(evaluation: Evaluation) -> None:
@@ -238,7 +281,10 @@ def paired(evaluations: Sequence[Evaluation], baseline: str, metric: str = "rewa
     n; None for one pair), the episodes the policy did better, worse and the same in (``wins``, ``losses``,
     ``ties``, exact comparison), and ``p_sign``, the sign test's two-sided p-value of that split (``sign_test``).
     The evaluations must share backend, storage and ``EnvConfig`` and hold per-episode values; a (scenario,
-    seed) met twice is refused."""
+    seed) met twice is refused. They must also share the noise they ran under (``meta.noise``; none where absent).
+    """
+    from .uncertainty import NoiseConfig
+
     if metric not in METRICS:
         raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
     evaluations = list(evaluations)
@@ -255,6 +301,9 @@ def paired(evaluations: Sequence[Evaluation], baseline: str, metric: str = "rewa
         for key in ("backend", "storage", "config"):
             if ev.meta.get(key) != first.get(key):
                 raise ValueError(f"evaluation {i} must have the {key} of evaluation 0 for its episodes to pair")
+        if NoiseConfig.from_dict(ev.meta.get("noise")) != NoiseConfig.from_dict(first.get("noise")):
+            raise ValueError(f"evaluation {i} must have the noise of evaluation 0 for its episodes to pair (pool "
+                             f"only files evaluated under the same --pose-noise and --height-noise)")
         for policy, per_scenario in ev.values.items():
             if policy == baseline:
                 continue
@@ -312,6 +361,6 @@ def write_csv(evaluation: Evaluation, path) -> Path:
     return atomic_write(path, write)
 
 
-__all__ = ["FORMAT", "METRICS", "READABLE_FORMATS", "Evaluation", "episode_values", "evaluate",
-           "paired", "paired_markdown", "read_json", "sign_test", "summarize", "to_markdown", "write_csv",
-           "write_json"]
+__all__ = ["FORMAT", "METRICS", "READABLE_FORMATS", "Evaluation", "episode_values", "evaluate", "noise_meta",
+           "noise_note", "paired", "paired_markdown", "read_json", "sign_test", "summarize", "to_markdown",
+           "trained_noise", "write_csv", "write_json"]

@@ -1,5 +1,6 @@
 """Episode figures: the paper's Fig. 6 (dH and the dozer's path, stage by stage), before/after snapshots and an
-animation, for ``agpnet evaluate --figures`` and ``agpnet render``.
+animation, for ``agpnet evaluate --figures`` and ``agpnet render``; and ``noise_figure``, the reward against the
+noise level of ``agpnet reproduce noise``.
 
 Everything is drawn on an explicit Agg canvas (a ``Figure`` of its own, no pyplot): it runs headless, changes no
 global backend and leaks no figures. Every file is written atomically (``io.atomic_write``), with its format
@@ -356,3 +357,37 @@ def write_episode_figures(episode: Episode, config: EnvConfig, out_dir: str | os
     return [trajectory_figure(episode, config, out / f"{prefix}_trajectory.png", stages, dpi=dpi),
             snapshot_figure(episode, config, out / f"{prefix}_snapshots.png", dpi=dpi),
             episode_animation(episode, config, out / f"{prefix}.gif", fps, dpi=min(dpi, 80))]  # a light GIF
+
+
+def noise_figure(levels: Sequence[float], curves: dict[str, Sequence[tuple[float, float]]], path, *,
+                 xlabel: str = "noise level (multiple of the study's noise)", ylabel: str = "reward",
+                 title: str | None = None, dpi: float = 100) -> Path:
+    """A line per policy of a metric against the noise level: ``curves[label]`` holds one (mean, standard error)
+    per level of ``levels`` (ascending, >= 0), drawn as the mean with an error bar of one standard error. Written
+    atomically to ``path`` (.png, .pdf or .svg); everything is checked before anything is drawn."""
+    path = _check_suffix(path, FIGURE_SUFFIXES, "noise figure")
+    _check_dpi(dpi)
+    xs = np.asarray(levels, np.float64)
+    if xs.ndim != 1 or not len(xs) or not np.all(np.isfinite(xs)) or xs.min() < 0 or np.any(np.diff(xs) <= 0):
+        raise ValueError(f"levels must be one or more finite ascending numbers >= 0, got {levels!r}")
+    if not isinstance(curves, dict) or not curves:
+        raise ValueError("curves must be a non-empty dict {label: [(mean, se) per level]}")
+    arrays = {}
+    for label, points in curves.items():
+        a = np.asarray(points, np.float64)
+        if a.shape != (len(xs), 2) or not np.all(np.isfinite(a)) or a[:, 1].min() < 0:
+            raise ValueError(f"curves[{label!r}] must hold one finite (mean, se >= 0) per level, shape "
+                             f"({len(xs)}, 2), got {a.shape}")
+        arrays[str(label)] = a
+    fig = _figure((5.2, 3.4), dpi)
+    ax = fig.add_subplot()
+    for label, a in arrays.items():
+        ax.errorbar(xs, a[:, 0], yerr=a[:, 1], marker="o", capsize=3, label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_xticks(xs)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    if title:
+        ax.set_title(title, fontsize="medium")
+    return _save(fig, path, dpi)

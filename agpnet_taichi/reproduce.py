@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import atomic_write
+from .uncertainty import NO_NOISE, NoiseConfig, noise_of
 
 PAPER_SCENARIOS = ("init", "continuous", "edge")
 """The scenarios of the paper's tables, and of the expert dataset collected here."""
@@ -142,7 +143,8 @@ def env_config(max_actions: int | None = None, downsample_log2: int | None = Non
 @dataclass(frozen=True)
 class ExpertData:
     """An expert dataset a run trains on: ``path``, the ``EnvConfig`` it must hold, and whether ``ensure``
-    collects it (``episodes`` SnP episodes per paper scenario, seed ``DATASET_SEED``) when it is absent."""
+    collects it (``episodes`` episodes per paper scenario of ``actor``, labelled by ``label`` where given, seed
+    ``seed``, under ``noise``) when it is absent."""
 
     path: Path
     config: object
@@ -150,6 +152,18 @@ class ExpertData:
     """Episodes per scenario to collect; None: a given file, never collected."""
     own_max_actions: bool = False
     """A given file whose ``max_actions`` the runs replace (``TrainConfig.max_actions`` set): not compared."""
+    actor: str = "snp"
+    """The policy that drives the collected episodes."""
+    label: str | None = None
+    """The policy whose actions are recorded on the actor's states (DAgger), or None: the actor's own."""
+    seed: int = DATASET_SEED
+    noise: NoiseConfig = NO_NOISE
+    """The noise the collected episodes run under."""
+
+    @property
+    def policy(self) -> str:
+        """The dataset's policy name as ``collect_dataset`` writes it."""
+        return self.actor if self.label is None else f"{self.actor}>{self.label}"
 
     def seeds(self) -> dict[str, set[int]]:
         """The reset seeds of the dataset's episodes, per scenario (known before it is collected)."""
@@ -161,7 +175,7 @@ class ExpertData:
             for seed, scenario in zip(data.episode_seed, data.episode_scenario):
                 out.setdefault(data.scenarios[int(scenario)], set()).add(int(seed))
             return out
-        return {s: set(range(DATASET_SEED + 1000 * i, DATASET_SEED + 1000 * i + self.episodes))
+        return {s: set(range(self.seed + 1000 * i, self.seed + 1000 * i + self.episodes))
                 for i, s in enumerate(PAPER_SCENARIOS)}
 
     def check(self) -> None:
@@ -185,21 +199,28 @@ class ExpertData:
             raise ValueError(f"dataset {self.path} ran under another EnvConfig than the runs train and are evaluated "
                              f"on ({diff}); collect it with the same settings (e.g. --max-actions)")
         if self.episodes is not None:
+            from .dataset import dataset_noise
+
             collect = data.user_meta.get("collect", {})
             got = (data.policy, data.scenarios, collect.get("seed"), collect.get("episodes_per_scenario"))
-            want_meta = ("snp", list(PAPER_SCENARIOS), DATASET_SEED, self.episodes)
+            want_meta = (self.policy, list(PAPER_SCENARIOS), self.seed, self.episodes)
             if got != want_meta:
                 raise ValueError(f"dataset {self.path} exists but was collected with (policy, scenarios, seed, "
                                  f"episodes per scenario) = {got}, not {want_meta}; delete it to collect it anew, or "
                                  f"pass the dataset episodes it was collected with")
+            if dataset_noise(data) != self.noise:
+                raise ValueError(f"dataset {self.path} exists but was collected under {dataset_noise(data).describe()}"
+                                 f", not {self.noise.describe()} (--pose-noise, --height-noise); delete it to collect "
+                                 f"it anew, or pass the noise it was collected under")
 
     def ensure(self, backend: str, storage: str, arch: str, progress: bool = False) -> Path:
         """The dataset's path, collecting it first if it is absent (``collect_dataset``, atomic)."""
         if not self.path.is_file():
             from .dataset import collect_dataset
 
-            collect_dataset("snp", list(PAPER_SCENARIOS), self.episodes, seed=DATASET_SEED, config=self.config,
-                            backend=backend, storage=storage, arch=arch, out=self.path, progress=progress)
+            collect_dataset(self.actor, list(PAPER_SCENARIOS), self.episodes, seed=self.seed, config=self.config,
+                            backend=backend, storage=storage, arch=arch, out=self.path, progress=progress,
+                            label=self.label, noise=self.noise)
         return self.path
 
 
@@ -247,6 +268,8 @@ def make_run(name: str, algo: str, folder, env, data: ExpertData | None, bc_step
     from .policies.train import TrainConfig, is_rl, parts
 
     bc = "bc" in parts(algo)
+    if not is_rl(algo):  # bc steps no env: its noise is its dataset's (ExpertData.noise)
+        options = {k: v for k, v in options.items() if k != "noise"}
     config = TrainConfig(algo=algo, out=str(folder), total_steps=rl_steps if is_rl(algo) else bc_steps,
                          dataset=str(data.path) if bc else None, **options)
     pretrain = None
@@ -276,7 +299,7 @@ def check_run(run: Run, probe_out) -> None:
     else on a probe without it), and, where its folder already holds a run, that the stored config is the one
     it would write (refused otherwise, naming the folder and the first differing field)."""
     from .dataset import config_difference
-    from .policies.train import CONFIG_FILE, check_config, full_config
+    from .policies.train import CONFIG_FILE, check_config, full_config, stored_config
 
     config, out = run.config, Path(run.config.out)
     if out.exists() and not out.is_dir():
@@ -294,7 +317,7 @@ def check_run(run: Run, probe_out) -> None:
     if stored.is_file():
         full = full_config(config, run.env_config)
         try:
-            diff = config_difference(json.loads(stored.read_text()), full)
+            diff = config_difference(stored_config(json.loads(stored.read_text())), full)
         except json.JSONDecodeError as err:
             diff = f"{CONFIG_FILE} is not JSON ({err})"
         if diff:
@@ -339,6 +362,8 @@ class Entry:
     name: str
     policy: str
     env_config: object
+    noise: NoiseConfig | None = None
+    """The noise it is evaluated under; None: the evaluation's (``evaluate_policies``' ``noise``)."""
 
 
 def _normal(value):
@@ -347,20 +372,27 @@ def _normal(value):
 
 def evaluate_policies(entries: Sequence[Entry], scenarios: Sequence[str], episodes: int, seed: int,
                       backend: str = "taichi", storage: str = "ndarray", arch: str = "auto", cache_dir=None,
-                      progress: bool = False):
+                      progress: bool = False, noise=None):
     """An ``evaluate.Evaluation`` (no meta) of every entry on every scenario (``episodes`` episodes, seeds ``seed +
     k``): ``table[name][scenario][metric] = {"mean", "std"}`` and, where known, the per-episode ``values``. With
     ``cache_dir``, each (entry, scenario) cell is read from ``cache_dir/NAME_SCENARIO.json`` where that file was
     written for the same weights (the checkpoint's SHA-256) and settings, and written there (atomically)
-    otherwise."""
+    otherwise. ``noise`` (a ``NoiseConfig``; None: none) is the noise of the entries that name none; a noise is
+    part of the cache key only where it is active, so the cells of clean evaluations cached before stay valid."""
     from .dataset import config_dict
     from .evaluate import Evaluation, evaluate, read_json, write_json
-    from .policies import POLICIES
+    from .policies import POLICIES, SHIPPED
 
+    noise = noise_of(noise)
     out, values = {}, {}
     for entry in entries:
+        entry_noise = noise if entry.noise is None else noise_of(entry.noise)
         if entry.policy in POLICIES:
             source = entry.policy
+        elif entry.policy in SHIPPED:  # its observation is checked by make_policy, as evaluate runs it
+            from .policies.checkpoint import load_checkpoint
+
+            source = load_checkpoint(SHIPPED[entry.policy])[1]["sha256"]
         else:
             from .policies.checkpoint import load_checkpoint
 
@@ -369,7 +401,8 @@ def evaluate_policies(entries: Sequence[Entry], scenarios: Sequence[str], episod
         for scenario in scenarios:
             key = _normal({"source": source, "scenario": scenario, "episodes": int(episodes), "seed": int(seed),
                            "backend": backend, "storage": storage, "arch": arch,
-                           "config": config_dict(entry.env_config)})
+                           "config": config_dict(entry.env_config),
+                           **({"noise": entry_noise.to_dict()} if entry_noise.active else {})})
             path = None if cache_dir is None else Path(cache_dir) / f"{folder_name(entry.name)}_{scenario}.json"
             if path is not None and path.is_file():
                 try:
@@ -382,12 +415,14 @@ def evaluate_policies(entries: Sequence[Entry], scenarios: Sequence[str], episod
                         values[entry.name][scenario] = cached.values[entry.name][scenario]
                     continue
             ev = evaluate([entry.policy], [scenario], episodes, seed=seed, config=entry.env_config, backend=backend,
-                          storage=storage, arch=arch, progress=progress)
+                          storage=storage, arch=arch, progress=progress, noise=entry_noise)
             stats, per_episode = ev.table[entry.policy][scenario], ev.values[entry.policy][scenario]
             out[entry.name][scenario], values[entry.name][scenario] = stats, per_episode
             if path is not None:
-                write_json(Evaluation({entry.name: {scenario: stats}},
-                                      {**ev.meta, "policies": [entry.name], "source": entry.policy, "cache": key},
+                meta = {**ev.meta, "policies": [entry.name], "source": entry.policy, "cache": key}
+                if "trained_noise" in meta:  # keyed by the entry's name, as the table is
+                    meta["trained_noise"] = {entry.name: meta["trained_noise"][entry.policy]}
+                write_json(Evaluation({entry.name: {scenario: stats}}, meta,
                                       values={entry.name: {scenario: per_episode}}), path)
     return Evaluation(out, {}, values={name: v for name, v in values.items() if v})
 
@@ -407,15 +442,18 @@ class EvalSettings:
     backend: str
     storage: str
     arch: str
+    noise: NoiseConfig = NO_NOISE
+    """The noise every entry that names none is evaluated under."""
 
     def evaluate(self, entries: Sequence[Entry], cache_dir, progress: bool = False):
         return evaluate_policies(entries, self.scenarios, self.episodes, self.seed_eval, self.backend, self.storage,
-                                 self.arch, cache_dir=cache_dir, progress=progress)
+                                 self.arch, cache_dir=cache_dir, progress=progress, noise=self.noise)
 
     def meta(self) -> dict:
-        """The settings under the keys of ``evaluate``'s meta."""
+        """The settings under the keys of ``evaluate``'s meta (``noise`` only where there is some)."""
         return {"seed": self.seed_eval, "episodes": self.episodes, "scenarios": list(self.scenarios),
-                "backend": self.backend, "storage": self.storage}
+                "backend": self.backend, "storage": self.storage,
+                **({"noise": self.noise.to_dict()} if self.noise.active else {})}
 
 
 @dataclass
@@ -462,18 +500,31 @@ def _check_common(out, scenarios, episodes, seed_eval, dataset_episodes, bc_step
     return out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options
 
 
+def _with_noise(options: dict, noise) -> tuple[dict, NoiseConfig]:
+    """``options`` with the rl runs' noise, and the noise checked: the one noise of a reproduce command (its runs',
+    its collected expert data's and its evaluation's) comes as ``noise``, not among the options."""
+    noise = noise_of(noise)
+    if "noise" in options:
+        raise ValueError("options must not hold noise: pass it as noise= (the runs', the expert data's and the "
+                         "evaluation's at once)")
+    return ({**options, "noise": noise} if noise.active else options), noise
+
+
 def plan_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, seed_eval: int = SEED_EVAL,
                dataset=None, dataset_episodes: int = 150, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
-               options: dict | None = None, warm_start: bool = False) -> TablePlan:
+               options: dict | None = None, warm_start: bool = False, noise=None) -> TablePlan:
     """Check everything ``reproduce_table`` takes, and every run folder already there, before anything is
     written. ``algos``: names from ``ALGOS`` (None: all); ``dataset``: an ``agpnet collect`` file (None:
     ``out/snp_dataset.npz``, collected when absent with ``dataset_episodes`` SnP episodes per paper scenario);
     ``options``: the other TrainConfig fields (backend, storage, arch, seed, num_envs, ...); ``warm_start``:
-    the rl algos with bc start from one bc run (``runs/bc_start``, ``make_run``) instead of from scratch."""
+    the rl algos with bc start from one bc run (``runs/bc_start``, ``make_run``) instead of from scratch.
+    ``noise`` (a ``NoiseConfig``; None: none): the rl runs train under it, the expert data collected here is
+    collected under it (a given ``dataset`` is taken as it is), and every policy is evaluated under it."""
     from .policies.train import ALGOS, parts
 
     out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options = _check_common(
         out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options)
+    options, noise = _with_noise(options, noise)
     warm_start = _check_bool(warm_start, "warm_start")
     algos = [a for a in ALGOS if a in _check_names(list(ALGOS) if algos is None else algos, ALGOS, "algos")]
     if dataset is not None and not isinstance(dataset, (str, Path)):
@@ -483,7 +534,7 @@ def plan_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, s
     if any("bc" in parts(a) for a in algos):
         data = (ExpertData(Path(dataset), env, own_max_actions=options.get("max_actions") is not None)
                 if dataset is not None
-                else ExpertData(out / "snp_dataset.npz", env, dataset_episodes))
+                else ExpertData(out / "snp_dataset.npz", env, dataset_episodes, noise=noise))
         data.check()
         _check_disjoint(data, scenarios, episodes, seed_eval)
     pretrain = out / RUNS_DIR / PRETRAIN_FOLDER if warm_start else None
@@ -492,18 +543,19 @@ def plan_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, s
     probe = out / RUNS_DIR / ".reproduce-check"
     for run in runs:
         check_run(run, probe)
-    return TablePlan(out, runs, data, env, EvalSettings(scenarios, episodes, seed_eval, *_sim_settings(options)),
-                     any(r.pretrain is not None for r in runs))  # whether any run starts warm
+    return TablePlan(out, runs, data, env, EvalSettings(scenarios, episodes, seed_eval, *_sim_settings(options),
+                                                        noise), any(r.pretrain is not None for r in runs))
 
 
-def paper_table(evaluation) -> str:
+def paper_table(evaluation, labels: dict[str, str] | None = None) -> str:
     """Table I in the paper's layout: one column per policy, rows grouped by scenario, each metric (and the
-    done rate) as mean ± std."""
-    from .evaluate import DIGITS, HEADERS, METRICS
+    done rate) as mean ± std. ``labels``: column headers by policy name (default ``algo_label``)."""
+    from .evaluate import DIGITS, HEADERS, METRICS, noise_note
 
     arrows = {"volume": " ↓", "height": " ↓", "time": " ↓", "reward": " ↑", "done_rate": " ↑"}
     names = list(evaluation.table)
-    lines = ["| scenario | metric | " + " | ".join(algo_label(n) for n in names) + " |",
+    labels = labels or {}
+    lines = ["| scenario | metric | " + " | ".join(labels.get(n, algo_label(n)) for n in names) + " |",
              "|---|---|" + "|".join(["---:"] * len(names)) + "|"]
     for scenario in evaluation.meta["scenarios"]:
         for k, metric in enumerate(METRICS):
@@ -515,7 +567,7 @@ def paper_table(evaluation) -> str:
     meta = evaluation.meta
     last = meta["seed"] + meta["episodes"] - 1
     lines += ["", (f"{meta['episodes']} episodes per cell, seeds {meta['seed']} .. {last}, {meta['backend']} "
-                   f"backend; mean ± std over the episodes (ddof = 0).")]
+                   f"backend; mean ± std over the episodes (ddof = 0).{noise_note(meta)}")]
     return "\n".join(lines)
 
 
@@ -551,10 +603,11 @@ def run_table(plan: TablePlan, progress: bool = False) -> Report:
 
 def reproduce_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, seed_eval: int = SEED_EVAL,
                     dataset=None, dataset_episodes: int = 150, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
-                    options: dict | None = None, progress: bool = False, warm_start: bool = False) -> Report:
+                    options: dict | None = None, progress: bool = False, warm_start: bool = False,
+                    noise=None) -> Report:
     """``run_table(plan_table(...))``: the paper's Table I end to end, into the folder ``out``."""
     return run_table(plan_table(out, algos, scenarios, episodes, seed_eval, dataset, dataset_episodes, bc_steps,
-                                rl_steps, options, warm_start), progress)
+                                rl_steps, options, warm_start, noise), progress)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -602,19 +655,21 @@ def _policy_params(env, options: dict, algo: str) -> int:
 def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSAMPLE, networks=NETWORKS,
                    lambdas=LAMBDAS, scenarios=PAPER_SCENARIOS, episodes: int = 20, seed_eval: int = SEED_EVAL,
                    dataset_episodes: int = 50, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
-                   options: dict | None = None, warm_start: bool = False) -> AblationPlan:
+                   options: dict | None = None, warm_start: bool = False, noise=None) -> AblationPlan:
     """Check everything ``reproduce_ablations`` takes before anything is written. ``tables``: names from
     ``TABLES``; ``downsample``, ``networks``, ``lambdas``: the values of each table (the paper's by default);
     the fields a table does not vary come from ``options`` (policy_net, value_net, lambda_sigma) or
     ``EnvConfig()`` (downsample_log2). A down-sampling value the EnvConfig refuses is a cell not run, with the
     reason. Runs whose TrainConfig is the same (the default cell of several tables) are one run. ``warm_start``:
-    an rl algo with bc starts each cell from a bc run of that cell's data and policy net (``make_run``)."""
+    an rl algo with bc starts each cell from a bc run of that cell's data and policy net (``make_run``).
+    ``noise``: as ``plan_table``'s (the runs, the expert data and the evaluation under it)."""
     from .env import EnvConfig
     from .policies.networks import VARIANTS, check_lambda_sigma
     from .policies.train import ALGOS, TrainConfig, parts
 
     out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options = _check_common(
         out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options)
+    options, noise = _with_noise(options, noise)
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
     warm_start = _check_bool(warm_start, "warm_start")
@@ -651,7 +706,8 @@ def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSA
                         _policy_params(env, opts, algo))
         data = None
         if bc:
-            data = datasets.setdefault(n, ExpertData(out / f"snp_dataset_ds{n}.npz", env, dataset_episodes))
+            data = datasets.setdefault(n, ExpertData(out / f"snp_dataset_ds{n}.npz", env, dataset_episodes,
+                                                     noise=noise))
         net, value, lam = (opts.get(f, getattr(TrainConfig, f)) for f in ("policy_net", "value_net", "lambda_sigma"))
         folder = f"{folder_name(algo)}-ds{n}-P{net}-V{value}-lambda{float(lam):g}"
         pretrain = out / RUNS_DIR / f"{PRETRAIN_FOLDER}-ds{n}-P{net}-lambda{float(lam):g}" if warm_start else None
@@ -678,7 +734,7 @@ def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSA
     for run in runs.values():
         check_run(run, probe)
     return AblationPlan(out, algo, cells, list(datasets.values()),
-                        EvalSettings(scenarios, episodes, seed_eval, *_sim_settings(options)),
+                        EvalSettings(scenarios, episodes, seed_eval, *_sim_settings(options), noise),
                         any(r.pretrain is not None for r in runs.values()))
 
 
@@ -693,7 +749,7 @@ def pooled(per_scenario: dict[str, dict[str, float]]) -> dict[str, float]:
 
 
 def _ablation_markdown(report: dict) -> str:
-    from .evaluate import DIGITS
+    from .evaluate import DIGITS, noise_note
 
     titles = {"downsample": "State-space down-sampling", "networks": "Network architectures (P: policy, V: value; "
               "r: ResNet, Y: YOLO-lite)", "gaussian": "Gaussian prior's sigma factor"}
@@ -726,7 +782,7 @@ def _ablation_markdown(report: dict) -> str:
                  f"backend; mean ± std over the episodes (ddof = 0)"
                  + ("; 'all' pools the scenarios' episodes" if len(scenarios) > 1 else "")
                  + ("; every run started from a bc run of its cell's data and policy net (warm start)."
-                    if meta.get("warm_start") else "."))
+                    if meta.get("warm_start") else ".") + noise_note(meta))
     return "\n\n".join(parts) + "\n"
 
 
@@ -773,14 +829,228 @@ def run_ablations(plan: AblationPlan, progress: bool = False) -> Report:
 def reproduce_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSAMPLE, networks=NETWORKS,
                         lambdas=LAMBDAS, scenarios=PAPER_SCENARIOS, episodes: int = 20, seed_eval: int = SEED_EVAL,
                         dataset_episodes: int = 50, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
-                        options: dict | None = None, progress: bool = False, warm_start: bool = False) -> Report:
+                        options: dict | None = None, progress: bool = False, warm_start: bool = False,
+                        noise=None) -> Report:
     """``run_ablations(plan_ablations(...))``: the paper's ablation tables end to end, into the folder ``out``."""
     return run_ablations(plan_ablations(out, algo, tables, downsample, networks, lambdas, scenarios, episodes,
-                                        seed_eval, dataset_episodes, bc_steps, rl_steps, options, warm_start),
+                                        seed_eval, dataset_episodes, bc_steps, rl_steps, options, warm_start, noise),
                          progress)
 
 
-__all__ = ["DOWNSAMPLE", "LAMBDAS", "NETWORKS", "PAPER_SCENARIOS", "TABLES", "Entry", "ExpertData", "Report", "Run",
-           "algo_label", "check_run", "env_config", "evaluate_policies", "make_run", "paper_table", "plan_ablations",
-           "plan_table", "pooled", "reproduce_ablations", "reproduce_table", "run_ablations", "run_table",
-           "train_run"]
+# --------------------------------------------------------------------------------------------------------------
+# The uncertainty study
+
+
+NOISE = NoiseConfig(pose_sigma_xy=0.25, pose_sigma_yaw_deg=5.0, height_sigma=0.03, hole_rate=0.05)
+"""The study's default noise: localization off by 25 cm and 5 degrees (one standard deviation), depth noise of 3 cm
+and 5 % of the pixels without a reading."""
+NOISE_LEVELS = (0.0, 0.5, 1.0, 2.0)
+"""The figure's noise levels, as multiples of the study's noise; 0 and 1 are the table's two conditions."""
+NOISE_EPISODES, DAGGER_EPISODES, FINETUNE_STEPS = 8, 20, 600
+"""Defaults of ``reproduce noise``: evaluation episodes per policy, scenario and level; DAgger episodes per paper
+scenario; fine-tuning gradient steps. Sized so that the whole study runs in about 15 minutes on one CPU core
+(Taichi backend)."""
+FINETUNE_LR = 3e-4
+"""The fine-tuning's learning rate: below bc's default (1e-3), so that it adapts the shipped net rather than
+relearning it."""
+DAGGER_SEED = 30000
+"""The DAgger episodes' seeds: scenario i, episode k has seed 30000 + 1000 i + k, apart from every evaluation and
+training seed the shipped policy saw (below 23000)."""
+NOISE_POLICIES = ("snp", "agpnet", "agpnet_dagger")
+"""The study's policies: SnP, the shipped policy, and the shipped policy fine-tuned by DAgger under the noise."""
+NOISE_LABELS = {"snp": "SnP", "agpnet": "AGPNet (shipped)", "agpnet_dagger": "AGPNet + DAgger under noise"}
+NOISE_RUN, NOISE_START = "agpnet_dagger", "agpnet_start.pt"
+"""The fine-tuning run's folder in ``runs/``, and its starting checkpoint there: the shipped net saved for today's
+``EnvConfig()`` (``policies.shipped_net``: a net depends on the observation alone, while ``TrainConfig.init``
+needs a checkpoint made for the whole config the run trains under)."""
+_NOISE_OPTIONS = ("seed", "backend", "storage", "arch", "lr", "batch_size", "holdout", "checkpoint_every")
+"""The TrainConfig fields the study's options may set (the rest is fixed by the shipped net it starts from)."""
+
+
+def _level_name(policy: str, level: float) -> str:
+    return f"{policy}@{level:g}"
+
+
+@dataclass
+class NoisePlan:
+    """What ``run_noise`` does: checked by ``plan_noise``, nothing written yet."""
+
+    out: Path
+    noise: NoiseConfig
+    levels: list[float]
+    data: ExpertData
+    """The DAgger data: the shipped policy driving under the noise, SnP's actions recorded."""
+    run: Run
+    """The fine-tuning: bc from the shipped net's weights on the DAgger data."""
+    eval: EvalSettings
+
+
+def plan_noise(out, noise: NoiseConfig = NOISE, levels=NOISE_LEVELS, scenarios=PAPER_SCENARIOS,
+               episodes: int = NOISE_EPISODES, seed_eval: int = SEED_EVAL, dagger_episodes: int = DAGGER_EPISODES,
+               finetune_steps: int = FINETUNE_STEPS, options: dict | None = None) -> NoisePlan:
+    """Check everything ``run_noise`` takes before anything is written. ``noise``: the study's noise (some must be
+    active); ``levels``: the multiples of it evaluated for the figure (0 and 1, the table's conditions, are always
+    among them); ``dagger_episodes``: episodes per paper scenario of the shipped policy under ``noise``, labelled by
+    SnP (seeds ``DAGGER_SEED`` + 1000 i + k); ``finetune_steps``: bc gradient steps from the shipped net's weights
+    on them; ``options``: the fine-tuning's ``seed``, ``lr`` (default ``FINETUNE_LR``), ``batch_size``,
+    ``holdout``, ``checkpoint_every`` and the simulator's ``backend``, ``storage``, ``arch``."""
+    from .env import EnvConfig
+    from .policies import SHIPPED, shipped_net
+    from .policies.checkpoint import load_checkpoint
+    from .policies.train import TrainConfig
+    from .scenarios import SCENARIOS
+
+    out = _check_out(out)
+    scenarios = _check_names(scenarios, SCENARIOS, "scenarios")
+    episodes = _check_int(episodes, "episodes", 1)
+    seed_eval = _check_int(seed_eval, "seed_eval", 0, 2**62)
+    dagger_episodes = _check_int(dagger_episodes, "dagger_episodes", 1, 1000)
+    finetune_steps = _check_int(finetune_steps, "finetune_steps", 1)
+    options = _check_options(options)
+    noise = noise_of(noise)
+    if not noise.active:
+        raise ValueError("noise: the study needs some noise (--pose-noise and/or --height-noise), got none")
+    other = sorted(set(options) - set(_NOISE_OPTIONS))
+    if other:
+        raise ValueError(f"options may hold {list(_NOISE_OPTIONS)} for the noise study, got {other} (the fine-tuning "
+                         f"starts from the shipped net, made for EnvConfig(): its network and episode limit are "
+                         f"fixed)")
+    values = list(levels) if isinstance(levels, Sequence) and not isinstance(levels, str) else None
+    if not values or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+                             for v in values):
+        raise ValueError(f"levels must be one or more finite numbers >= 0 (multiples of the noise), got {levels!r}")
+    levels = sorted({float(v) for v in values} | {0.0, 1.0})
+    for level in levels:
+        noise.scaled(level)  # the hole rate is capped below 1: every level is a valid noise
+    env = EnvConfig()
+    shipped_net("agpnet", env)  # refuses a shipped net made for another observation
+    _, shipped = load_checkpoint(SHIPPED["agpnet"])
+    net = shipped["kwargs"]
+    fixed = {"policy_net": net["variant"], "lambda_sigma": float(net["lambda_sigma"]), "norm": net["norm"],
+             "outside_mask": bool(net["outside_mask"]), "lr": FINETUNE_LR}
+    data = ExpertData(out / "dagger_noise.npz", env, dagger_episodes, actor="agpnet", label="snp", seed=DAGGER_SEED,
+                      noise=noise)
+    data.check()
+    _check_disjoint(data, scenarios, episodes, seed_eval)
+    start = out / RUNS_DIR / NOISE_START
+    config = TrainConfig(algo="bc", out=str(out / RUNS_DIR / NOISE_RUN), total_steps=finetune_steps,
+                         dataset=str(data.path), init=str(start), **{**fixed, **options})
+    run = Run(NOISE_RUN, config, env, data)
+    # the start is written by run_noise; until then the net it will hold is the one fixed above
+    check_run(run if start.is_file() else dataclasses.replace(run, config=dataclasses.replace(config, init=None)),
+              out / RUNS_DIR / ".reproduce-check")
+    return NoisePlan(out, noise, levels, data, run, EvalSettings(scenarios, episodes, seed_eval,
+                                                                *_sim_settings(options)))
+
+
+def _sub_evaluation(result, names: dict[str, str], meta: dict):
+    """The cells of ``result`` (an Evaluation) named by the keys of ``names``, renamed to its values."""
+    from .evaluate import Evaluation
+
+    return Evaluation({new: result.table[old] for old, new in names.items()}, meta,
+                      values={new: result.values[old] for old, new in names.items() if old in result.values})
+
+
+def run_noise(plan: NoisePlan, progress: bool = False) -> Report:
+    """Collect the DAgger data (if absent), fine-tune the shipped policy on it (or resume), evaluate SnP, the
+    shipped policy and the fine-tuned one at every noise level, and write ``noise.md`` (Table I's layout, clean
+    and noisy side by side, with the paired comparisons), ``noise.json``, ``noise.csv`` and ``noise.png`` (the
+    reward against the noise level) in ``plan.out``."""
+    from . import __version__
+    from .dataset import config_dict
+    from .evaluate import (FORMAT, Evaluation, paired, paired_markdown, to_markdown, trained_noise, write_csv,
+                           write_json)
+    from .figures import noise_figure
+
+    from .policies import SHIPPED, shipped_net
+    from .policies.checkpoint import save_checkpoint
+
+    ev, noise = plan.eval, plan.noise
+    plan.data.ensure(ev.backend, ev.storage, ev.arch, progress)
+    start = Path(plan.run.config.init)
+    if not start.is_file():
+        save_checkpoint(start, shipped_net("agpnet", plan.run.env_config), {"source": str(SHIPPED["agpnet"])},
+                        config=plan.run.env_config)
+    checkpoint = train_run(plan.run, progress)
+    sources = {"snp": "snp", "agpnet": "agpnet", "agpnet_dagger": str(checkpoint)}
+    entries = [Entry(_level_name(p, level), sources[p], plan.run.env_config, noise.scaled(level))
+               for level in plan.levels for p in NOISE_POLICIES]
+    result = ev.evaluate(entries, plan.out / EVAL_DIR, progress)
+    base = {**ev.meta(), "config": config_dict(plan.run.env_config), "version": __version__, "format": FORMAT}
+    clean = {**base, "policies": list(NOISE_POLICIES)}
+    noisy = {**clean, "noise": noise.to_dict()}
+
+    # Table I's layout: every policy clean and under the noise, side by side
+    columns, labels = {}, {}
+    for p in NOISE_POLICIES:
+        for level, tag in ((0.0, "clean"), (1.0, "noisy")):
+            name = p if level == 0 else f"{p} (noisy)"
+            columns[_level_name(p, level)], labels[name] = name, f"{NOISE_LABELS[p]}, {tag}"
+    table = _sub_evaluation(result, columns, {**base, "policies": list(columns.values())})
+    paper = paper_table(table, labels)
+
+    # Paired: each policy against the shipped one in each condition, and each policy noisy against clean
+    comparisons = {}
+    for level, tag, meta in ((1.0, "noisy", noisy), (0.0, "clean", clean)):
+        sub = _sub_evaluation(result, {_level_name(p, level): p for p in NOISE_POLICIES}, meta)
+        comparisons[f"{tag}: against agpnet"] = paired([sub], "agpnet")
+    effect = {}
+    for p in NOISE_POLICIES:
+        sub = _sub_evaluation(result, {_level_name(p, 0.0): "clean", _level_name(p, 1.0): "noisy"}, clean)
+        effect[p] = paired([sub], "clean")["noisy"]
+    comparisons["noise effect: noisy against clean"] = effect
+
+    # The figure: reward (scenarios pooled) against the level, one standard error as the bar
+    n = ev.episodes * len(ev.scenarios)
+    curves = {}
+    for p in NOISE_POLICIES:
+        points = []
+        for level in plan.levels:
+            stats = pooled({s: result.table[_level_name(p, level)][s]["reward"] for s in ev.scenarios})
+            points.append((stats["mean"], stats["std"] / math.sqrt(n)))
+        curves[NOISE_LABELS[p]] = points
+    figure = noise_figure(plan.levels, curves, plan.out / "noise.png",
+                          xlabel=f"noise level (x {noise.describe()})", ylabel="reward (scenarios pooled)",
+                          title=f"{n} episodes per point ({', '.join(ev.scenarios)}); bars: one standard error")
+
+    trained = {name: trained_noise(source) for name, source in sources.items()}
+    meta = {**base, "policies": list(result.table), "noise": noise.to_dict(), "levels": plan.levels,
+            "entries": {e.name: {"policy": e.policy, "level": level, "noise": e.noise.to_dict()}
+                        for e, level in zip(entries, [lv for lv in plan.levels for _ in NOISE_POLICIES])},
+            "trained_noise": trained, "paired": comparisons, "dataset": str(plan.data.path),
+            "train": dataclasses.asdict(plan.run.config), "checkpoint": str(checkpoint)}
+    evaluation = Evaluation(result.table, meta, values=result.values)
+    sections = [f"# Grading under uncertainty (reproduced)\n\nNoise (level 1): {noise.describe()}; the policies: "
+                f"SnP, the shipped AGPNet policy, and AGPNet fine-tuned by DAgger under the noise (bc from its "
+                f"weights, {plan.run.config.total_steps} steps, on {plan.data.episodes} episodes per scenario that "
+                f"it drove under the noise, labelled with SnP's actions on the same noisy observations).", paper]
+    for title, comparison in comparisons.items():
+        baseline = "clean" if title.startswith("noise effect") else "agpnet"
+        sections.append(f"## Paired, {title}\n\n{paired_markdown(comparison, baseline)}")
+    rows = ["| policy | " + " | ".join(f"level {level:g}" for level in plan.levels) + " |",
+            "|---|" + "|".join(["---:"] * len(plan.levels)) + "|"]
+    for label, points in curves.items():
+        rows.append(f"| {label} | " + " | ".join(f"{m:.2f} ± {se:.2f}" for m, se in points) + " |")
+    sections.append("## Reward against the noise level\n\nMean reward over the scenarios' episodes ± one standard "
+                    f"error; level L multiplies every noise level (hole rate capped below 1). Figure: "
+                    f"`{figure.name}`.\n\n" + "\n".join(rows))
+    sections.append(f"## Long form\n\n{to_markdown(evaluation)}")
+    text = "\n\n".join(sections) + "\n"
+    paths = [write_json(evaluation, plan.out / "noise.json"), write_csv(evaluation, plan.out / "noise.csv"),
+             atomic_write(plan.out / "noise.md", lambda tmp: Path(tmp).write_text(text, encoding="utf-8")), figure]
+    return Report(evaluation, paper, paths)
+
+
+def reproduce_noise(out, noise: NoiseConfig = NOISE, levels=NOISE_LEVELS, scenarios=PAPER_SCENARIOS,
+                    episodes: int = NOISE_EPISODES, seed_eval: int = SEED_EVAL, dagger_episodes: int = DAGGER_EPISODES,
+                    finetune_steps: int = FINETUNE_STEPS, options: dict | None = None,
+                    progress: bool = False) -> Report:
+    """``run_noise(plan_noise(...))``: the uncertainty study end to end, into the folder ``out``."""
+    return run_noise(plan_noise(out, noise, levels, scenarios, episodes, seed_eval, dagger_episodes, finetune_steps,
+                                options), progress)
+
+
+__all__ = ["DOWNSAMPLE", "LAMBDAS", "NETWORKS", "NOISE", "NOISE_LEVELS", "PAPER_SCENARIOS", "TABLES", "Entry",
+           "ExpertData", "NoisePlan", "Report", "Run", "algo_label", "check_run", "env_config", "evaluate_policies",
+           "make_run", "paper_table", "plan_ablations", "plan_noise", "plan_table", "pooled", "reproduce_ablations",
+           "reproduce_noise", "reproduce_table", "run_ablations", "run_noise", "run_table", "train_run"]

@@ -4,7 +4,9 @@
 mode: its B slots take episodes from a queue (episode k is reset with seed + k), a slot whose episode ended is
 reset with the next episode's seed, and a slot with nothing left to run stays frozen until all are done. Env i
 of a batch behaves as a single env with the same seed, so the episodes of a deterministic policy do not depend
-on B.
+on B. Under ``noise`` (an ``uncertainty.NoiseConfig``) the vector env is wrapped by ``NoiseConfig.wrap_vector``:
+the policy acts on, and the episode records, the noisy observations, while the legs run from the true pose;
+episode k's noise is drawn from generators seeded by its reset seed, so it does not depend on B either.
 """
 
 from __future__ import annotations
@@ -106,15 +108,17 @@ class _Recorder:
 
 def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=None, backend: str = "taichi",
                  storage: str = "ndarray", arch: str = "auto", num_envs: int | None = None, record_maps=False,
-                 progress: bool = False) -> list[Episode]:
+                 progress: bool = False, noise=None) -> list[Episode]:
     """Run ``episodes`` episodes of ``policy`` (an object with ``act``, or a name for
     ``policies.make_policy(name, config, seed)``) on ``scenario``; episode k is reset with ``seed + k``. Returns
     them ordered by k. ``num_envs`` slots (default min(episodes, 16); never more than ``episodes``) run on one
     vector env. ``record_maps`` (False, True, or a collection of episode indices) says whose dH maps and target
-    zone are kept. ``progress`` shows a rich progress bar of finished episodes on stderr."""
+    zone are kept. ``progress`` shows a rich progress bar of finished episodes on stderr. ``noise``: a
+    ``uncertainty.NoiseConfig`` (None: none) the episodes run under."""
     from .env import EnvConfig, GradingVectorEnv
     from .policies import NAMES, is_checkpoint_path, make_policy
     from .scenarios import SCENARIOS
+    from .uncertainty import noise_of
 
     config = EnvConfig() if config is None else config
     if not isinstance(config, EnvConfig):
@@ -132,15 +136,16 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
         raise ValueError(f"policy must be one of {NAMES}, the path of a checkpoint file or an object with "
                          f"act(obs), got {policy!r}")
     recorded = _recorded(record_maps, episodes)
+    noise = noise_of(noise)
     if isinstance(policy, str):
         policy = make_policy(policy, config, seed)
     name = str(getattr(policy, "name", type(policy).__name__))
     seed, episodes = int(seed), int(episodes)
 
     b = min(episodes, MAX_DEFAULT_ENVS if num_envs is None else int(num_envs))
-    venv = GradingVectorEnv(b, scenario, config, backend=backend, arch=arch, storage=storage,
-                            autoreset_mode="disabled")
-    core = venv.core
+    venv = noise.wrap_vector(GradingVectorEnv(b, scenario, config, backend=backend, arch=arch, storage=storage,
+                                              autoreset_mode="disabled"))
+    core = venv.unwrapped.core  # poses, soil and scenarios: the true ones, whatever the noise
     slots: list[_Recorder | None] = [None] * b
     results: list[Episode | None] = [None] * episodes
 

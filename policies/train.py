@@ -33,6 +33,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from agpnet_taichi.uncertainty import NoiseConfig
+
 ALGOS = ("bc", "bc+cl", "rl", "rl+bc", "rl+bc+cl", "rl+bc+cl+res", "rl+bc+res", "rl+cl", "rl+res")
 STATE_FORMAT = "agpnet-training-state"
 STATE_VERSION = 1
@@ -117,6 +119,11 @@ class TrainConfig:
     init: str | None = None
     """A policy checkpoint (``checkpoint.save_checkpoint``, e.g. a bc run's) whose weights start the policy: it
     must be a PolicyNet made for the same EnvConfig with the same policy_net, lambda_sigma and norm."""
+    noise: NoiseConfig = NoiseConfig()
+    """rl*: the noise of the env PPO steps in (``--pose-noise``, ``--height-noise``; ``NoiseConfig.wrap_vector``).
+    Refused for bc and bc+cl, which step no env (their observations are the dataset's, collected under whatever
+    noise ``agpnet collect`` was given), and for +res (the residual reward peeks at SnP's action on the bare
+    vector env, which would not see the noise)."""
 
     @property
     def datasets(self) -> tuple[str, ...]:
@@ -170,6 +177,14 @@ def _ppo_config(config: TrainConfig):
                      backend=config.backend, storage=config.storage, arch=config.arch)
 
 
+def stored_config(stored) -> dict:
+    """A ``config.json`` as ``full_config`` writes it today: a run written before the noise setting existed ran
+    without noise (``train.noise`` filled in), so that it still resumes and compares equal."""
+    if isinstance(stored, dict) and isinstance(stored.get("train"), dict) and "noise" not in stored["train"]:
+        stored = {**stored, "train": {**stored["train"], "noise": NoiseConfig().to_dict()}}
+    return stored
+
+
 def full_config(config: TrainConfig, env_config) -> dict:
     """What ``config.json`` holds: the train config, the env config and (rl) the PPO config."""
     from agpnet_taichi.dataset import _jsonable, config_dict
@@ -188,6 +203,8 @@ class Prepared:
     ppo_config: object
     full: dict
     resume_state: dict | None
+    dataset_noise: tuple = ()
+    """The ``NoiseConfig`` each dataset was collected under, in ``config.datasets``' order."""
 
 
 def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
@@ -223,6 +240,16 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
         raise ValueError(f"lr must be None or a finite number > 0, got {config.lr!r}")
     if not (isinstance(config.holdout, (int, float)) and 0 <= config.holdout < 1):
         raise ValueError(f"holdout must be a number in [0, 1), got {config.holdout!r}")
+    if not isinstance(config.noise, NoiseConfig):
+        raise ValueError(f"noise must be an uncertainty.NoiseConfig, got {type(config.noise).__name__}")
+    if config.noise.active and not is_rl(config.algo):
+        raise ValueError(f"{', '.join(config.noise.flags())}: {config.algo} steps no env, it learns from the "
+                         f"dataset's observations; collect the dataset under the noise instead (agpnet collect "
+                         f"{' '.join(config.noise.flags())} ...)")
+    if config.noise.active and "res" in parts(config.algo):
+        raise ValueError(f"{', '.join(config.noise.flags())}: {config.algo} cannot train under noise: the residual "
+                         f"reward peeks at SnP's action on the bare vector env, which the noise wrappers would "
+                         f"not reach; use an algo without +res")
 
     dataset = None
     if config.cl_every is not None and not (_int(config.cl_every) and config.cl_every >= 1):
@@ -260,7 +287,7 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
     if is_rl(config.algo) and config.norm_used == "batch":
         raise ValueError("norm 'batch' cannot train with rl: batch norm gives one action two log-probabilities "
                          "(rollout and update); use 'group'")
-    dataset = None
+    dataset, noises = None, ()
     if "bc" in parts(config.algo):
         if config.dataset is None:
             raise ValueError(f"--dataset is required for algo {config.algo!r} (the expert's dataset, agpnet collect)")
@@ -271,7 +298,11 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
                 raise ValueError(f"dataset {path}: no such file")
         from agpnet_taichi.dataset import concat_datasets, load_dataset
 
-        dataset = concat_datasets([load_dataset(path) for path in config.datasets])
+        from agpnet_taichi.dataset import dataset_noise
+
+        loaded = [load_dataset(path) for path in config.datasets]
+        noises = tuple(dataset_noise(d) for d in loaded)
+        dataset = concat_datasets(loaded)
         if config.outside_mask:
             _check_labels_allowed(dataset, config.datasets)
     elif config.dataset is not None:
@@ -294,7 +325,7 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
             raise ValueError(f"--resume: {out} holds no run to resume ({CONFIG_FILE} and {STATE_FILE} needed)")
         from agpnet_taichi.dataset import config_difference
 
-        stored = json.loads(stored_path.read_text())
+        stored = stored_config(json.loads(stored_path.read_text()))
         diff = config_difference(stored, full)
         if diff:
             raise ValueError(f"--resume: {out} holds a run with another config ({diff}); resume it with the same "
@@ -306,7 +337,7 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
     elif stored_path.exists():
         raise ValueError(f"out {out} already holds a run ({CONFIG_FILE}); pass --resume to continue it, or choose "
                          f"another folder")
-    return Prepared(config, env_config, dataset, ppo_config, full, resume_state)
+    return Prepared(config, env_config, dataset, ppo_config, full, resume_state, noises)
 
 
 def _check_labels_allowed(dataset, paths) -> None:
@@ -387,7 +418,9 @@ class _Run:
 
         cfg, total = self.prep.config, total_updates(self.prep.config)
         meta = {"algo": cfg.algo, "update": update, "total_updates": total, "complete": update >= total,
-                "train": self.prep.full["train"]}
+                "train": self.prep.full["train"],
+                # what the policy learned under (evaluate.trained_noise): the env's noise (rl), the datasets' (bc)
+                "noise": {"env": cfg.noise.to_dict(), "datasets": [n.to_dict() for n in self.prep.dataset_noise]}}
         save_checkpoint(self.out / CHECKPOINT_FILE, self.policy, meta, config=self.prep.env_config)
         if self.value is not None:
             save_checkpoint(self.out / VALUE_FILE, self.value, meta, config=self.prep.env_config)
@@ -504,6 +537,8 @@ def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
             return env
 
         hooks["wrap_env"] = wrap_env
+    elif config.noise.active:  # check_config refuses noise with +res: one wrap_env at a time
+        hooks["wrap_env"] = config.noise.wrap_vector
 
     def log(step: int, metrics: dict) -> None:
         if residual:
@@ -598,4 +633,4 @@ def _train_bc(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
     return {"update": step, "complete": step >= total, "metrics": metrics}
 
 
-__all__ = ["ALGOS", "TrainConfig", "check_config", "full_config", "total_updates", "train"]
+__all__ = ["ALGOS", "TrainConfig", "check_config", "full_config", "stored_config", "total_updates", "train"]
