@@ -23,12 +23,18 @@ FRONT_DEPTH = 1.5
 
 
 @ti.func
-def blade_frame(blade: ti.template(), b, i, j, dx):
-    """(v, u): the cell centre's distance ahead of the cutting edge and to the side of its centre."""
-    px = (j + 0.5) * dx - blade[b, 0]
-    py = (i + 0.5) * dx - blade[b, 1]
-    fx, fy = blade[b, 2], blade[b, 3]
-    return px * fx + py * fy, -px * fy + py * fx
+def edge_of(blade: ti.template(), b):
+    """Env b's cutting edge (cx, cy, fx, fy), read once per env or row: a loop that writes the heights would
+    otherwise read the blade table again for every cell (the compiler cannot tell the two arrays apart)."""
+    return ti.math.vec4(blade[b, 0], blade[b, 1], blade[b, 2], blade[b, 3])
+
+
+@ti.func
+def blade_frame(edge, i, j, dx):
+    """(v, u): the cell centre's distance ahead of the cutting edge ``edge_of`` and to the side of its centre."""
+    px = (j + 0.5) * dx - edge[0]
+    py = (i + 0.5) * dx - edge[1]
+    return px * edge[2] + py * edge[3], -px * edge[3] + py * edge[2]
 
 
 @ti.func
@@ -43,73 +49,100 @@ def edge_floor_pass(h: ti.template(), blade: ti.template(), dx, max_cut_q, floor
 
 
 @ti.func
-def cut_pass(h: ti.template(), target: ti.template(), wall: ti.template(), blade: ti.template(),
-             win: ti.template(), wh, ww, dx, half_width, load_half_width, front_length, floor_q: ti.template()):
-    """Mark the blade (BLADE) and the load it carries (LOAD), and move the soil above the edge in the swept
-    band (-advance, 0] one cell ahead."""
-    nrow, ncol = h.shape[1], h.shape[2]
-    for b, ii, jj in ti.ndrange(h.shape[0], wh, ww):
-        i, j = win[b, 0] + ii, win[b, 2] + jj
-        if blade[b, 7] > 0 and i < win[b, 1] and j < win[b, 3]:
-            v, u = blade_frame(blade, b, i, j, dx)
-            d = blade[b, 4]
-            on_blade = ti.abs(u) <= half_width
-            mark = 0
-            if on_blade and -WALL_DEPTH * dx < v <= 0:
-                mark = BLADE
-            elif ti.abs(u) <= load_half_width and 0 < v <= front_length:
-                mark = LOAD
-            wall[b, i, j] = ti.cast(mark, ti.u8)
-            if on_blade and -d < v <= 0:
-                edge = ti.max(target[b, i, j], floor_q[b])
-                here = h[b, i, j]
-                if here > edge:
-                    fx, fy = blade[b, 2], blade[b, 3]
-                    tx = blade[b, 0] - u * fy + dx * fx
-                    ty = blade[b, 1] + u * fx + dx * fy
-                    ti_ = ti.math.clamp(ti.cast(ti.floor(ty / dx), ti.i32), 0, nrow - 1)
-                    tj = ti.math.clamp(ti.cast(ti.floor(tx / dx), ti.i32), 0, ncol - 1)
-                    tv, tu = blade_frame(blade, b, ti_, tj, dx)
-                    # At the site's border the cell ahead may be clamped into the band: the soil stays.
-                    if not (ti.abs(tu) <= half_width and -d < tv <= 0):
-                        h[b, i, j] = edge
-                        ti.atomic_add(h[b, ti_, tj], here - edge)
+def region_pass(blade: ti.template(), win: ti.template(), region: ti.template(), dx, half_width, load_half_width,
+                front_length):
+    """Each env's blade region (B, 4) [i0, i1, j0, j1): the cells of its window within a cell of the rectangle
+    v in [-WALL_DEPTH dx, max(front_length, FRONT_DEPTH dx)], |u| <= max(load_half_width, half_width + dx / 2),
+    which holds every cell the blade marks, cuts, loads or spills from. The passes that look for those cells visit
+    the region, about half the window (which also holds the slippage's margin), in the window's order."""
+    for b in range(blade.shape[0]):
+        behind, ahead = WALL_DEPTH * dx, ti.max(front_length, FRONT_DEPTH * dx)
+        side = ti.max(load_half_width, half_width + 0.5 * dx)
+        fx, fy = blade[b, 2], blade[b, 3]
+        mx, my = blade[b, 0] + 0.5 * (ahead - behind) * fx, blade[b, 1] + 0.5 * (ahead - behind) * fy
+        ex = 0.5 * (ahead + behind) * ti.abs(fx) + side * ti.abs(fy)
+        ey = 0.5 * (ahead + behind) * ti.abs(fy) + side * ti.abs(fx)
+        i0 = ti.max(win[b, 0], ti.cast(ti.floor((my - ey) / dx), ti.i32) - 1)
+        i1 = ti.min(win[b, 1], ti.cast(ti.floor((my + ey) / dx), ti.i32) + 2)
+        j0 = ti.max(win[b, 2], ti.cast(ti.floor((mx - ex) / dx), ti.i32) - 1)
+        j1 = ti.min(win[b, 3], ti.cast(ti.floor((mx + ex) / dx), ti.i32) + 2)
+        active = blade[b, 7] > 0 and i0 < i1 and j0 < j1
+        region[b, 0], region[b, 1] = i0, ti.select(active, i1, i0)
+        region[b, 2], region[b, 3] = j0, ti.select(active, j1, j0)
 
 
 @ti.func
-def load_and_spill_pass(h: ti.template(), target: ti.template(), blade: ti.template(), win: ti.template(), wh, ww,
+def cut_pass(h: ti.template(), target: ti.template(), wall: ti.template(), blade: ti.template(),
+             region: ti.template(), wh, dx, half_width, load_half_width, front_length, floor_q: ti.template()):
+    """Mark the blade (BLADE) and the load it carries (LOAD), and move the soil above the edge in the swept
+    band (-advance, 0] one cell ahead. The marks are cleared over the same region at the sub-step's end, so the
+    mask is zero elsewhere."""
+    nrow, ncol = h.shape[1], h.shape[2]
+    for b, ii in ti.ndrange(h.shape[0], wh):
+        i = region[b, 0] + ii
+        if i < region[b, 1]:
+            edge, d = edge_of(blade, b), blade[b, 4]
+            for j in range(region[b, 2], region[b, 3]):
+                v, u = blade_frame(edge, i, j, dx)
+                on_blade = ti.abs(u) <= half_width
+                mark = 0
+                if on_blade and -WALL_DEPTH * dx < v <= 0:
+                    mark = BLADE
+                elif ti.abs(u) <= load_half_width and 0 < v <= front_length:
+                    mark = LOAD
+                wall[b, i, j] = ti.cast(mark, ti.u8)
+                if on_blade and -d < v <= 0:
+                    edge_q = ti.max(target[b, i, j], floor_q[b])
+                    here = h[b, i, j]
+                    if here > edge_q:
+                        fx, fy = edge[2], edge[3]
+                        tx = edge[0] - u * fy + dx * fx
+                        ty = edge[1] + u * fx + dx * fy
+                        ti_ = ti.math.clamp(ti.cast(ti.floor(ty / dx), ti.i32), 0, nrow - 1)
+                        tj = ti.math.clamp(ti.cast(ti.floor(tx / dx), ti.i32), 0, ncol - 1)
+                        tv, tu = blade_frame(edge, ti_, tj, dx)
+                        # At the site's border the cell ahead may be clamped into the band: the soil stays.
+                        if not (ti.abs(tu) <= half_width and -d < tv <= 0):
+                            h[b, i, j] = edge_q
+                            ti.atomic_add(h[b, ti_, tj], here - edge_q)
+
+
+@ti.func
+def load_and_spill_pass(h: ti.template(), target: ti.template(), blade: ti.template(), region: ti.template(),
                         dx, q, half_width, load_half_width, blade_q, front_length, floor_q: ti.template(),
                         cell_volume, capacity, empty_speed, loaded_speed, spill_speed, thr_axis,
                         parts: ti.template(), quanta: ti.template(), state: ti.template(), cursor: ti.template(),
                         dt: ti.template(), elapsed: ti.template(), spilled: ti.template()):
-    """Per env, serially: the load ahead of the blade sets the forward speed and the sub-step's duration;
-    soil leaves the load as particles: sideways past the blade's ends, and over the top where the front strip
-    stands above the blade."""
+    """Per env, serially over its blade region (``region_pass``): the load ahead of the blade sets the forward
+    speed and the sub-step's duration; soil leaves the load as particles: sideways past the blade's ends, and over
+    the top where the front strip stands above the blade."""
     for b in range(h.shape[0]):
         dt[b] = 0.0
         if blade[b, 7] > 0:
+            edge = edge_of(blade, b)
+            i0, i1, j0, j1 = region[b, 0], region[b, 1], region[b, 2], region[b, 3]
+            floor = floor_q[b]
             load = ti.i64(0)
-            for ii, jj in ti.ndrange(wh, ww):
-                i, j = win[b, 0] + ii, win[b, 2] + jj
-                if i < win[b, 1] and j < win[b, 3]:
-                    v, u = blade_frame(blade, b, i, j, dx)
+            # Nested loops, not an ndrange: an inner ndrange is one flat loop with a division per cell.
+            for i in range(i0, i1):
+                for j in range(j0, j1):
+                    v, u = blade_frame(edge, i, j, dx)
                     if 0 < v <= front_length and ti.abs(u) <= half_width:
-                        load += ti.max(h[b, i, j] - ti.max(target[b, i, j], floor_q[b]), 0)
+                        load += ti.max(h[b, i, j] - ti.max(target[b, i, j], floor), 0)
             share = ti.min(1.0, load * cell_volume / capacity)
             speed = empty_speed - (empty_speed - loaded_speed) * share
             dt[b] = blade[b, 4] / speed
             elapsed[b] += dt[b]
-            f = ti.math.vec3(blade[b, 2], blade[b, 3], 0.0)
-            lat = ti.math.vec3(-blade[b, 3], blade[b, 2], 0.0)
-            for ii, jj in ti.ndrange(wh, ww):
-                i, j = win[b, 0] + ii, win[b, 2] + jj
-                if i < win[b, 1] and j < win[b, 3]:
-                    v, u = blade_frame(blade, b, i, j, dx)
+            f = ti.math.vec3(edge[2], edge[3], 0.0)
+            lat = ti.math.vec3(-edge[3], edge[2], 0.0)
+            for i in range(i0, i1):
+                for j in range(j0, j1):
+                    v, u = blade_frame(edge, i, j, dx)
                     if 0 < v <= front_length and load_half_width - dx < ti.abs(u) <= load_half_width:
                         # The load's outer cells shed what stands above the ground past the blade's end.
                         side = ti.math.sign(u)
-                        ox = (j + 0.5) * dx - side * dx * blade[b, 3]
-                        oy = (i + 0.5) * dx + side * dx * blade[b, 2]
+                        ox = (j + 0.5) * dx - side * dx * edge[3]
+                        oy = (i + 0.5) * dx + side * dx * edge[2]
                         oi = ti.math.clamp(ti.cast(ti.floor(oy / dx), ti.i32), 0, h.shape[1] - 1)
                         oj = ti.math.clamp(ti.cast(ti.floor(ox / dx), ti.i32), 0, h.shape[2] - 1)
                         shed = (h[b, i, j] - h[b, oi, oj] - thr_axis) // 2
@@ -122,7 +155,7 @@ def load_and_spill_pass(h: ti.template(), target: ti.template(), blade: ti.templ
                                 h[b, i, j] -= shed
                                 spilled[b] += shed
                     if 0 < v <= FRONT_DEPTH * dx and ti.abs(u) <= half_width + 0.5 * dx:
-                        top = ti.max(target[b, i, j], floor_q[b]) + blade_q
+                        top = ti.max(target[b, i, j], floor) + blade_q
                         extra = h[b, i, j] - top
                         if extra > 0:
                             slot = alloc_slot(state, cursor, b)
@@ -151,7 +184,8 @@ def carry_forward_pass(h: ti.template(), wall: ti.template(), blade: ti.template
     pairwise Gauss-Seidel passes) need as many as the line has cells.
 
     Serial per env: lines cross the same cells when the blade is turned, so a fixed order keeps the result
-    deterministic. ``cells``, ``hull_x``, ``hull_y`` are per-env scratch of at least ceil(length / dx) + 1."""
+    deterministic. ``cells``, ``hull_x``, ``hull_y`` are per-env scratch of at least ceil(length / dx) + 1; a
+    cell is stored as i << 16 | j (no integer division per cell; sites are under 2**15 cells a side)."""
     nrow, ncol = h.shape[1], h.shape[2]
     for b in range(h.shape[0]):
         if blade[b, 7] > 0:
@@ -167,8 +201,8 @@ def carry_forward_pass(h: ti.template(), wall: ti.template(), blade: ti.template
                     x, y = cx - u * fy + a * dx * fx, cy + u * fx + a * dx * fy
                     i, j = ti.cast(ti.floor(y / dx), ti.i32), ti.cast(ti.floor(x / dx), ti.i32)
                     if 0 <= i < nrow and 0 <= j < ncol and wall[b, i, j] != BLADE:
-                        if n == 0 or cells[b, n - 1] != i * ncol + j:
-                            cells[b, n] = i * ncol + j
+                        if n == 0 or cells[b, n - 1] != (i << 16 | j):
+                            cells[b, n] = i << 16 | j
                             n += 1
                 if n >= 2:
                     # Lower convex hull of the points (m, P(m - 1) + C(m - 1)), m = 0..n.
@@ -180,10 +214,10 @@ def carry_forward_pass(h: ti.template(), wall: ti.template(), blade: ti.template
                     c_step = ti.i64(0)
                     for m in range(1, n + 1):
                         cell = cells[b, m - 1]
-                        prefix += h[b, cell // ncol, cell % ncol]
+                        prefix += h[b, cell >> 16, cell & 0xFFFF]
                         if m >= 2:
                             prev = cells[b, m - 2]
-                            axis = (prev // ncol == cell // ncol) or (prev % ncol == cell % ncol)
+                            axis = (prev >> 16 == cell >> 16) or (prev & 0xFFFF == cell & 0xFFFF)
                             c_step += thr_axis if axis else thr_diag
                         c_sum += c_step
                         y_m = prefix + c_sum
@@ -194,8 +228,12 @@ def carry_forward_pass(h: ti.template(), wall: ti.template(), blade: ti.template
                         top += 1
                         hull_x[b, top] = m
                         hull_y[b, top] = y_m
-                    # Heights from the hull: Q(m - 1) = floor(R(m)) - C(m - 1).
-                    seg = 0
+                    # Heights from the hull: Q(m - 1) = floor(R(m)) - C(m - 1), R linear on each hull segment
+                    # [x0, x1]: floor(y0 + (y1 - y0) (m - x0) / (x1 - x0)) stepped from m - 1 to m as a quotient
+                    # and a remainder, one division per segment instead of one per cell (// floors, as in Python).
+                    seg = -1
+                    x1 = 0
+                    r_floor, r_rem, slope, slope_rem, run = ti.i64(0), ti.i64(0), ti.i64(0), ti.i64(0), ti.i64(1)
                     q_prev = ti.i64(0)
                     c_sum = ti.i64(0)
                     c_step = ti.i64(0)
@@ -203,15 +241,24 @@ def carry_forward_pass(h: ti.template(), wall: ti.template(), blade: ti.template
                         cell = cells[b, m - 1]
                         if m >= 2:
                             prev = cells[b, m - 2]
-                            axis = (prev // ncol == cell // ncol) or (prev % ncol == cell % ncol)
+                            axis = (prev >> 16 == cell >> 16) or (prev & 0xFFFF == cell & 0xFFFF)
                             c_step += thr_axis if axis else thr_diag
                         c_sum += c_step
-                        while hull_x[b, seg + 1] < m:
+                        if x1 < m:  # the next segment, which starts at m - 1 (hull points are whole m)
                             seg += 1
-                        x0, y0 = hull_x[b, seg], hull_y[b, seg]
-                        x1, y1 = hull_x[b, seg + 1], hull_y[b, seg + 1]
-                        q = y0 + (y1 - y0) * (m - x0) // (x1 - x0) - c_sum  # // floors, as in Python
-                        h[b, cell // ncol, cell % ncol] = ti.cast(q - q_prev, ti.i32)
+                            x1 = hull_x[b, seg + 1]
+                            run = ti.cast(x1 - hull_x[b, seg], ti.i64)
+                            rise = hull_y[b, seg + 1] - hull_y[b, seg]
+                            slope = rise // run
+                            slope_rem = rise - slope * run
+                            r_floor, r_rem = hull_y[b, seg], ti.i64(0)
+                        r_floor += slope
+                        r_rem += slope_rem
+                        if r_rem >= run:
+                            r_floor += 1
+                            r_rem -= run
+                        q = r_floor - c_sum
+                        h[b, cell >> 16, cell & 0xFFFF] = ti.cast(q - q_prev, ti.i32)
                         q_prev = q
 
 
@@ -222,38 +269,39 @@ def build(storage: str) -> SimpleNamespace:
 
     @ti.kernel
     def push(h: g.i32, target: g.i32, wall: g.u8, tables: PlanTables, windows: PlanWindows, k: ti.i32, blade: Table,
-             win: Windows, wh: ti.i32, ww: ti.i32, dx: ti.f32, half_width: ti.f32, load_half_width: ti.f32,
+             win: Windows, region: Windows, wh: ti.i32, dx: ti.f32, half_width: ti.f32, load_half_width: ti.f32,
              front_length: ti.f32, max_cut_q: ti.i32, thr_axis: ti.i32, thr_diag: ti.i32, floor_q: PerEnvI,
              cells: ParticleInts, hull_x: ParticleInts, hull_y: Counts):
         """A sub-step's first half: sub-step k's blade rows and windows taken from the leg's plan (on the device:
-        the slippage and ``spill`` read them from ``blade`` and ``win``), the edge height, the cut, and the load
-        carried forward."""
+        the slippage and ``spill`` read them from ``blade``, ``win`` and ``region``), the blade region, the edge
+        height, the cut, and the load carried forward."""
         for b, c in ti.ndrange(blade.shape[0], 8):
             blade[b, c] = tables[k, b, c]
             if c < 4:
                 win[b, c] = windows[k, b, c]
+        region_pass(blade, win, region, dx, half_width, load_half_width, front_length)
         edge_floor_pass(h, blade, dx, max_cut_q, floor_q)
-        cut_pass(h, target, wall, blade, win, wh, ww, dx, half_width, load_half_width, front_length, floor_q)
+        cut_pass(h, target, wall, blade, region, wh, dx, half_width, load_half_width, front_length, floor_q)
         carry_forward_pass(h, wall, blade, dx, load_half_width, front_length, thr_axis, thr_diag, cells, hull_x,
                            hull_y)
 
     @ti.kernel
-    def spill(h: g.i32, target: g.i32, wall: g.u8, blade: Table, win: Windows, wh: ti.i32, ww: ti.i32, dx: ti.f32,
+    def spill(h: g.i32, target: g.i32, wall: g.u8, blade: Table, region: Windows, wh: ti.i32, dx: ti.f32,
               q: ti.f32, half_width: ti.f32, load_half_width: ti.f32, front_length: ti.f32, blade_q: ti.i32,
               thr_axis: ti.i32, cell_volume: ti.f32, capacity: ti.f32, empty_speed: ti.f32, loaded_speed: ti.f32,
               spill_speed: ti.f32, particle_dt: ti.f32, gravity: ti.f32, friction: ti.f32, parts: Particles,
               quanta: ParticleInts, state: ParticleInts, cursor: PerEnvI, floor_q: PerEnvI, dt: PerEnvF,
               elapsed: PerEnvF, spilled: Totals, moving: PerEnvI):
         """A sub-step's second half, after the slippage sweeps: load, speed and spill; the particles move and
-        land; the blade's mask is cleared."""
+        land; the blade's mask is cleared (over the blade region, the only cells ``push`` marks)."""
         for b in range(moving.shape[0]):
             moving[b] = 0
-        load_and_spill_pass(h, target, blade, win, wh, ww, dx, q, half_width, load_half_width, blade_q, front_length,
+        load_and_spill_pass(h, target, blade, region, dx, q, half_width, load_half_width, blade_q, front_length,
                             floor_q, cell_volume, capacity, empty_speed, loaded_speed, spill_speed, thr_axis, parts,
                             quanta, state, cursor, dt, elapsed, spilled)
         advance_pass(h, wall, parts, quanta, state, dt, particle_dt, dx, q, gravity, friction)
         deposit_pass(h, parts, quanta, state, dx, 0, moving)
-        fill_pass(wall, win, wh, ww, 0)
+        fill_pass(wall, region, wh, 0)
 
     return SimpleNamespace(push=push, spill=spill)
 

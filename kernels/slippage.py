@@ -246,14 +246,14 @@ def apply_pass(src: ti.template(), dst: ti.template(), wall: ti.template(), rate
 
 
 @ti.func
-def fill_pass(mask: ti.template(), win: ti.template(), wh, ww, value):
+def fill_pass(mask: ti.template(), win: ti.template(), wh, value):
+    """mask = value over each env's window (the rows within the extent ``wh``)."""
     for b, ii in ti.ndrange(mask.shape[0], wh):
         i = win[b, 0] + ii
+        j0, j1 = win[b, 2], win[b, 3]  # locals: a u8 store may alias the window's array for the compiler
         if i < win[b, 1]:
-            for jj in range(ww):
-                j = win[b, 2] + jj
-                if j < win[b, 3]:
-                    mask[b, i, j] = ti.cast(value, ti.u8)
+            for j in range(j0, j1):
+                mask[b, i, j] = ti.cast(value, ti.u8)
 
 
 @functools.cache

@@ -63,7 +63,8 @@ class TaichiBackend:
         self._plan: tuple[ti.Ndarray, ti.Ndarray] | None = None
         """A leg's plan on the device (``_upload``)."""
         self._blade_now, self._window_now = ti.ndarray(ti.f32, (b, 8)), ti.ndarray(ti.i32, (b, 4))
-        """The sub-step's blade rows and windows, written on the device by ``blade.push``."""
+        self._region_now = ti.ndarray(ti.i32, (b, 4))
+        """The sub-step's blade rows, windows and blade regions, written on the device by ``blade.push``."""
         self.full_window = np.tile(np.array([0, nrow, 0, ncol], np.int32), (b, 1))
         for arr in (self.h, self.scratch, self.target, self.before, self.aux, self.rate, self.share, self.parts,
                     self.quanta, self.state, self.cursor):
@@ -266,12 +267,13 @@ class TaichiBackend:
         geometry = (c.cell_size, half, c.load_half_width, c.load_length)
         self.k.copy_window(self.h, self.before, plan.leg_window, *_extent(plan.leg_window))
         tables, windows = self._upload(plan)
-        blade, win = self._blade_now, self._window_now
+        blade, win, region = self._blade_now, self._window_now, self._region_now
         for k in range(plan.substeps.shape[0]):
-            self.k.push(self.h, self.target, self.wall, tables, windows, k, blade, win, *plan.extent, *geometry,
-                        c.quanta(m.max_cut_depth), ta, td, floor, self._line_cells, self._hull_x, self._hull_y)
+            self.k.push(self.h, self.target, self.wall, tables, windows, k, blade, win, region, plan.extent[0],
+                        *geometry, c.quanta(m.max_cut_depth), ta, td, floor, self._line_cells, self._hull_x,
+                        self._hull_y)
             self._sweeps(c.slip_sweeps_per_substep, win, plan.extent, self._counts)
-            self.k.spill(self.h, self.target, self.wall, blade, win, *plan.extent, c.cell_size, c.quantum, half,
+            self.k.spill(self.h, self.target, self.wall, blade, region, plan.extent[0], c.cell_size, c.quantum, half,
                           c.load_half_width, c.load_length, c.quanta(m.blade.height), ta, c.quantum_volume,
                           m.blade.j1265_capacity, m.forward_speed, m.loaded_speed, c.spill_speed, c.particle_dt,
                           c.gravity, c.friction, self.parts, self.quanta, self.state, self.cursor, floor,
