@@ -299,9 +299,10 @@ def check_run(run: Run, probe_out) -> None:
     else on a probe without it), and, where its folder already holds a run, that the stored config is the one
     it would write (refused otherwise, naming the folder and the first differing field)."""
     from .dataset import config_difference
-    from .policies.train import CONFIG_FILE, check_config, full_config, stored_config
+    from .policies.train import CONFIG_FILE, check_config, check_noise, full_config, stored_config
 
     config, out = run.config, Path(run.config.out)
+    check_noise(config)  # the probe below drops an algo's other parts, +res among them
     if out.exists() and not out.is_dir():
         raise ValueError(f"run folder {out} must be a folder, got a file")
     checked = config

@@ -207,6 +207,21 @@ class Prepared:
     """The ``NoiseConfig`` each dataset was collected under, in ``config.datasets``' order."""
 
 
+def check_noise(config: TrainConfig) -> None:
+    """Refuse a noise the algo cannot train under, naming the flags (``check_config`` calls it; so does
+    ``reproduce.check_run``, whose probe of an rl algo drops its other parts)."""
+    if not isinstance(config.noise, NoiseConfig):
+        raise ValueError(f"noise must be an uncertainty.NoiseConfig, got {type(config.noise).__name__}")
+    if config.noise.active and not is_rl(config.algo):
+        raise ValueError(f"{', '.join(config.noise.flags())}: {config.algo} steps no env, it learns from the "
+                         f"dataset's observations; collect the dataset under the noise instead (agpnet collect "
+                         f"{' '.join(config.noise.flags())} ...)")
+    if config.noise.active and "res" in parts(config.algo):
+        raise ValueError(f"{', '.join(config.noise.flags())}: {config.algo} cannot train under noise: the residual "
+                         f"reward peeks at SnP's action on the bare vector env, which the noise wrappers would "
+                         f"not reach; use an algo without +res")
+
+
 def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
     """Validate everything before anything is written; every problem is a ValueError with a clear message."""
     from agpnet_taichi.kernels import STORAGES
@@ -240,16 +255,7 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
         raise ValueError(f"lr must be None or a finite number > 0, got {config.lr!r}")
     if not (isinstance(config.holdout, (int, float)) and 0 <= config.holdout < 1):
         raise ValueError(f"holdout must be a number in [0, 1), got {config.holdout!r}")
-    if not isinstance(config.noise, NoiseConfig):
-        raise ValueError(f"noise must be an uncertainty.NoiseConfig, got {type(config.noise).__name__}")
-    if config.noise.active and not is_rl(config.algo):
-        raise ValueError(f"{', '.join(config.noise.flags())}: {config.algo} steps no env, it learns from the "
-                         f"dataset's observations; collect the dataset under the noise instead (agpnet collect "
-                         f"{' '.join(config.noise.flags())} ...)")
-    if config.noise.active and "res" in parts(config.algo):
-        raise ValueError(f"{', '.join(config.noise.flags())}: {config.algo} cannot train under noise: the residual "
-                         f"reward peeks at SnP's action on the bare vector env, which the noise wrappers would "
-                         f"not reach; use an algo without +res")
+    check_noise(config)
 
     dataset = None
     if config.cl_every is not None and not (_int(config.cl_every) and config.cl_every >= 1):
