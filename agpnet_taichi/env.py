@@ -5,7 +5,8 @@
   [-1, 1], channel 1 the share of the pixel outside the site.
 - Action: ``MultiDiscrete([P, P])``, two pixels of the view: p, where the push ends, and s, where the next one
   starts. The planner (``agpnet_taichi.planner``) runs them as six legs on the soil simulator.
-- Reward: the paper's R = l_v f_v - l_t f_t + l_h f_h + l_d 1[done] - l_f 1[failed] (``agpnet_taichi.reward``).
+- Reward: the paper's R = l_v f_v - l_t f_t + l_h f_h + l_d 1[done] - l_f 1[failed], less l_u at a truncation
+  before the task is done (``agpnet_taichi.reward``).
 - Termination: done when the volume above the target is at most ``reward.done_fraction`` of the soil to grade
   (``to_grade``: the volume above the target at the start plus what the dumper has dropped) and the dumper has
   dropped all its loads; failed when p or s lies outside the site (the action is not run). Truncation: at
@@ -185,13 +186,15 @@ class GradingCore:
         pending = np.array([bool(sc.dumps) and sc.dumps[-1].after_action > n for sc, n in zip(self.scenarios,
                                                                                             self.actions)])
         done = (volume <= c.reward.done_fraction * self.to_grade) & ~pending
-        reward = c.reward.step(self.volume, volume, self.height, mean_height, duration, done, failed)
+        terminated = done | failed
+        truncated = ~terminated & ((self.actions >= c.max_actions) | (self.elapsed >= c.max_time))
+        # Truncated means not done: l_u, once, at the action that runs out of actions or time. A frozen env's
+        # flags repeat its end, but its reward is 0, so its penalty is not paid again.
+        reward = c.reward.step(self.volume, volume, self.height, mean_height, duration, done, failed, truncated)
         reward = np.where(frozen, 0.0, reward)
         self.volume, self.height = volume, mean_height
         self.total_reward += reward
-        terminated = done | failed
         self.done, self.failed = np.where(frozen, self.done, done), np.where(frozen, self.failed, failed)
-        truncated = ~terminated & ((self.actions >= c.max_actions) | (self.elapsed >= c.max_time))
         infos = [self.info(i, legs if not idle[i] else []) for i in range(self.num_envs)]
         return reward, terminated, truncated, infos
 

@@ -68,7 +68,9 @@ class BCConfig:
 
 def bc_loss(logits_p: torch.Tensor, logits_s: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
     """The BC loss: mean cross-entropy of the expert's p under the p head plus that of its s under the s head
-    (a scalar). ``logits_*`` are (B, P), prior included (what ``PolicyNet`` returns); ``actions`` (B, 2)."""
+    (a scalar). ``logits_*`` are (B, P), prior and outside mask included (what ``PolicyNet`` returns), so the
+    softmax is over the valid pixels only, as in the rollout and the PPO update, and a masked pixel's raw logit
+    changes neither the loss nor its gradient; ``actions`` (B, 2)."""
     if not (isinstance(logits_p, torch.Tensor) and isinstance(logits_s, torch.Tensor) and logits_p.ndim == 2
             and logits_p.shape == logits_s.shape):
         raise ValueError("logits_p and logits_s must be tensors of the same shape (B, P)")

@@ -17,8 +17,11 @@ single 40 cm pixel. ``GaussianPrior`` (the paper's "Gaussian layer") is added to
 (``mask_outside``): a pixel at least half outside the site gets probability 0, since an action whose pixel
 centre lies outside fails, and such a centre lies in such a pixel.
 
-``sample``, ``log_prob``, ``entropy`` and ``mode`` treat the two heads as independent categoricals: the joint
-action (p, s) has log-prob log pi(p) + log pi(s) and entropy H(p) + H(s).
+``sample``, ``log_prob``, ``entropy``, ``log_prob_entropy`` and ``mode`` treat the two heads as independent
+categoricals: the joint action (p, s) has log-prob log pi(p) + log pi(s) and entropy H(p) + H(s). Every learner
+reads the heads through ``forward``, so the rollout's sampling, the PPO update's log-probs and entropy and the
+BC loss all see the same masked distribution: the masked pixels have probability 0, and the log-probs and the
+entropy are over the valid pixels only.
 """
 
 from __future__ import annotations
@@ -391,27 +394,39 @@ def mode(logits_p: torch.Tensor, logits_s: torch.Tensor) -> torch.Tensor:
     return torch.stack([logits_p.argmax(-1), logits_s.argmax(-1)], 1)
 
 
-def log_prob(logits_p: torch.Tensor, logits_s: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-    """log pi(p) + log pi(s) of ``actions`` (B, 2): (B,)."""
+def _entropy(logp_p: torch.Tensor, logp_s: torch.Tensor) -> torch.Tensor:
+    # 0 * MASKED_LOGIT is 0: the masked pixels add nothing (with -inf logits this would be NaN)
+    return -(logp_p.exp() * logp_p).sum(-1) - (logp_s.exp() * logp_s).sum(-1)
+
+
+def log_prob_entropy(logits_p: torch.Tensor, logits_s: torch.Tensor,
+                     actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """log pi(p) + log pi(s) of ``actions`` (B, 2) and H(p) + H(s), both (B,), from one log-softmax per head.
+
+    The one computation of both for every learner (the PPO rollout and update, ``log_prob``, ``entropy``): on
+    ``PolicyNet``'s logits a masked pixel holds ``MASKED_LOGIT``, its probability is exactly 0 in float32, so
+    the log-softmax normalizes over the valid pixels only and the entropy sums over them only (MaskablePPO's
+    masked categorical)."""
     _check_logits(logits_p, logits_s)
     _check_actions(actions, logits_p.shape[0], logits_p.shape[1])
     a = actions.long()
-    lp = torch.log_softmax(logits_p, -1).gather(1, a[:, :1]).squeeze(1)
-    ls = torch.log_softmax(logits_s, -1).gather(1, a[:, 1:]).squeeze(1)
-    return lp + ls
+    logp_p, logp_s = torch.log_softmax(logits_p, -1), torch.log_softmax(logits_s, -1)
+    logp = logp_p.gather(1, a[:, :1]).squeeze(1) + logp_s.gather(1, a[:, 1:]).squeeze(1)
+    return logp, _entropy(logp_p, logp_s)
+
+
+def log_prob(logits_p: torch.Tensor, logits_s: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """log pi(p) + log pi(s) of ``actions`` (B, 2): (B,) (``log_prob_entropy``)."""
+    return log_prob_entropy(logits_p, logits_s, actions)[0]
 
 
 def entropy(logits_p: torch.Tensor, logits_s: torch.Tensor) -> torch.Tensor:
-    """H(p) + H(s), the joint action's entropy (the heads are independent): (B,)."""
+    """H(p) + H(s), the joint action's entropy (the heads are independent): (B,), as ``log_prob_entropy``."""
     _check_logits(logits_p, logits_s)
-
-    def h(logits):
-        logp = torch.log_softmax(logits, -1)
-        return -(logp.exp() * logp).sum(-1)
-
-    return h(logits_p) + h(logits_s)
+    return _entropy(torch.log_softmax(logits_p, -1), torch.log_softmax(logits_s, -1))
 
 
 __all__ = ["HALF_OUTSIDE", "HIDDEN", "LAMBDA_SIGMA_RANGE", "MASKED_LOGIT", "NETWORKS", "NORMS", "OUTSIDE_CHANNEL",
-           "VARIANTS", "allowed_pixels", "BasicBlock", "Encoder", "GaussianPrior", "PolicyNet", "ValueNet", "check_lambda_sigma",
-           "dozer_pixels", "entropy", "log_prob", "mask_outside", "mode", "parameter_count", "sample"]
+           "VARIANTS", "allowed_pixels", "BasicBlock", "Encoder", "GaussianPrior", "PolicyNet", "ValueNet",
+           "check_lambda_sigma", "dozer_pixels", "entropy", "log_prob", "log_prob_entropy", "mask_outside", "mode",
+           "parameter_count", "sample"]

@@ -3,7 +3,10 @@
 The policy has two Categorical heads over the view's P pixels, p (where the push ends) and s (where the next
 starts): ``policy_net(obs) -> (logits_p, logits_s)``, each (B, P), the Gaussian prior already added, and
 ``value_net(obs) -> (B,)``. An action's log-probability is the sum of its heads' (they are independent given
-the observation), and so is the entropy.
+the observation), and so is the entropy (``networks.log_prob_entropy``, for the rollout and the update alike).
+Invalid-action masking lives in the logits (``PolicyNet``'s ``outside_mask``: a masked pixel's logit is
+``MASKED_LOGIT``): the rollout samples from them, and the log-probs and entropy it stores and the update
+recomputes are over the valid pixels only, as sb3-contrib's MaskablePPO does.
 
 - ``gae``: generalized advantage estimation over a (T, B) rollout, with the vector env's two kinds of ends:
   bootstrap from the final observation's value at truncation, not at termination; nothing crosses either.
@@ -29,6 +32,7 @@ from ..env import EnvConfig, GradingVectorEnv
 from ..kernels import STORAGES
 from ..scenarios import SCENARIOS
 from ..sim import ARCHS, BACKENDS
+from .networks import log_prob_entropy  # one masked categorical for the rollout, the update and the nets
 
 
 def _is_int(value) -> bool:
@@ -232,16 +236,6 @@ def ppo_losses(new_logp: torch.Tensor, old_logp: torch.Tensor, advantages: torch
     loss = policy_loss - ent_coef * entropy + vf_coef * value_loss
     return {"loss": loss, "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy,
             "approx_kl": approx_kl, "old_approx_kl": old_approx_kl, "clipfrac": clipfrac}
-
-
-def log_prob_entropy(logits_p: torch.Tensor, logits_s: torch.Tensor,
-                     actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The joint log-probability of the (B, 2) actions (p, s) and the joint entropy, both (B,): sums over the
-    two independent heads."""
-    logp_p, logp_s = torch.log_softmax(logits_p, -1), torch.log_softmax(logits_s, -1)
-    logp = logp_p.gather(1, actions[:, :1]).squeeze(1) + logp_s.gather(1, actions[:, 1:]).squeeze(1)
-    entropy = -(logp_p.exp() * logp_p).sum(-1) - (logp_s.exp() * logp_s).sum(-1)
-    return logp, entropy
 
 
 def sample_actions(logits_p: torch.Tensor, logits_s: torch.Tensor, generator: torch.Generator) -> torch.Tensor:

@@ -33,7 +33,9 @@ def test_zero_length_way_points_keep_the_heading():
         assert np.allclose(leg.start, pose) and np.allclose(leg.end, pose)
 
 
-def test_rewards_of_an_episode_sum_to_the_terminal_formula():
+@pytest.mark.parametrize("ending", ["done", "unfinished"])
+def test_rewards_of_an_episode_sum_to_the_terminal_formula(ending):
+    """Done: the telescoped f terms plus l_d. Unfinished (truncated, not done): the same terms less l_u."""
     cfg = SimConfig.small_dozer(shape=(96, 96))
     sim = SoilSim(cfg, arch="cpu")
     sim.set_target(np.full(cfg.shape, 0.05))
@@ -52,10 +54,17 @@ def test_rewards_of_an_episode_sum_to_the_terminal_formula():
         pose = legs[-1].end
         v1, h1 = sim.volume_above()[0], sim.mean_height_above()[0]
         last = k == steps - 1
-        total += rc.step(v, v1, h, h1, duration, done=last, failed=False)
+        done, unfinished = last and ending == "done", last and ending == "unfinished"
+        total += rc.step(v, v1, h, h1, duration, done=done, failed=False, unfinished=unfinished)
         v, h, elapsed = v1, h1, elapsed + duration
     assert v < first[0]  # the pushes graded something
-    assert total == pytest.approx(rc.episode_return(first[0], v, first[1], h, elapsed, True, False), rel=1e-12)
+    done, unfinished = ending == "done", ending == "unfinished"
+    assert total == pytest.approx(rc.episode_return(first[0], v, first[1], h, elapsed, done, False, unfinished),
+                                  rel=1e-12)
+    telescoped = rc.episode_return(first[0], v, first[1], h, elapsed, False, False)  # the f terms alone
+    assert rc.unfinished == RewardConfig().unfinished == 5.0  # on by default
+    end = rc.done if done else -rc.unfinished
+    assert total == pytest.approx(telescoped + end, rel=1e-12)
 
 
 def test_bad_reward_config():
@@ -65,3 +74,6 @@ def test_bad_reward_config():
         RewardConfig(done_fraction=0.0)
     with pytest.raises(ValueError, match="reward.grade_tolerance"):
         RewardConfig(grade_tolerance=-0.01)
+    for bad in (-1.0, float("nan"), float("inf"), "10"):
+        with pytest.raises(ValueError, match=r"reward.unfinished must be a finite number >= 0"):
+            RewardConfig(unfinished=bad)
