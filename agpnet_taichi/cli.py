@@ -173,7 +173,7 @@ def _reproduce(args) -> int:
             plan = reproduce.plan_noise(args.out, noise=_noise(args, reproduce.NOISE), levels=args.levels,
                                         scenarios=args.scenario, episodes=args.episodes, seed_eval=args.seed_eval,
                                         dagger_episodes=args.dagger_episodes, finetune_steps=args.finetune_steps,
-                                        options=options)
+                                        options=options, expert_episodes=args.expert_episodes)
         except ValueError as err:
             args.parser.error(str(err))
         report = reproduce.run_noise(plan, progress=True)
@@ -489,7 +489,8 @@ def main(argv: list[str] | None = None) -> int:
         _noise_flags(p, "collect the expert data, train the rl algos and evaluate")
         p.set_defaults(run=_reproduce, parser=p)
     from .kernels import STORAGES
-    from .reproduce import DAGGER_EPISODES, FINETUNE_LR, FINETUNE_STEPS, NOISE, NOISE_EPISODES, NOISE_LEVELS
+    from .reproduce import (DAGGER_EPISODES, EXPERT_EPISODES, FINETUNE_LR, FINETUNE_STEPS, NOISE, NOISE_EPISODES,
+                            NOISE_LEVELS)
 
     rep_noise = rep_sub.add_parser(
         "noise", help="the uncertainty study: SnP, the shipped policy and the shipped policy fine-tuned by DAgger "
@@ -511,7 +512,9 @@ def main(argv: list[str] | None = None) -> int:
                            help=f"evaluation episode k is reset with this + k (default {SEED_EVAL})")
     rep_noise.add_argument("--dagger-episodes", type=_positive_int, default=DAGGER_EPISODES,
                            help=f"episodes per scenario the shipped policy drives under the noise, labelled by SnP "
-                                f"(default {DAGGER_EPISODES})")
+                                f"from the true state (default {DAGGER_EPISODES})")
+    rep_noise.add_argument("--expert-episodes", type=_positive_int, default=EXPERT_EPISODES,
+                           help=f"SnP's clean episodes per scenario, aggregated with them (default {EXPERT_EPISODES})")
     rep_noise.add_argument("--finetune-steps", type=_positive_int, default=FINETUNE_STEPS,
                            help=f"bc gradient steps from the shipped net's weights (default {FINETUNE_STEPS})")
     rep_noise.add_argument("--lr", type=float, default=None,

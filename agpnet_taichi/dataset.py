@@ -394,12 +394,15 @@ def _check_tables(a: dict[str, np.ndarray], meta: dict, bad) -> None:
 
 def relabel(episodes: Sequence[Episode], labeller, name: str) -> list[Episode]:
     """The episodes with their actions replaced by what ``labeller`` (an object with ``act``: the expert)
-    chooses from the same observations, and ``policy`` set to ``name``: DAgger's aggregation step (Ross,
-    Gordon and Bagnell 2011), which labels the states a learner visits with the expert's actions. Rewards and
-    the episode table stay the acting policy's."""
+    chooses from the same states, and ``policy`` set to ``name``: DAgger's aggregation step (Ross, Gordon and
+    Bagnell 2011), which labels the states a learner visits with the expert's actions. The expert sees an
+    episode's ``true_observations`` where it has them (a privileged expert, for episodes run under noise: it
+    labels from the true state what the learner saw through the noise), else its observations. Rewards, the
+    (possibly noisy) observations kept and the episode table stay the acting policy's."""
     out = []
     for ep in episodes:
-        actions = np.asarray(labeller.act(np.asarray(ep.observations)), np.int64)
+        seen = ep.observations if ep.true_observations is None else ep.true_observations
+        actions = np.asarray(labeller.act(np.asarray(seen)), np.int64)
         if actions.shape != np.asarray(ep.actions).shape:
             raise ValueError(f"the labeller's act must return one (p, s) per observation, shape "
                              f"{np.asarray(ep.actions).shape}, got {actions.shape}")
@@ -419,8 +422,10 @@ def collect_dataset(policy, scenarios, episodes: int, seed: int = 0, config: Env
     learner and ``label`` the expert). The file's policy is then ``"POLICY>LABEL"``.
 
     ``noise`` (an ``uncertainty.NoiseConfig``, None: none): the episodes run under it, and the file holds the
-    observations the policy saw, noise included (the labeller, too, acts on them); it is recorded in
-    ``meta["user"]["collect"]["noise"]`` (``dataset_noise``)."""
+    observations the policy saw, noise included; it is recorded in ``meta["user"]["collect"]["noise"]``
+    (``dataset_noise``). A labeller labels from the true state (``relabel``: the observation without the noise),
+    so that the learner is taught what the expert does where it stands, not what it would do misled by the
+    noise (without noise the two are the same); ``meta["user"]["collect"]["label_view"]`` is then "true"."""
     from .policies import make_policy
     from .rollout import run_episodes
     from .scenarios import SCENARIOS
@@ -443,14 +448,15 @@ def collect_dataset(policy, scenarios, episodes: int, seed: int = 0, config: Env
     collected: list[Episode] = []
     for i, name in enumerate(names):
         collected += run_episodes(policy, name, episodes, seed=seed + 1000 * i, config=config, backend=backend,
-                                  storage=storage, arch=arch, num_envs=num_envs, progress=progress, noise=noise)
+                                  storage=storage, arch=arch, num_envs=num_envs, progress=progress, noise=noise,
+                                  record_true=labeller is not None and noise.active)
     meta = {"collect": {"seed": seed, "episodes_per_scenario": episodes, "backend": backend, "storage": storage,
                         "arch": arch, "num_envs": num_envs, "seed_rule": "seed + 1000 * scenario index + k",
                         "noise": noise.to_dict()}}
     if labeller is not None:
         actor = collected[0].policy
         collected = relabel(collected, labeller, f"{actor}>{getattr(labeller, 'name', label)}")
-        meta["collect"].update({"actor": actor, "label": str(label)})
+        meta["collect"].update({"actor": actor, "label": str(label), "label_view": "true"})
     return write_dataset(out, collected, config, meta)
 
 

@@ -208,6 +208,9 @@ class ExpertData:
                 raise ValueError(f"dataset {self.path} exists but was collected with (policy, scenarios, seed, "
                                  f"episodes per scenario) = {got}, not {want_meta}; delete it to collect it anew, or "
                                  f"pass the dataset episodes it was collected with")
+            if self.label is not None and collect.get("label_view") != "true":
+                raise ValueError(f"dataset {self.path} exists but its labels were chosen from the observations, not "
+                                 f"from the true state (written before labels saw it); delete it to collect it anew")
             if dataset_noise(data) != self.noise:
                 raise ValueError(f"dataset {self.path} exists but was collected under {dataset_noise(data).describe()}"
                                  f", not {self.noise.describe()} (--pose-noise, --height-noise); delete it to collect "
@@ -847,10 +850,10 @@ NOISE = NoiseConfig(pose_sigma_xy=0.25, pose_sigma_yaw_deg=5.0, height_sigma=0.0
 and 5 % of the pixels without a reading."""
 NOISE_LEVELS = (0.0, 0.5, 1.0, 2.0)
 """The figure's noise levels, as multiples of the study's noise; 0 and 1 are the table's two conditions."""
-NOISE_EPISODES, DAGGER_EPISODES, FINETUNE_STEPS = 8, 20, 600
-"""Defaults of ``reproduce noise``: evaluation episodes per policy, scenario and level; DAgger episodes per paper
-scenario; fine-tuning gradient steps. Sized so that the whole study runs in about 15 minutes on one CPU core
-(Taichi backend)."""
+NOISE_EPISODES, EXPERT_EPISODES, DAGGER_EPISODES, FINETUNE_STEPS = 8, 20, 20, 600
+"""Defaults of ``reproduce noise``: evaluation episodes per policy, scenario and level; SnP's clean episodes and
+the DAgger episodes per paper scenario of the fine-tuning's data; its gradient steps. Sized so that the whole study
+runs in about 15 minutes on one CPU core (Taichi backend)."""
 FINETUNE_LR = 3e-4
 """The fine-tuning's learning rate: below bc's default (1e-3), so that it adapts the shipped net rather than
 relearning it."""
@@ -861,9 +864,10 @@ NOISE_POLICIES = ("snp", "agpnet", "agpnet_dagger")
 """The study's policies: SnP, the shipped policy, and the shipped policy fine-tuned by DAgger under the noise."""
 NOISE_LABELS = {"snp": "SnP", "agpnet": "AGPNet (shipped)", "agpnet_dagger": "AGPNet + DAgger under noise"}
 NOISE_RUN, NOISE_START = "agpnet_dagger", "agpnet_start.pt"
-"""The fine-tuning run's folder in ``runs/``, and its starting checkpoint there: the shipped net saved for today's
-``EnvConfig()`` (``policies.shipped_net``: a net depends on the observation alone, while ``TrainConfig.init``
-needs a checkpoint made for the whole config the run trains under)."""
+"""The fine-tuning run's folder in ``runs/``, and its starting checkpoint there: the shipped weights saved for
+today's ``EnvConfig()`` (``policies.shipped_net``: a net depends on the observation alone, while
+``TrainConfig.init`` needs a checkpoint made for the whole config the run trains under), without the outside mask
+the fine-tuning trains without."""
 _NOISE_OPTIONS = ("seed", "backend", "storage", "arch", "lr", "batch_size", "holdout", "checkpoint_every")
 """The TrainConfig fields the study's options may set (the rest is fixed by the shipped net it starts from)."""
 
@@ -879,8 +883,10 @@ class NoisePlan:
     out: Path
     noise: NoiseConfig
     levels: list[float]
+    expert: ExpertData
+    """SnP's own episodes, clean: the aggregate's first part (DAgger's D0)."""
     data: ExpertData
-    """The DAgger data: the shipped policy driving under the noise, SnP's actions recorded."""
+    """The DAgger data: the shipped policy driving under the noise, SnP's actions from the true state recorded."""
     run: Run
     """The fine-tuning: bc from the shipped net's weights on the DAgger data."""
     eval: EvalSettings
@@ -888,12 +894,14 @@ class NoisePlan:
 
 def plan_noise(out, noise: NoiseConfig = NOISE, levels=NOISE_LEVELS, scenarios=PAPER_SCENARIOS,
                episodes: int = NOISE_EPISODES, seed_eval: int = SEED_EVAL, dagger_episodes: int = DAGGER_EPISODES,
-               finetune_steps: int = FINETUNE_STEPS, options: dict | None = None) -> NoisePlan:
+               finetune_steps: int = FINETUNE_STEPS, options: dict | None = None,
+               expert_episodes: int = EXPERT_EPISODES) -> NoisePlan:
     """Check everything ``run_noise`` takes before anything is written. ``noise``: the study's noise (some must be
     active); ``levels``: the multiples of it evaluated for the figure (0 and 1, the table's conditions, are always
     among them); ``dagger_episodes``: episodes per paper scenario of the shipped policy under ``noise``, labelled by
-    SnP (seeds ``DAGGER_SEED`` + 1000 i + k); ``finetune_steps``: bc gradient steps from the shipped net's weights
-    on them; ``options``: the fine-tuning's ``seed``, ``lr`` (default ``FINETUNE_LR``), ``batch_size``,
+    SnP from the true state (seeds ``DAGGER_SEED`` + 1000 i + k); ``expert_episodes``: SnP's own clean episodes per
+    paper scenario (seeds ``DATASET_SEED`` + 1000 i + k), aggregated with them; ``finetune_steps``: bc gradient
+    steps from the shipped net's weights on the aggregate; ``options``: the fine-tuning's ``seed``, ``lr`` (default ``FINETUNE_LR``), ``batch_size``,
     ``holdout``, ``checkpoint_every`` and the simulator's ``backend``, ``storage``, ``arch``."""
     from .env import EnvConfig
     from .policies import SHIPPED, shipped_net
@@ -906,6 +914,7 @@ def plan_noise(out, noise: NoiseConfig = NOISE, levels=NOISE_LEVELS, scenarios=P
     episodes = _check_int(episodes, "episodes", 1)
     seed_eval = _check_int(seed_eval, "seed_eval", 0, 2**62)
     dagger_episodes = _check_int(dagger_episodes, "dagger_episodes", 1, 1000)
+    expert_episodes = _check_int(expert_episodes, "expert_episodes", 1, 1000)
     finetune_steps = _check_int(finetune_steps, "finetune_steps", 1)
     options = _check_options(options)
     noise = noise_of(noise)
@@ -927,21 +936,26 @@ def plan_noise(out, noise: NoiseConfig = NOISE, levels=NOISE_LEVELS, scenarios=P
     shipped_net("agpnet", env)  # refuses a shipped net made for another observation
     _, shipped = load_checkpoint(SHIPPED["agpnet"])
     net = shipped["kwargs"]
+    # Trained without the outside mask: the expert labels from the true view, and a pixel inside there may lie at
+    # least half outside in the noisy view the learner sees (which the mask would refuse to learn); at act time
+    # NetworkPolicy keeps to the pixels wholly inside anyway.
     fixed = {"policy_net": net["variant"], "lambda_sigma": float(net["lambda_sigma"]), "norm": net["norm"],
-             "outside_mask": bool(net["outside_mask"]), "lr": FINETUNE_LR}
+             "outside_mask": False, "lr": FINETUNE_LR}
     data = ExpertData(out / "dagger_noise.npz", env, dagger_episodes, actor="agpnet", label="snp", seed=DAGGER_SEED,
                       noise=noise)
-    data.check()
-    _check_disjoint(data, scenarios, episodes, seed_eval)
+    expert = ExpertData(out / "snp_clean.npz", env, expert_episodes)
+    for d in (expert, data):
+        d.check()
+        _check_disjoint(d, scenarios, episodes, seed_eval)
     start = out / RUNS_DIR / NOISE_START
     config = TrainConfig(algo="bc", out=str(out / RUNS_DIR / NOISE_RUN), total_steps=finetune_steps,
-                         dataset=str(data.path), init=str(start), **{**fixed, **options})
+                         dataset=(str(expert.path), str(data.path)), init=str(start), **{**fixed, **options})
     run = Run(NOISE_RUN, config, env, data)
     # the start is written by run_noise; until then the net it will hold is the one fixed above
     check_run(run if start.is_file() else dataclasses.replace(run, config=dataclasses.replace(config, init=None)),
               out / RUNS_DIR / ".reproduce-check")
-    return NoisePlan(out, noise, levels, data, run, EvalSettings(scenarios, episodes, seed_eval,
-                                                                *_sim_settings(options)))
+    return NoisePlan(out, noise, levels, expert, data, run, EvalSettings(scenarios, episodes, seed_eval,
+                                                                        *_sim_settings(options)))
 
 
 def _sub_evaluation(result, names: dict[str, str], meta: dict):
@@ -967,11 +981,16 @@ def run_noise(plan: NoisePlan, progress: bool = False) -> Report:
     from .policies.checkpoint import save_checkpoint
 
     ev, noise = plan.eval, plan.noise
+    plan.expert.ensure(ev.backend, ev.storage, ev.arch, progress)
     plan.data.ensure(ev.backend, ev.storage, ev.arch, progress)
     start = Path(plan.run.config.init)
-    if not start.is_file():
-        save_checkpoint(start, shipped_net("agpnet", plan.run.env_config), {"source": str(SHIPPED["agpnet"])},
-                        config=plan.run.env_config)
+    if not start.is_file():  # the shipped weights in a net with the run's outside mask (a flag, no weights)
+        from .policies.networks import PolicyNet
+
+        shipped = shipped_net("agpnet", plan.run.env_config)
+        net = PolicyNet(**{**shipped.constructor_args(), "outside_mask": plan.run.config.outside_mask})
+        net.load_state_dict(shipped.state_dict())
+        save_checkpoint(start, net, {"source": str(SHIPPED["agpnet"])}, config=plan.run.env_config)
     checkpoint = train_run(plan.run, progress)
     sources = {"snp": "snp", "agpnet": "agpnet", "agpnet_dagger": str(checkpoint)}
     entries = [Entry(_level_name(p, level), sources[p], plan.run.env_config, noise.scaled(level))
@@ -1018,13 +1037,14 @@ def run_noise(plan: NoisePlan, progress: bool = False) -> Report:
     meta = {**base, "policies": list(result.table), "noise": noise.to_dict(), "levels": plan.levels,
             "entries": {e.name: {"policy": e.policy, "level": level, "noise": e.noise.to_dict()}
                         for e, level in zip(entries, [lv for lv in plan.levels for _ in NOISE_POLICIES])},
-            "trained_noise": trained, "paired": comparisons, "dataset": str(plan.data.path),
+            "trained_noise": trained, "paired": comparisons, "dataset": [str(plan.expert.path), str(plan.data.path)],
             "train": dataclasses.asdict(plan.run.config), "checkpoint": str(checkpoint)}
     evaluation = Evaluation(result.table, meta, values=result.values)
     sections = [f"# Grading under uncertainty (reproduced)\n\nNoise (level 1): {noise.describe()}; the policies: "
                 f"SnP, the shipped AGPNet policy, and AGPNet fine-tuned by DAgger under the noise (bc from its "
                 f"weights, {plan.run.config.total_steps} steps, on {plan.data.episodes} episodes per scenario that "
-                f"it drove under the noise, labelled with SnP's actions on the same noisy observations).", paper]
+                f"it drove under the noise, labelled with SnP's actions from the true state, plus "
+                f"{plan.expert.episodes} clean SnP episodes per scenario).", paper]
     for title, comparison in comparisons.items():
         baseline = "clean" if title.startswith("noise effect") else "agpnet"
         sections.append(f"## Paired, {title}\n\n{paired_markdown(comparison, baseline)}")
@@ -1045,10 +1065,10 @@ def run_noise(plan: NoisePlan, progress: bool = False) -> Report:
 def reproduce_noise(out, noise: NoiseConfig = NOISE, levels=NOISE_LEVELS, scenarios=PAPER_SCENARIOS,
                     episodes: int = NOISE_EPISODES, seed_eval: int = SEED_EVAL, dagger_episodes: int = DAGGER_EPISODES,
                     finetune_steps: int = FINETUNE_STEPS, options: dict | None = None,
-                    progress: bool = False) -> Report:
+                    progress: bool = False, expert_episodes: int = EXPERT_EPISODES) -> Report:
     """``run_noise(plan_noise(...))``: the uncertainty study end to end, into the folder ``out``."""
     return run_noise(plan_noise(out, noise, levels, scenarios, episodes, seed_eval, dagger_episodes, finetune_steps,
-                                options), progress)
+                                options, expert_episodes), progress)
 
 
 __all__ = ["DOWNSAMPLE", "LAMBDAS", "NETWORKS", "NOISE", "NOISE_LEVELS", "PAPER_SCENARIOS", "TABLES", "Entry",

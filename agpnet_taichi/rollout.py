@@ -55,6 +55,10 @@ class Episode:
     """(H, W) bool: where the target lies above the natural ground (the area to build), when recorded."""
     to_grade: float = 0.0
     """The soil to grade (m^3): the volume above the target at the start plus what the dumper dropped."""
+    true_observations: np.ndarray | None = None
+    """(T, C, rows, cols) float32: what each observation would have been without noise (the view at the true
+    pose, without depth noise), when recorded (``run_episodes(record_true=True)``): a privileged expert's input
+    for DAgger under noise (``dataset.relabel``)."""
 
     @property
     def graded_share(self) -> float:
@@ -98,6 +102,7 @@ class _Recorder:
     def __init__(self, k: int, seed: int, pose: np.ndarray, info: dict, i: int, dh, zone):
         self.k, self.seed = k, seed
         self.observations: list[np.ndarray] = []
+        self.true_observations: list[np.ndarray] = []
         self.actions: list[np.ndarray] = []
         self.rewards: list[float] = []
         self.poses = [pose.copy()]
@@ -108,13 +113,14 @@ class _Recorder:
 
 def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=None, backend: str = "taichi",
                  storage: str = "ndarray", arch: str = "auto", num_envs: int | None = None, record_maps=False,
-                 progress: bool = False, noise=None) -> list[Episode]:
+                 progress: bool = False, noise=None, record_true: bool = False) -> list[Episode]:
     """Run ``episodes`` episodes of ``policy`` (an object with ``act``, or a name for
     ``policies.make_policy(name, config, seed)``) on ``scenario``; episode k is reset with ``seed + k``. Returns
     them ordered by k. ``num_envs`` slots (default min(episodes, 16); never more than ``episodes``) run on one
     vector env. ``record_maps`` (False, True, or a collection of episode indices) says whose dH maps and target
     zone are kept. ``progress`` shows a rich progress bar of finished episodes on stderr. ``noise``: a
-    ``uncertainty.NoiseConfig`` (None: none) the episodes run under."""
+    ``uncertainty.NoiseConfig`` (None: none) the episodes run under; ``record_true`` also keeps, step by step,
+    the observation without the noise (``Episode.true_observations``)."""
     from .env import EnvConfig, GradingVectorEnv
     from .policies import NAMES, is_checkpoint_path, make_policy
     from .scenarios import SCENARIOS
@@ -137,6 +143,8 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
                          f"act(obs), got {policy!r}")
     recorded = _recorded(record_maps, episodes)
     noise = noise_of(noise)
+    if not isinstance(record_true, bool):
+        raise ValueError(f"record_true must be True or False, got {record_true!r}")
     if isinstance(policy, str):
         policy = make_policy(policy, config, seed)
     name = str(getattr(policy, "name", type(policy).__name__))
@@ -176,9 +184,14 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
                                  f"{chosen.dtype} {chosen.shape}")
             actions = np.zeros((b, 2), np.int64)
             actions[ids] = chosen
-            for i in ids:
+            # the view at the true pose, without depth noise (the same as obs without noise)
+            true = (core.sim.observe(core.pose[ids], config.observation, ids) if noise.active else obs[ids]) \
+                if record_true else None
+            for n, i in enumerate(ids):
                 slots[i].observations.append(obs[i].copy())
                 slots[i].actions.append(actions[i].copy())
+                if true is not None:
+                    slots[i].true_observations.append(true[n].copy())
             obs, reward, terminated, truncated, info = venv.step(actions)
             dh = dh_maps() if any(slots[i].maps is not None for i in ids) else None
             ended = []
@@ -222,7 +235,8 @@ def _finish(r: _Recorder, policy: str, scenario: str, config, terminated: bool, 
         done=done, failed=terminated and not done, truncated=truncated,
         volume_first=r.volume_first, height_first=r.height_first, to_grade=float(info["to_grade"][i]),
         maps=None if r.maps is None else np.array(r.maps, np.float32),
-        target_zone=r.zone)
+        target_zone=r.zone,
+        true_observations=np.array(r.true_observations, np.float32) if r.true_observations else None)
 
 
 class _ProgressBar:

@@ -139,6 +139,24 @@ def test_evaluate_records_the_noise_and_paired_refuses_to_pool_other_noise():
     assert "greedy" in paired([noisy], "snp")
 
 
+def test_dagger_under_noise_labels_from_the_true_state(tmp_path):
+    """The expert labels what the learner saw through the noise from the true state (a privileged expert): the
+    labels are its actions on the episode's true observations, while the dataset keeps the noisy ones."""
+    from agpnet_taichi.policies import SnPPolicy
+
+    path = collect_dataset("random", ["init"], 2, seed=0, config=CFG, backend="light", arch="cpu",
+                           out=tmp_path / "d.npz", label="snp", noise=NOISE)
+    data = load_dataset(path)
+    eps = run_episodes("random", "init", 2, seed=0, config=CFG, backend="light", arch="cpu", noise=NOISE,
+                       record_true=True)
+    true = np.concatenate([e.true_observations for e in eps])
+    assert np.array_equal(data.observations, np.concatenate([e.observations for e in eps]))
+    assert not np.array_equal(true, data.observations)
+    assert np.array_equal(data.actions, SnPPolicy(CFG).act(true))
+    clean = run_episodes("random", "init", 2, seed=0, config=CFG, backend="light", arch="cpu", record_true=True)
+    assert all(np.array_equal(e.true_observations, e.observations) for e in clean)  # no noise: the same
+
+
 def test_collect_under_noise_records_it(tmp_path):
     path = collect_dataset("snp", ["edge"], 2, seed=0, config=CFG, backend="light", arch="cpu",
                            out=tmp_path / "d.npz", noise=NOISE)
@@ -220,7 +238,8 @@ def test_bad_noise_input_is_refused_naming_the_flag_before_anything_runs(tmp_pat
 def test_reproduce_noise_at_its_smallest(tmp_path, capsys):
     out = tmp_path / "study"
     argv = ["reproduce", "noise", "--out", str(out), "--scenario", "init", "--episodes", "2", "--dagger-episodes", "2",
-            "--finetune-steps", "2", "--levels", "2", "--backend", "light", "--arch", "cpu", *FLAGS]
+            "--expert-episodes", "1", "--finetune-steps", "2", "--levels", "2", "--backend", "light", "--arch", "cpu",
+            *FLAGS]
     assert main(argv) == 0
     printed = capsys.readouterr().out
     for name in ("noise.md", "noise.json", "noise.csv", "noise.png"):
@@ -232,7 +251,7 @@ def test_reproduce_noise_at_its_smallest(tmp_path, capsys):
     names = [f"{p}@{lv:g}" for lv in (0, 1, 2) for p in reproduce.NOISE_POLICIES]
     assert meta["policies"] == names and all(n in data for n in names)
     assert meta["entries"]["agpnet@2"]["noise"] == NOISE.scaled(2).to_dict()
-    assert meta["trained_noise"]["agpnet_dagger"]["datasets"] == [NOISE.to_dict()]
+    assert meta["trained_noise"]["agpnet_dagger"]["datasets"] == [NO_NOISE.to_dict(), NOISE.to_dict()]
     assert set(meta["paired"]) == {"noisy: against agpnet", "clean: against agpnet",
                                    "noise effect: noisy against clean"}
     assert meta["paired"]["noise effect: noisy against clean"]["snp"]["init"]["n"] == 2
@@ -240,6 +259,11 @@ def test_reproduce_noise_at_its_smallest(tmp_path, capsys):
     assert "| SnP, clean | SnP, noisy | AGPNet (shipped), clean |" in md and "AGPNet + DAgger under noise, noisy" in md
     dagger = load_dataset(out / "dagger_noise.npz")
     assert dagger.policy == "agpnet>snp" and dataset_noise(dagger) == NOISE
+    assert dagger.user_meta["collect"]["label_view"] == "true"
+    expert = load_dataset(out / "snp_clean.npz")
+    assert expert.policy == "snp" and dataset_noise(expert) == NO_NOISE and expert.episodes() == 3
+    run = json.loads((out / "runs" / "agpnet_dagger" / "config.json").read_text())["train"]
+    assert run["dataset"] == [str(out / "snp_clean.npz"), str(out / "dagger_noise.npz")] and run["algo"] == "bc"
     assert sorted(dagger.episode_seed.tolist()) == [reproduce.DAGGER_SEED + 1000 * i + k for i in range(3)
                                                     for k in range(2)]  # every paper scenario, as the expert data
     # the noisy cell is the one evaluate gives under the noise
