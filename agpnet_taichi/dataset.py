@@ -79,8 +79,20 @@ def config_dict(config: EnvConfig) -> dict:
     return _jsonable(dataclasses.asdict(config), "config")
 
 
+ADDED_FIELDS = {"reward.unfinished": 0.0}
+"""Config fields added after files were written, each with the value that gives what those files were made with: a
+stored config without the field reads as that value (the end-of-episode penalty l_u came after the shipped
+checkpoint and older runs, which had none)."""
+
+
+def _field_path(where: str, name: str) -> str:
+    """A field's path as ``ADDED_FIELDS`` names it: ``config.reward`` + ``unfinished`` -> ``reward.unfinished``."""
+    return f"{where}.{name}".split(".", 1)[1]
+
+
 def _from_dict(cls, data: dict, where: str):
-    """Rebuild the frozen dataclass ``cls`` from its ``config_dict`` form (lists back to tuples)."""
+    """Rebuild the frozen dataclass ``cls`` from its ``config_dict`` form (lists back to tuples; a field in
+    ``ADDED_FIELDS`` that the file lacks takes its value there)."""
     if not isinstance(data, dict):
         raise ValueError(f"{where} must be a JSON object, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
@@ -97,6 +109,9 @@ def _from_dict(cls, data: dict, where: str):
             kwargs[name] = _tuples(value)
         else:
             kwargs[name] = value
+    for name in names - set(data):
+        if _field_path(where, name) in ADDED_FIELDS:
+            kwargs[name] = ADDED_FIELDS[_field_path(where, name)]
     return cls(**kwargs)
 
 
@@ -109,10 +124,13 @@ def _shown(value) -> str:
 
 
 def config_difference(stored, expected, path: str = "") -> str | None:
-    """The first field path where two ``config_dict`` forms differ, as ``"path: file X, expected Y"``, or None."""
+    """The first field path where two ``config_dict`` forms differ, as ``"path: file X, expected Y"``, or None.
+    A field in ``ADDED_FIELDS`` that the stored form lacks counts as its value there."""
     if isinstance(stored, dict) and isinstance(expected, dict):
         for key in list(expected) + [k for k in stored if k not in expected]:
             sub = f"{path}.{key}" if path else key
+            if key not in stored and sub in ADDED_FIELDS:
+                stored = {**stored, key: ADDED_FIELDS[sub]}
             if key not in stored:
                 return f"{sub}: missing in the file, expected {_shown(expected[key])}"
             if key not in expected:

@@ -212,3 +212,18 @@ def test_collect_small_light(tmp_path):
         collect_dataset("snp", ["nowhere"], 1, config=config, out=tmp_path / "bad.npz")
     with pytest.raises(ValueError, match=r"episodes must be an integer in \[1, 1000\]"):
         collect_dataset("snp", "random", 0, config=config, out=tmp_path / "bad.npz")
+
+
+def test_a_config_stored_before_the_end_penalty_reads_as_l_u_zero():
+    """Files written before ``reward.unfinished`` existed were made without the penalty: they read as l_u = 0."""
+    from agpnet_taichi.dataset import ADDED_FIELDS, _from_dict, config_difference
+
+    assert ADDED_FIELDS == {"reward.unfinished": 0.0}
+    old = config_dict(EnvConfig())
+    del old["reward"]["unfinished"]
+    rebuilt = _from_dict(EnvConfig, old, "config")
+    assert rebuilt.reward.unfinished == 0.0
+    assert config_difference(old, config_dict(rebuilt)) is None
+    assert "reward.unfinished: file 0.0, expected 5.0" in config_difference(old, config_dict(EnvConfig()))
+    del old["reward"]["failed"]  # any other missing field is still an error
+    assert config_difference(old, config_dict(rebuilt)).startswith("reward.failed: missing in the file")

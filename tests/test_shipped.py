@@ -16,7 +16,12 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 def test_the_checkpoint_is_a_policy_net_for_the_default_config():
     assert "agpnet" in NAMES and SHIPPED["agpnet"].is_file()
-    net, meta = load_checkpoint(SHIPPED["agpnet"], EnvConfig())  # the whole default config, strictly
+    # The whole default config, strictly, but for the end penalty l_u, which the checkpoint predates (it reads as 0).
+    config = EnvConfig()
+    with pytest.raises(ValueError, match="reward.unfinished: file 0.0, expected 5.0"):
+        load_checkpoint(SHIPPED["agpnet"], config)
+    net, meta = load_checkpoint(SHIPPED["agpnet"], dataclasses.replace(
+        config, reward=dataclasses.replace(config.reward, unfinished=0.0)))
     assert net.obs_shape == EnvConfig().observation.shape and net.norm == "group"
     assert SHIPPED["agpnet"].stat().st_size < 4 * 2**20  # small enough for the repository
 
