@@ -1031,7 +1031,7 @@ def run_noise(plan: NoisePlan, progress: bool = False) -> Report:
         curves[NOISE_LABELS[p]] = points
     figure = noise_figure(plan.levels, curves, plan.out / "noise.png",
                           xlabel=f"noise level (x {noise.describe()})", ylabel="reward (scenarios pooled)",
-                          title=f"{n} episodes per point ({', '.join(ev.scenarios)}); bars: one standard error")
+                          title=f"{n} episodes per point ({', '.join(ev.scenarios)})\nbars: ± one standard error")
 
     trained = {name: trained_noise(source) for name, source in sources.items()}
     meta = {**base, "policies": list(result.table), "noise": noise.to_dict(), "levels": plan.levels,
