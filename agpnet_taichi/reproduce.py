@@ -853,7 +853,7 @@ NOISE_LEVELS = (0.0, 0.5, 1.0, 2.0)
 NOISE_EPISODES, EXPERT_EPISODES, DAGGER_EPISODES, FINETUNE_STEPS = 8, 20, 20, 600
 """Defaults of ``reproduce noise``: evaluation episodes per policy, scenario and level; SnP's clean episodes and
 the DAgger episodes per paper scenario of the fine-tuning's data; its gradient steps. Sized so that the whole study
-runs in about 15 minutes on one CPU core (Taichi backend)."""
+runs in about 10 minutes on one CPU core (Taichi backend; 9 min 44 s measured, docs/results/noise/)."""
 FINETUNE_LR = 3e-4
 """The fine-tuning's learning rate: below bc's default (1e-3), so that it adapts the shipped net rather than
 relearning it."""
