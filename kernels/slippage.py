@@ -38,7 +38,7 @@ from types import SimpleNamespace
 
 import taichi as ti
 
-from .types import BLADE, GRIDS, Counts, Stamps, Totals, Windows
+from .types import BLADE, GRIDS, Counts, Spans, Stamps, Totals, Windows
 
 
 @ti.func
@@ -147,31 +147,42 @@ def _apply(src: ti.template(), wall: ti.template(), rate: ti.template(), share: 
 
 BAND_ROWS = 2
 """Activity bands: a sweep visits only the rows of the window with a change within a band of them in the previous
-sweep. The smallest height that covers RADIUS: on an Init reset's settle, 43 % of the rows are awake on average
-against 71 % with bands of 8 (the band check is three reads per row)."""
+sweep, and in them only the columns within RADIUS of the bands' changes (``_awake_span``). The smallest height
+that covers RADIUS: on an Init reset's settle, 43 % of the rows are awake on average against 71 % with bands of
+8."""
 ALL_AWAKE = -(2**31)
-"""``since`` for the first sweep of a sequence: every row of the window is visited."""
+"""``since`` for the first sweep of a sequence: every cell of the window is visited."""
+NO_CHANGE = (2**30, -(2**30))
+"""The (first, last) changed column of a band that changed nothing."""
 
 
 @ti.func
-def _awake(stamp: ti.template(), b, band, since):
-    """Whether band ``band`` or a neighbouring one changed in a sweep numbered ``since`` or later.
+def _awake_span(stamp: ti.template(), spans: ti.template(), b, i, j0, jend, since):
+    """[ja, je): the columns of row i to visit, within [j0, jend): every one when ``since`` is ALL_AWAKE; else those
+    within RADIUS columns of a change that the band of row i or a neighbouring band made in the sweep numbered
+    ``since`` (empty when they made none). ``spans[b, sweep & 1, band]`` holds a band's first and last changed
+    column in the sweep numbered ``stamp[b, band]``.
 
     Why that suffices: a cell's new height depends on the heights within RADIUS = 2 cells of it (its neighbours'
     rates and shares depend on theirs), so a cell none of whose 2-neighbourhood changed in the last sweep changes
     no more in this one (its transfers are those of the last sweep, which left it as it was); bands are at least
-    RADIUS rows high, so the band and its two neighbours hold that neighbourhood. A stored rate or share of a row
-    not visited (1-neighbourhood) stays valid for the same reason, and a buffer of the ping-pong is not written
-    where it already equals the other. So the visited rows give exactly the full sweep."""
-    awake = False
-    for a in ti.static(range(-1, 2)):
-        if 0 <= band + a < stamp.shape[1]:
-            if stamp[b, band + a] >= since:
-                awake = True
-    return awake
+    RADIUS rows high, so the band and its two neighbours hold that neighbourhood's rows. A stored rate or share of
+    a cell not visited (1-neighbourhood) stays valid for the same reason, and a buffer of the ping-pong is not
+    written where it already equals the other. So the visited cells give exactly the full sweep."""
+    ja, je = j0, jend
+    if since != ALL_AWAKE:
+        lo, hi = NO_CHANGE
+        for a in ti.static(range(-1, 2)):
+            band = i // BAND_ROWS + a
+            if 0 <= band < stamp.shape[1]:
+                if stamp[b, band] >= since:
+                    lo = ti.min(lo, spans[b, since & 1, band, 0])
+                    hi = ti.max(hi, spans[b, since & 1, band, 1])
+        ja, je = ti.max(j0, lo - RADIUS), ti.min(jend, hi + RADIUS + 1)
+    return ja, je
 
 
-assert BAND_ROWS >= RADIUS, "_awake's argument needs bands at least RADIUS rows high"
+assert BAND_ROWS >= RADIUS, "_awake_span's argument needs bands at least RADIUS rows high"
 
 
 @ti.func
@@ -182,65 +193,88 @@ def _put_rate(src: ti.template(), wall: ti.template(), rate: ti.template(), shar
 
 @ti.func
 def rates_pass(src: ti.template(), wall: ti.template(), win: ti.template(), wh, ww, thr_axis, thr_diag,
-               rate: ti.template(), share: ti.template(), stamp: ti.template(), since):
-    """Pass 1: the rate and the share of every cell of the awake rows (``_awake``) of each env's window. The
-    window's first and last rows and each row's first and last cells take the clamped path; the interior of a row
-    is a loop of its own, free of clamps and flags, which LLVM vectorizes (why activity goes by whole rows)."""
+               rate: ti.template(), share: ti.template(), stamp: ti.template(), spans: ti.template(), since):
+    """Pass 1: the rate and the share of every cell of each row's awake span (``_awake_span``) of each env's
+    window. The window's first and last rows and each row's first and last cells take the clamped path; the rest
+    of the span is a loop of its own, free of clamps and flags, which LLVM vectorizes."""
     for b, ii in ti.ndrange(src.shape[0], wh):
         i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
         i = i0 + ii
-        if i < i1 and _awake(stamp, b, i // BAND_ROWS, since):
-            jend = ti.min(j0 + ww, j1)
-            if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
-                _put_rate(src, wall, rate, share, b, i, j0, _clamped(i, j0, i0, i1, j0, j1), thr_axis, thr_diag)
-                for j in range(j0 + 1, jend - 1):
-                    _put_rate(src, wall, rate, share, b, i, j, _interior(i, j), thr_axis, thr_diag)
-                last = jend - 1
-                _put_rate(src, wall, rate, share, b, i, last, _clamped(i, last, i0, i1, j0, j1), thr_axis, thr_diag)
-            else:
-                for j in range(j0, jend):
-                    _put_rate(src, wall, rate, share, b, i, j, _clamped(i, j, i0, i1, j0, j1), thr_axis, thr_diag)
+        jend = ti.min(j0 + ww, j1)
+        if i < i1:
+            ja, je = _awake_span(stamp, spans, b, i, j0, jend, since)
+            if ja < je:
+                if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
+                    if ja == j0:
+                        _put_rate(src, wall, rate, share, b, i, j0, _clamped(i, j0, i0, i1, j0, j1), thr_axis,
+                                  thr_diag)
+                    for j in range(ti.max(ja, j0 + 1), ti.min(je, jend - 1)):
+                        _put_rate(src, wall, rate, share, b, i, j, _interior(i, j), thr_axis, thr_diag)
+                    if je == jend:
+                        last = jend - 1
+                        _put_rate(src, wall, rate, share, b, i, last, _clamped(i, last, i0, i1, j0, j1), thr_axis,
+                                  thr_diag)
+                else:
+                    for j in range(ja, je):
+                        _put_rate(src, wall, rate, share, b, i, j, _clamped(i, j, i0, i1, j0, j1), thr_axis,
+                                  thr_diag)
 
 
 @ti.func
 def apply_pass(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(),
                share: ti.template(), win: ti.template(), wh, ww, thr_axis, thr_diag, moved: ti.template(), sweep,
-               stamp: ti.template(), since, sweep_id):
-    """Pass 2: dst = src + inflows - outflows over the awake rows of each env's window; adds the quanta moved to
-    moved[b, sweep] and stamps the bands with a changed cell with ``sweep_id``."""
+               stamp: ti.template(), spans: ti.template(), since, sweep_id):
+    """Pass 2: dst = src + inflows - outflows over each row's awake span of each env's window; adds the quanta
+    moved to moved[b, sweep], stamps the bands with a changed cell with ``sweep_id`` and records their first and
+    last changed column in ``spans[b, sweep_id & 1]`` (cleared first)."""
+    for b, band in ti.ndrange(src.shape[0], stamp.shape[1]):
+        spans[b, sweep_id & 1, band, 0], spans[b, sweep_id & 1, band, 1] = NO_CHANGE
     for b, ii in ti.ndrange(src.shape[0], wh):
         i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
         i = i0 + ii
-        if i < i1 and _awake(stamp, b, i // BAND_ROWS, since):
-            jend = ti.min(j0 + ww, j1)
+        jend = ti.min(j0 + ww, j1)
+        if i < i1:
+            ja, je = _awake_span(stamp, spans, b, i, j0, jend, since)
             out_row = ti.i64(0)
-            churn = 0  # the bits of every cell's change: 0 when none changed
-            if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
-                first, o = _apply(src, wall, rate, share, b, i, j0, _clamped(i, j0, i0, i1, j0, j1), thr_axis,
-                                  thr_diag)
-                dst[b, i, j0] = first
-                churn |= first - src[b, i, j0]
-                out_row += o
-                for j in range(j0 + 1, jend - 1):
-                    mid, o2 = _apply(src, wall, rate, share, b, i, j, _interior(i, j), thr_axis, thr_diag)
-                    dst[b, i, j] = mid
-                    churn |= mid - src[b, i, j]
-                    out_row += o2
-                last = jend - 1
-                end, o3 = _apply(src, wall, rate, share, b, i, last, _clamped(i, last, i0, i1, j0, j1), thr_axis,
-                                 thr_diag)
-                dst[b, i, last] = end
-                churn |= end - src[b, i, last]
-                out_row += o3
-            else:
-                for j in range(j0, jend):
-                    edge, o4 = _apply(src, wall, rate, share, b, i, j, _clamped(i, j, i0, i1, j0, j1), thr_axis,
-                                      thr_diag)
-                    dst[b, i, j] = edge
-                    churn |= edge - src[b, i, j]
-                    out_row += o4
-            if churn != 0:  # the band's rows may all write it: the same value
-                stamp[b, i // BAND_ROWS] = sweep_id
+            lo, hi = NO_CHANGE
+            if ja < je:
+                if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
+                    if ja == j0:
+                        first, o = _apply(src, wall, rate, share, b, i, j0, _clamped(i, j0, i0, i1, j0, j1),
+                                          thr_axis, thr_diag)
+                        dst[b, i, j0] = first
+                        if first != src[b, i, j0]:
+                            lo, hi = j0, j0
+                        out_row += o
+                    for j in range(ti.max(ja, j0 + 1), ti.min(je, jend - 1)):
+                        mid, o2 = _apply(src, wall, rate, share, b, i, j, _interior(i, j), thr_axis, thr_diag)
+                        dst[b, i, j] = mid
+                        changed = mid != src[b, i, j]
+                        lo = ti.min(lo, ti.select(changed, j, NO_CHANGE[0]))
+                        hi = ti.max(hi, ti.select(changed, j, NO_CHANGE[1]))
+                        out_row += o2
+                    if je == jend:
+                        last = jend - 1
+                        end, o3 = _apply(src, wall, rate, share, b, i, last, _clamped(i, last, i0, i1, j0, j1),
+                                         thr_axis, thr_diag)
+                        dst[b, i, last] = end
+                        if end != src[b, i, last]:
+                            lo, hi = ti.min(lo, last), last
+                        out_row += o3
+                else:
+                    for j in range(ja, je):
+                        edge, o4 = _apply(src, wall, rate, share, b, i, j, _clamped(i, j, i0, i1, j0, j1),
+                                          thr_axis, thr_diag)
+                        dst[b, i, j] = edge
+                        changed = edge != src[b, i, j]
+                        lo = ti.min(lo, ti.select(changed, j, NO_CHANGE[0]))
+                        hi = ti.max(hi, ti.select(changed, j, NO_CHANGE[1]))
+                        out_row += o4
+            if lo <= hi:  # the band's rows may all write its stamp: the same value
+                band = i // BAND_ROWS
+                stamp[b, band] = sweep_id
+                ti.atomic_min(spans[b, sweep_id & 1, band, 0], lo)
+                ti.atomic_max(spans[b, sweep_id & 1, band, 1], hi)
             if out_row != 0:
                 ti.atomic_add(moved[b, sweep], out_row)
 
@@ -263,28 +297,28 @@ def build(storage: str) -> SimpleNamespace:
 
     @ti.kernel
     def slip_rates(src: g.i32, wall: g.u8, win: Windows, wh: ti.i32, ww: ti.i32, thr_axis: ti.i32,
-                   thr_diag: ti.i32, rate: g.f32, share: g.i32, stamp: Stamps, since: ti.i32):
-        rates_pass(src, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, since)
+                   thr_diag: ti.i32, rate: g.f32, share: g.i32, stamp: Stamps, spans: Spans, since: ti.i32):
+        rates_pass(src, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, since)
 
     @ti.kernel
     def slip_apply(src: g.i32, dst: g.i32, wall: g.u8, rate: g.f32, share: g.i32, win: Windows, wh: ti.i32,
                    ww: ti.i32, thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, sweep: ti.i32, stamp: Stamps,
-                   since: ti.i32, sweep_id: ti.i32):
-        apply_pass(src, dst, wall, rate, share, win, wh, ww, thr_axis, thr_diag, moved, sweep, stamp, since,
+                   spans: Spans, since: ti.i32, sweep_id: ti.i32):
+        apply_pass(src, dst, wall, rate, share, win, wh, ww, thr_axis, thr_diag, moved, sweep, stamp, spans, since,
                    sweep_id)
 
     @ti.kernel
     def slip_pair(h: g.i32, scratch: g.i32, wall: g.u8, rate: g.f32, share: g.i32, win: Windows, wh: ti.i32,
                   ww: ti.i32, thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, first: ti.i32, stamp: Stamps,
-                  since: ti.i32, sweep_id: ti.i32):
+                  spans: Spans, since: ti.i32, sweep_id: ti.i32):
         """Two sweeps in one launch, h -> scratch -> h, numbered sweep_id and sweep_id + 1; their transfers are
         counted in moved[b, first (+ 1)]. (More sweeps per kernel would save launches but Taichi's compile time
         grows steeply with kernel size.)"""
-        rates_pass(h, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, since)
-        apply_pass(h, scratch, wall, rate, share, win, wh, ww, thr_axis, thr_diag, moved, first, stamp, since,
+        rates_pass(h, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, since)
+        apply_pass(h, scratch, wall, rate, share, win, wh, ww, thr_axis, thr_diag, moved, first, stamp, spans, since,
                    sweep_id)
-        rates_pass(scratch, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, sweep_id)
-        apply_pass(scratch, h, wall, rate, share, win, wh, ww, thr_axis, thr_diag, moved, first + 1, stamp,
+        rates_pass(scratch, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, sweep_id)
+        apply_pass(scratch, h, wall, rate, share, win, wh, ww, thr_axis, thr_diag, moved, first + 1, stamp, spans,
                    sweep_id, sweep_id + 1)
 
     @ti.kernel

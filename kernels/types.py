@@ -19,6 +19,9 @@ Windows = ti.types.ndarray(dtype=ti.i32, ndim=2)
 Counts = ti.types.ndarray(dtype=ti.i64, ndim=2)
 Stamps = ti.types.ndarray(dtype=ti.i32, ndim=2)
 """(B, rows / BAND_ROWS) the number of the last sweep that changed each activity band of rows (``slippage``)."""
+Spans = ti.types.ndarray(dtype=ti.i32, ndim=4)
+"""(B, 2, rows / BAND_ROWS, 2) each band's first and last changed column in a sweep, in the slot of the sweep
+number's parity (``slippage``)."""
 Totals = ti.types.ndarray(dtype=ti.i64, ndim=1)
 PerEnvF = ti.types.ndarray(dtype=ti.f32, ndim=1)
 PerEnvI = ti.types.ndarray(dtype=ti.i32, ndim=1)

@@ -42,7 +42,7 @@ import numpy as np
 import taichi as ti
 from agpnet_taichi.kernels import slippage as slip_k
 from agpnet_taichi.kernels.slippage import ALL_AWAKE, BAND_ROWS, FAR, ONE, SHARE_BITS, SLACK_BITS
-from agpnet_taichi.kernels.types import BLADE, LOAD, Stamps
+from agpnet_taichi.kernels.types import BLADE, LOAD, Spans, Stamps
 
 try:
     import numba
@@ -292,42 +292,43 @@ class NumpySlip:
 # ---------------------------------------------------------------------------------------------------------
 @ti.kernel
 def fl_rates(src: ti.template(), wall: ti.template(), win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32,
-             td: ti.i32, rate: ti.template(), share: ti.template(), stamp: Stamps, since: ti.i32):
+             td: ti.i32, rate: ti.template(), share: ti.template(), stamp: Stamps, spans: Spans, since: ti.i32):
     """``slip_rates`` on fields."""
-    slip_k.rates_pass(src, wall, win, wh, ww, ta, td, rate, share, stamp, since)
+    slip_k.rates_pass(src, wall, win, wh, ww, ta, td, rate, share, stamp, spans, since)
 
 
 @ti.kernel
 def fl_apply(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(),
              share: ti.template(), win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32,
-             moved: ti.template(), sweep: ti.i32, stamp: Stamps, since: ti.i32, sweep_id: ti.i32):
+             moved: ti.template(), sweep: ti.i32, stamp: Stamps, spans: Spans, since: ti.i32, sweep_id: ti.i32):
     """``slip_apply`` on fields."""
-    slip_k.apply_pass(src, dst, wall, rate, share, win, wh, ww, ta, td, moved, sweep, stamp, since, sweep_id)
+    slip_k.apply_pass(src, dst, wall, rate, share, win, wh, ww, ta, td, moved, sweep, stamp, spans, since,
+                      sweep_id)
 
 
 @ti.kernel
 def nd_empty_rates(src: Heights, wall: Mask, win: Windows, wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32,
-                   rate: Rates, share: Heights, stamp: Stamps, since: ti.i32):
+                   rate: Rates, share: Heights, stamp: Stamps, spans: Spans, since: ti.i32):
     """The arguments of ``slip_rates`` and no work: the launch cost."""
 
 
 @ti.kernel
 def nd_empty_apply(src: Heights, dst: Heights, wall: Mask, rate: Rates, share: Heights, win: Windows, wh: ti.i32,
-                   ww: ti.i32, ta: ti.i32, td: ti.i32, moved: Counts, sweep: ti.i32, stamp: Stamps, since: ti.i32,
+                   ww: ti.i32, ta: ti.i32, td: ti.i32, moved: Counts, sweep: ti.i32, stamp: Stamps, spans: Spans, since: ti.i32,
                    sweep_id: ti.i32):
     pass
 
 
 @ti.kernel
 def fl_empty_rates(src: ti.template(), wall: ti.template(), win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32,
-                   td: ti.i32, rate: ti.template(), share: ti.template(), stamp: Stamps, since: ti.i32):
+                   td: ti.i32, rate: ti.template(), share: ti.template(), stamp: Stamps, spans: Spans, since: ti.i32):
     pass
 
 
 @ti.kernel
 def fl_empty_apply(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(),
                    share: ti.template(), win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32,
-                   moved: ti.template(), sweep: ti.i32, stamp: Stamps, since: ti.i32, sweep_id: ti.i32):
+                   moved: ti.template(), sweep: ti.i32, stamp: Stamps, spans: Spans, since: ti.i32, sweep_id: ti.i32):
     pass
 
 
@@ -346,6 +347,7 @@ class TaichiSlip:
         self.ta, self.td, self.pair, self.tree = ta, td, pair, None
         # Sweeps visit every row (since = ALL_AWAKE; slip_pair's second sweep those that changed in its first).
         self.stamp = ti.ndarray(ti.i32, (h0.shape[0], -(-h0.shape[1] // BAND_ROWS)))
+        self.spans = ti.ndarray(ti.i32, (h0.shape[0], 2, -(-h0.shape[1] // BAND_ROWS), 2))
         if fields:
             self._make_fields(h0.shape)
             self.rates, self.apply = (fl_empty_rates, fl_empty_apply) if empty else (fl_rates, fl_apply)
@@ -398,13 +400,13 @@ class TaichiSlip:
             assert n % 2 == 0
             for s in range(0, n, 2):
                 slip_k.slip_pair(self.h, self.scratch, self.wall, self.rate, self.share, self.window, wh, ww, ta, td,
-                                 self.counts, s % 32, self.stamp, ALL_AWAKE, s)
+                                 self.counts, s % 32, self.stamp, self.spans, ALL_AWAKE, s)
         else:
             for s in range(n):
                 self.rates(self.a, self.wall, self.window, wh, ww, ta, td, self.rate, self.share, self.stamp,
-                           ALL_AWAKE)
+                           self.spans, ALL_AWAKE)
                 self.apply(self.a, self.b, self.wall, self.rate, self.share, self.window, wh, ww, ta, td,
-                           self.counts, s % 32, self.stamp, ALL_AWAKE, s)
+                           self.counts, s % 32, self.stamp, self.spans, ALL_AWAKE, s)
                 self.a, self.b = self.b, self.a
         ti.sync()
 

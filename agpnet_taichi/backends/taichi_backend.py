@@ -59,6 +59,8 @@ class TaichiBackend:
         self._stamp = ti.ndarray(ti.i32, (b, -(-nrow // slippage.BAND_ROWS)))
         """The slippage's activity stamps (``kernels.slippage``), numbered by ``_sweep_id``."""
         self._stamp.fill(slippage.ALL_AWAKE)
+        self._spans = ti.ndarray(ti.i32, (b, 2, -(-nrow // slippage.BAND_ROWS), 2))
+        """Each band's changed columns in a sweep (``kernels.slippage``), written by every sweep."""
         self._sweep_id = 0
         self._plan: tuple[ti.Ndarray, ti.Ndarray] | None = None
         """A leg's plan on the device (``_upload``)."""
@@ -182,13 +184,15 @@ class TaichiBackend:
         ta, td = self.thresholds
         for k in range(0, n - 1, 2):
             self.k.slip_pair(self.h, self.scratch, self.wall, self.rate, self.share, window, *extent, ta, td,
-                             counts, k % SETTLE_CHUNK, self._stamp, self._since(fresh and k == 0), self._sweep_id)
+                             counts, k % SETTLE_CHUNK, self._stamp, self._spans, self._since(fresh and k == 0),
+                             self._sweep_id)
             self._sweep_id += 2
         if n % 2:
             since = self._since(fresh and n == 1)
-            self.k.slip_rates(self.h, self.wall, window, *extent, ta, td, self.rate, self.share, self._stamp, since)
+            self.k.slip_rates(self.h, self.wall, window, *extent, ta, td, self.rate, self.share, self._stamp,
+                              self._spans, since)
             self.k.slip_apply(self.h, self.scratch, self.wall, self.rate, self.share, window, *extent, ta, td,
-                              counts, (n - 1) % SETTLE_CHUNK, self._stamp, since, self._sweep_id)
+                              counts, (n - 1) % SETTLE_CHUNK, self._stamp, self._spans, since, self._sweep_id)
             self._sweep_id += 1
             self.k.copy_window(self.scratch, self.h, window, *extent)
 
