@@ -133,6 +133,19 @@ def _collect(args) -> int:
     return 0
 
 
+def _evaluation_flags(parser, scenarios, episodes: int, per: str, seeds_note: str = "") -> None:
+    """--scenario, --episodes and --seed-eval of the reproduce commands."""
+    from .reproduce import SEED_EVAL
+    from .scenarios import SCENARIOS
+
+    parser.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=scenarios,
+                        help=f"evaluation scenarios (default {' '.join(scenarios)})")
+    parser.add_argument("--episodes", type=_positive_int, default=episodes,
+                        help=f"evaluation episodes per {per} (default {episodes})")
+    parser.add_argument("--seed-eval", type=int, default=SEED_EVAL,
+                        help=f"evaluation episode k is reset with this + k (default {SEED_EVAL}{seeds_note})")
+
+
 def _outside_mask_flag(parser) -> None:
     parser.add_argument("--no-outside-mask", dest="outside_mask", action="store_false",
                         help="let the policy's heads choose pixels at least half outside the site (the paper's; "
@@ -457,13 +470,7 @@ def main(argv: list[str] | None = None) -> int:
                          help="which ablations (default all three)")
     for p, episodes, dataset_episodes in ((rep_table, 50, 150), (rep_abl, 20, 50)):
         p.add_argument("--out", required=True, help="folder for the runs, the evaluations and the tables")
-        p.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=paper,
-                       help="evaluation scenarios (default init continuous edge)")
-        p.add_argument("--episodes", type=_positive_int, default=episodes,
-                       help=f"evaluation episodes per policy and scenario (default {episodes})")
-        p.add_argument("--seed-eval", type=int, default=SEED_EVAL,
-                       help=f"evaluation episode k is reset with this + k (default {SEED_EVAL}, apart from the expert "
-                            f"data)")
+        _evaluation_flags(p, paper, episodes, "policy and scenario", ", apart from the expert data")
         p.add_argument("--dataset-episodes", type=_positive_int, default=dataset_episodes,
                        help=f"SnP episodes per scenario of the expert data collected (default {dataset_episodes})")
         p.add_argument("--bc-steps", type=_positive_int, default=BC_STEPS,
@@ -504,12 +511,7 @@ def main(argv: list[str] | None = None) -> int:
     rep_noise.add_argument("--levels", nargs="+", type=_noise_level, default=list(NOISE_LEVELS),
                            help=f"noise levels of the figure, multiples of the study's noise (default "
                                 f"{' '.join(f'{v:g}' for v in NOISE_LEVELS)}; 0 and 1 are always run)")
-    rep_noise.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=paper,
-                           help="evaluation scenarios (default init continuous edge)")
-    rep_noise.add_argument("--episodes", type=_positive_int, default=NOISE_EPISODES,
-                           help=f"evaluation episodes per policy, scenario and level (default {NOISE_EPISODES})")
-    rep_noise.add_argument("--seed-eval", type=int, default=SEED_EVAL,
-                           help=f"evaluation episode k is reset with this + k (default {SEED_EVAL})")
+    _evaluation_flags(rep_noise, paper, NOISE_EPISODES, "policy, scenario and level")
     rep_noise.add_argument("--dagger-episodes", type=_positive_int, default=DAGGER_EPISODES,
                            help=f"episodes per scenario the shipped policy drives under the noise, labelled by SnP "
                                 f"from the true state (default {DAGGER_EPISODES})")
