@@ -1,4 +1,4 @@
-"""Fidelity study: the Taichi simulator against the lightweight one (issue 7, item 1; ``agpnet fidelity``).
+"""Fidelity study: the Taichi simulator against the paper's lightweight one (``agpnet fidelity``).
 
 For every policy, scenario and seeded episode k (reset with ``seed + k``):
 

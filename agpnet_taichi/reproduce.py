@@ -1,4 +1,4 @@
-"""``agpnet reproduce``: the paper's runs and tables end to end (issue 5, item 4).
+"""``agpnet reproduce``: the paper's runs and tables end to end (Table I and the ablation study of the Experiments section).
 
 ``reproduce table`` trains every algorithm of ``policies.train.ALGOS`` (or a subset) into ``DIR/runs/``,
 evaluates every checkpoint and SnP on the same seeded episodes and writes the paper's Table I

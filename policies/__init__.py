@@ -1,4 +1,4 @@
-"""Grading policies: SnP, the rule-based expert, the sanity baselines, and trained networks (issue 5).
+"""Grading policies: SnP, the rule-based expert, the sanity baselines, and trained networks.
 
 A policy has a ``name`` and ``act(obs)``: a batch of observations (B, C, rows, cols) in, actions (B, 2) int64
 out, one (p, s) per env. ``make_policy`` builds one by name, or from a checkpoint file. The networks, BC and

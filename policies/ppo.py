@@ -1,4 +1,4 @@
-"""PPO for the grading MDP (issue 5, the RL part), after CleanRL's ``ppo.py``, with the losses as pure functions.
+"""PPO for the grading MDP (the paper's RL learner), after CleanRL's ``ppo.py``, with the losses as pure functions.
 
 The policy has two Categorical heads over the view's P pixels, p (where the push ends) and s (where the next
 starts): ``policy_net(obs) -> (logits_p, logits_s)``, each (B, P), the Gaussian prior already added, and

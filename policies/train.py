@@ -1,4 +1,4 @@
-"""``agpnet train``: one training run of a learner (issue 5, item 3) in a run folder, with TensorBoard logs,
+"""``agpnet train``: one training run of a learner in a run folder, with TensorBoard logs,
 atomic checkpoints and ``--resume``.
 
 Algorithms (``ALGOS``) compose from parts, each loss in its one place: ``bc`` (behaviour cloning on an expert

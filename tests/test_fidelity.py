@@ -1,4 +1,4 @@
-"""``agpnet fidelity``: the Taichi backend against the light one (issue 7, item 1), on tiny configurations."""
+"""``agpnet fidelity``: the Taichi backend against the light one, on tiny configurations."""
 
 import dataclasses
 import json

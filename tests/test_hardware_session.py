@@ -1,4 +1,4 @@
-"""Sessions (record, save atomically, load and validate) and the sim-versus-real comparison (issue 6, item 4)."""
+"""Sessions (record, save atomically, load and validate) and the sim-versus-real comparison."""
 
 import dataclasses
 import json

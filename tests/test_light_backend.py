@@ -1,4 +1,4 @@
-"""The lightweight backend's model (issue 16, item 4): exact mass, a smooth pile where a push ends, the
+"""The lightweight backend's model (the paper's): exact mass, a smooth pile where a push ends, the
 load-dependent speed, a batch that is B single envs bit for bit, and the vector env on it."""
 
 import math

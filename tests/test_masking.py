@@ -1,4 +1,4 @@
-"""Invalid-action masking inside the distribution (issue 17, item 1), on the real ``PolicyNet``.
+"""Invalid-action masking inside the distribution (as MaskablePPO), on the real ``PolicyNet``.
 
 The outside mask is applied in ``PolicyNet.forward`` (``mask_outside``), and every learner reads the heads through
 it, so the rollout's sampling, the PPO update's log-probs and entropy and the BC loss all see one masked

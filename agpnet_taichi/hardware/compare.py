@@ -1,5 +1,5 @@
 """Simulation against reality: replay a session in the soil simulator and compare the height maps step by step
-(issue 6, item 4; the paper's Fig. 1 puts simulated and real height maps side by side).
+(the paper's Fig. 1 puts simulated and real height maps side by side).
 
 For each backend, a ``SoilSim`` starts from the session's first measured height map (``SoilSim.set_heights``)
 with the session's target grade (``set_target``: the blade never cuts below it), then runs each later step's

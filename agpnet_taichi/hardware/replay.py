@@ -1,7 +1,7 @@
 """``ReplayDozer``: a recorded list of legs and velocity commands (``SimDozer.log``), saved atomically as JSON
 and played back into a driver: legs through ``run_leg`` (a ``SimDozer``), commands through ``command``.
 
-Minimal: it replays what was sent, not what was measured (the sessions of issue 6, item 4, hold the poses and
+Minimal: it replays what was sent, not what was measured (the sessions of ``hardware.session`` hold the poses and
 height maps)."""
 
 from __future__ import annotations

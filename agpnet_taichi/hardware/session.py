@@ -1,4 +1,4 @@
-"""Sessions: a record of a prototype run, everything sent and seen, for ``agpnet compare`` (issue 6, item 4).
+"""Sessions: a record of a prototype run, everything sent and seen, for ``agpnet compare``.
 
 A session holds the config needed to replay it and five timestamped streams:
 
