@@ -29,7 +29,7 @@ import numpy as np
 
 from . import __version__
 from .env import EnvConfig
-from .io import atomic_write, read_npz
+from .io import atomic_write, jsonable, read_npz
 from .rollout import Episode
 
 FORMAT = "agpnet-dataset"
@@ -54,29 +54,11 @@ META_KEY = "meta"
 # Config <-> JSON
 
 
-def _jsonable(value, where: str):
-    """``value`` with tuples as lists and numpy scalars as Python ones; refuses what JSON cannot hold exactly."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v, f"{where}.{k}" if where else str(k)) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v, f"{where}[{i}]") for i, v in enumerate(value)]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if value is None or isinstance(value, (bool, int, str)):
-        return value
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            raise ValueError(f"{where} must be finite to be stored as JSON, got {value!r}")
-        return value
-    raise ValueError(f"{where} must be JSON-serializable (dict, list, str, number, bool or None), "
-                     f"got {type(value).__name__}")
-
-
 def config_dict(config: EnvConfig) -> dict:
     """``dataclasses.asdict(config)`` as JSON holds it (tuples become lists), the form stored in the file."""
     if not isinstance(config, EnvConfig):
         raise ValueError(f"config must be an EnvConfig, got {type(config).__name__}")
-    return _jsonable(dataclasses.asdict(config), "config")
+    return jsonable(dataclasses.asdict(config), "config")
 
 
 ADDED_FIELDS = {"reward.unfinished": 0.0}
@@ -231,7 +213,7 @@ def write_dataset(path, episodes: list[Episode], config: EnvConfig, meta: dict |
     cfg = config_dict(config)
     if meta is not None and not isinstance(meta, dict):
         raise ValueError(f"meta must be a dict (JSON-serializable) or None, got {type(meta).__name__}")
-    user = _jsonable(meta if meta is not None else {}, "meta")
+    user = jsonable(meta if meta is not None else {}, "meta")
     arrays, policy, scenarios = _episode_arrays(episodes, config)
     n, e = len(arrays["actions"]), len(arrays["episode_seed"])
     header = {

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import binomtest
 
-from .io import atomic_write
+from .io import atomic_write, jsonable
 from .rollout import Episode, _recorded, run_episodes
 
 FORMAT = 2
@@ -88,17 +88,6 @@ def check_request(policies, scenarios, episodes, seed, config):
     if not isinstance(config, EnvConfig):
         raise ValueError(f"config must be an EnvConfig or None, got {type(config).__name__}")
     return policy_names, scenario_names, int(episodes), int(seed), config
-
-
-def _jsonable(value):
-    """``value`` as JSON holds it: tuples as lists, numpy scalars as Python numbers."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 def episode_values(episodes: Sequence[Episode]) -> dict[str, list[float]]:
@@ -179,7 +168,7 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
             runs[policy][scenario], values[policy][scenario] = eps, episode_values(eps)
             table[policy][scenario] = _stats(values[policy][scenario])
     meta = {"seed": int(seed), "episodes": int(episodes), "scenarios": scenario_names, "policies": policy_names,
-            "backend": backend, "storage": storage, "config": _jsonable(dataclasses.asdict(config)),
+            "backend": backend, "storage": storage, "config": jsonable(dataclasses.asdict(config), "config"),
             "version": __version__, "format": FORMAT,
             **noise_meta(noise, {p: trained_noise(p) for p in policy_names})}
     return Evaluation(table, meta, runs, values)

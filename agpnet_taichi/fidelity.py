@@ -342,16 +342,16 @@ def _write_text(path, text: str) -> Path:
 
 
 def write_json(report: FidelityReport, path) -> Path:
-    from .evaluate import _jsonable
+    from .io import jsonable
 
-    text = json.dumps(_jsonable(report.to_dict()), indent=2, ensure_ascii=False, allow_nan=False) + "\n"
+    text = json.dumps(jsonable(report.to_dict(), "report"), indent=2, ensure_ascii=False, allow_nan=False) + "\n"
     return _write_text(path, text)
 
 
 def difference_figure(report: FidelityReport, config, path, *, dpi: float = 80) -> Path:
     """The final dH of each backend (one scale) and taichi - light (a symmetric scale) of the first replayed
     episode."""
-    from .figures import _figure
+    from .figures import agg_figure
 
     def limit(x) -> float:  # robust: the light backend's ridges are tall spikes that would wash out the rest
         return max(float(np.percentile(np.abs(x), CLIP_PERCENTILE)), 1e-6)
@@ -360,7 +360,7 @@ def difference_figure(report: FidelityReport, config, path, *, dpi: float = 80) 
     diff = fm["taichi"].astype(np.float64) - fm["light"]
     lim_h, lim_d = limit(np.stack([fm["taichi"], fm["light"]])), limit(diff)
     width, height = config.sim.extent
-    fig = _figure((11, 3.6 * height / width + 1.2), dpi)
+    fig = agg_figure((11, 3.6 * height / width + 1.2), dpi)
     axes = fig.subplots(1, 3, squeeze=False)[0]
     for ax, (title, img, lim, cmap) in zip(axes, (("taichi dH", fm["taichi"], lim_h, "BrBG_r"),
                                                   ("light dH", fm["light"], lim_h, "BrBG_r"),
@@ -378,12 +378,12 @@ def difference_figure(report: FidelityReport, config, path, *, dpi: float = 80) 
 def volume_figure(report: FidelityReport, path, *, dpi: float = 80) -> Path:
     """Volume left per step of every same-actions replay: one panel per (policy, scenario), taichi solid and
     light dashed, one colour per episode."""
-    from .figures import _figure
+    from .figures import agg_figure
 
     cells = list(dict.fromkeys((p, s) for p, s, _, _ in report.volume_curves))
     cols = min(3, len(cells))
     rows = math.ceil(len(cells) / cols)
-    fig = _figure((4.0 * cols, 3.0 * rows), dpi)
+    fig = agg_figure((4.0 * cols, 3.0 * rows), dpi)
     axes = fig.subplots(rows, cols, squeeze=False).ravel()
     for ax, cell in zip(axes, cells):
         for p, s, k, vols in report.volume_curves:

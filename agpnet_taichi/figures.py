@@ -93,7 +93,7 @@ def _check_suffix(path, accepted: Sequence[str], what: str) -> Path:
 # --- drawing ------------------------------------------------------------------------------------------------
 
 
-def _figure(size: tuple[float, float], dpi: float):
+def agg_figure(size: tuple[float, float], dpi: float):
     """A figure on its own Agg canvas: no pyplot state, nothing to close."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -225,7 +225,7 @@ def trajectory_figure(episode: Episode, config: EnvConfig, path: str | os.PathLi
     shown = maps[[b for _, b in ranges]]
     limit = _limit(shown)
     w, h = _panel_size(sim)
-    fig = _figure((w * len(ranges) + 0.8, h + 0.6), dpi)
+    fig = agg_figure((w * len(ranges) + 0.8, h + 0.6), dpi)
     axes = fig.subplots(1, len(ranges), squeeze=False)[0]
     for ax, (a, b), dh in zip(axes, ranges, shown):
         image = _draw_map(ax, dh, sim, limit, episode.target_zone)
@@ -254,7 +254,7 @@ def snapshot_figure(episode: Episode, config: EnvConfig, path: str | os.PathLike
     maps, poses, traj = np.asarray(episode.maps), np.asarray(episode.poses), np.asarray(episode.trajectory)
     limit = _limit(maps[[0, -1]])
     w, h = _panel_size(sim)
-    fig = _figure((2 * w + 0.8, h + 0.9), dpi)
+    fig = agg_figure((2 * w + 0.8, h + 0.9), dpi)
     before, after = fig.subplots(1, 2, squeeze=True)
     image = _draw_map(before, maps[0], sim, limit, episode.target_zone)
     _draw_dozer(before, poses[0], sim)
@@ -287,7 +287,7 @@ def episode_animation(episode: Episode, config: EnvConfig, path: str | os.PathLi
     from matplotlib.collections import LineCollection
 
     w, h = _panel_size(sim)
-    fig = _figure((w + 1.0, h + 0.5), dpi)
+    fig = agg_figure((w + 1.0, h + 0.5), dpi)
     ax = fig.subplots()
     image = _draw_map(ax, maps[0], sim, _limit(maps), episode.target_zone)
     fig.colorbar(image, ax=ax, label="dH (m)", shrink=0.9)
@@ -379,7 +379,7 @@ def noise_figure(levels: Sequence[float], curves: dict[str, Sequence[tuple[float
             raise ValueError(f"curves[{label!r}] must hold one finite (mean, se >= 0) per level, shape "
                              f"({len(xs)}, 2), got {a.shape}")
         arrays[str(label)] = a
-    fig = _figure((5.2, 3.4), dpi)
+    fig = agg_figure((5.2, 3.4), dpi)
     ax = fig.add_subplot()
     for label, a in arrays.items():
         ax.errorbar(xs, a[:, 0], yerr=a[:, 1], marker="o", capsize=3, label=label)

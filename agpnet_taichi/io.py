@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 import tokenize
@@ -20,6 +21,25 @@ surfaces from numpy's header parser as a SyntaxError or a tokenize.TokenError, b
 one in a zip header as NotImplementedError (an unknown compression method) or RuntimeError (encrypted). A flip in
 the zip's metadata that zipfile ignores (a local header's time or CRC copy) leaves the arrays intact, and the
 readers check those against their SHA-256 digests."""
+
+
+def jsonable(value, where: str = "value"):
+    """``value`` as JSON holds it exactly: tuples as lists, numpy scalars as Python ones; anything JSON cannot hold
+    (a non-finite float, another type) is refused with a ValueError naming ``where`` and the path below it."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v, f"{where}.{k}" if where else str(k)) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if value is None or isinstance(value, (bool, int, str)):
+        return value
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ValueError(f"{where} must be finite to be stored as JSON, got {value!r}")
+        return value
+    raise ValueError(f"{where} must be JSON-serializable (dict, list, str, number, bool or None), "
+                     f"got {type(value).__name__}")
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:

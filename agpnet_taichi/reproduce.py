@@ -820,9 +820,9 @@ def run_ablations(plan: AblationPlan, progress: bool = False) -> Report:
               "meta": {"algo": plan.algo, **ev.meta(), "version": __version__, "warm_start": plan.warm_start,
                        "train": {n: dataclasses.asdict(by_name[n].config) for n in runs},
                        "datasets": [str(d.path) for d in plan.data]}}
-    from .dataset import _jsonable
+    from .io import jsonable
 
-    report = _jsonable(report, "ablations")
+    report = jsonable(report, "ablations")
     text = json.dumps(report, indent=2, ensure_ascii=False, allow_nan=False) + "\n"
     markdown = _ablation_markdown(report)
     paths = [atomic_write(plan.out / "ablations.json", lambda tmp: Path(tmp).write_text(text, encoding="utf-8")),

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .progress import ProgressBar
+
 
 @dataclass
 class Episode:
@@ -174,7 +176,7 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
     start(range(b), {i: i for i in range(b)}, info)
     queued = b
 
-    with _ProgressBar(progress, f"{name} / {scenario}", episodes) as advance:
+    with ProgressBar(progress, f"{name} / {scenario}", episodes) as advance:
         while any(r is not None for r in slots):
             active = np.array([r is not None for r in slots])
             ids = np.flatnonzero(active)
@@ -237,29 +239,3 @@ def _finish(r: _Recorder, policy: str, scenario: str, config, terminated: bool, 
         maps=None if r.maps is None else np.array(r.maps, np.float32),
         target_zone=r.zone,
         true_observations=np.array(r.true_observations, np.float32) if r.true_observations else None)
-
-
-class _ProgressBar:
-    """A rich progress bar of finished episodes on stderr, or nothing; the context gives ``advance()``."""
-
-    def __init__(self, show: bool, description: str, total: int):
-        self.show, self.description, self.total = bool(show), description, total
-        self._progress = None
-
-    def __enter__(self):
-        if not self.show:
-            return lambda: None
-        from rich.console import Console
-        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                                   TimeRemainingColumn)
-
-        self._progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                  TimeElapsedColumn(), TimeRemainingColumn(), console=Console(stderr=True))
-        self._progress.__enter__()
-        task = self._progress.add_task(self.description, total=self.total)
-        return lambda: self._progress.advance(task)
-
-    def __exit__(self, *exc):
-        if self._progress is not None:
-            self._progress.__exit__(*exc)
-        return False

@@ -17,6 +17,8 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from agpnet_taichi.progress import ProgressBar
+
 from .networks import VARIANTS, PolicyNet, check_lambda_sigma, mode
 
 
@@ -132,7 +134,6 @@ def train_bc(dataset, config: BCConfig | None = None, net: PolicyNet | None = No
     ``epochs``, one dict per epoch with ``train_loss`` and, with held-out episodes, ``holdout_loss`` and the
     agreement of the argmax actions with the expert's (``action_agreement``)."""
     from agpnet_taichi.dataset import Dataset, load_dataset
-    from agpnet_taichi.rollout import _ProgressBar
 
     config = BCConfig() if config is None else config
     if not isinstance(config, BCConfig):
@@ -165,7 +166,7 @@ def train_bc(dataset, config: BCConfig | None = None, net: PolicyNet | None = No
     history = {"train_episodes": train_eps.tolist(), "holdout_episodes": hold_eps.tolist(),
                "train_steps": len(train_rows), "holdout_steps": len(hold_rows), "chance": 1.0 / obs_cfg.pixels,
                "epochs": []}
-    with _ProgressBar(progress, "bc epochs", config.epochs) as advance:
+    with ProgressBar(progress, "bc epochs", config.epochs) as advance:
         for epoch in range(config.epochs):
             net.train()
             order = train_rows[rng.permutation(len(train_rows))]

@@ -49,7 +49,8 @@ def save_checkpoint(path, net: nn.Module, meta: dict | None = None, *, config) -
     ``EnvConfig``), to ``path`` atomically; ``meta`` (JSON-like plain types: training settings, history) is
     stored under ``"user"``. Returns the path."""
     from agpnet_taichi import __version__
-    from agpnet_taichi.dataset import _jsonable, config_dict
+    from agpnet_taichi.dataset import config_dict
+    from agpnet_taichi.io import jsonable
     from agpnet_taichi.io import atomic_write
 
     if not isinstance(path, (str, os.PathLike)) or Path(path).is_dir():
@@ -63,7 +64,7 @@ def save_checkpoint(path, net: nn.Module, meta: dict | None = None, *, config) -
                          f"{config.observation.shape}")
     if meta is not None and not isinstance(meta, dict):
         raise ValueError(f"meta must be a dict of plain types or None, got {type(meta).__name__}")
-    user = _jsonable(meta if meta is not None else {}, "meta")
+    user = jsonable(meta if meta is not None else {}, "meta")
     state = OrderedDict((k, v.detach().cpu().clone()) for k, v in net.state_dict().items())
     blob = {
         "format": FORMAT,

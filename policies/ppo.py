@@ -30,6 +30,7 @@ from torch import nn
 
 from ..env import EnvConfig, GradingVectorEnv
 from ..kernels import STORAGES
+from ..progress import ProgressBar
 from ..scenarios import SCENARIOS
 from ..sim import ARCHS, BACKENDS
 from .networks import log_prob_entropy  # one masked categorical for the rollout, the update and the nets
@@ -408,8 +409,6 @@ def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, val
            extra_params=(), after_step=None) -> list[dict]:
     """The loop of ``train_ppo``, on a built vector env and checked inputs; ``expert`` is None or the checked
     (observations, actions) arrays, with ``bc_loss``."""
-    from ..rollout import _ProgressBar
-
     device = next(policy_net.parameters()).device
     generator = torch.Generator().manual_seed(config.seed)
     params = list({id(p): p for p in [*(p for net in (policy_net, value_net) for p in net.parameters()),
@@ -435,7 +434,7 @@ def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, val
         torch.set_rng_state(resume["torch_rng"])
         first, global_step = int(resume["iteration"]) + 1, int(resume["global_step"])
     history, start, start_step = [], time.perf_counter(), global_step
-    with _ProgressBar(progress, f"ppo / {config.scenario}", config.num_iterations - first + 1) as advance:
+    with ProgressBar(progress, f"ppo / {config.scenario}", config.num_iterations - first + 1) as advance:
         for iteration in range(first, config.num_iterations + 1):
             lr = config.lr * (1.0 - (iteration - 1.0) / config.num_iterations) if config.anneal_lr else config.lr
             for group in optimizer.param_groups:

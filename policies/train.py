@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from agpnet_taichi.progress import ProgressBar
 from agpnet_taichi.uncertainty import NoiseConfig
 
 ALGOS = ("bc", "bc+cl", "rl", "rl+bc", "rl+bc+cl", "rl+bc+cl+res", "rl+bc+res", "rl+cl", "rl+res")
@@ -187,12 +188,13 @@ def stored_config(stored) -> dict:
 
 def full_config(config: TrainConfig, env_config) -> dict:
     """What ``config.json`` holds: the train config, the env config and (rl) the PPO config."""
-    from agpnet_taichi.dataset import _jsonable, config_dict
+    from agpnet_taichi.dataset import config_dict
+    from agpnet_taichi.io import jsonable
 
     out = {"format": "agpnet-train-config", "train": dataclasses.asdict(config), "env": config_dict(env_config)}
     if is_rl(config.algo):
         out["ppo"] = dataclasses.asdict(_ppo_config(config))
-    return _jsonable(out, "config")
+    return jsonable(out, "config")
 
 
 @dataclass
@@ -567,8 +569,6 @@ def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
 
 
 def _train_bc(prep: Prepared, run: _Run, state: dict | None, progress: bool, stop_after: int | None) -> dict:
-    from agpnet_taichi.rollout import _ProgressBar
-
     from .bc import _predict, action_agreement, bc_loss, split_episodes
 
     config, data, net = prep.config, prep.dataset, run.policy
@@ -600,7 +600,7 @@ def _train_bc(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
 
     metrics: dict = {}
     start, first = time.perf_counter(), step
-    with _ProgressBar(progress, f"bc / {' + '.join(Path(d).name for d in config.datasets)}", total - step) as advance:
+    with ProgressBar(progress, f"bc / {' + '.join(Path(d).name for d in config.datasets)}", total - step) as advance:
         while step < total:
             net.train()
             if pos >= len(order):

@@ -79,3 +79,15 @@ def test_every_declared_dependency_is_pinned(name):
     pins = _names(line for line in (ROOT / "constraints.txt").read_text().splitlines()
                   if line.strip() and not line.startswith("#"))
     assert name in pins, f"{name} is a dependency without a tested pin in constraints.txt"
+
+
+def test_no_module_imports_another_modules_underscore_name_for_the_shared_seams():
+    """JSON conversion, the progress bar and the Agg figure are public seams (``io.jsonable``,
+    ``progress.ProgressBar``, ``figures.agg_figure``): no module borrows a private copy of them any more."""
+    borrowed = []
+    for path in sorted(Path(ROOT, "agpnet_taichi").rglob("*.py")) + sorted(Path(ROOT, "policies").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ImportFrom):
+                names = [a.name for a in node.names]
+                borrowed += [f"{path.name}: {n}" for n in names if n in ("_jsonable", "_ProgressBar", "_figure")]
+    assert borrowed == []

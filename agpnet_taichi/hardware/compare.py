@@ -287,7 +287,7 @@ def comparison_figure(comparison: Comparison, path: str | os.PathLike, rows: int
     """Fig. 1 style: a row per selected step (up to ``rows``, evenly spread, the last included); columns the
     measured map, the simulated map of each backend (one height scale) and sim - real of each backend (one
     symmetric scale). Written atomically as PNG (or by the suffix: .png, .pdf, .svg)."""
-    from ..figures import _figure
+    from ..figures import agg_figure
 
     path = Path(path)
     fmt = path.suffix.lower()[1:]
@@ -312,7 +312,7 @@ def comparison_figure(comparison: Comparison, path: str | os.PathLike, rows: int
     rows_h, cols_w = real.shape[1:]
     ncols = 1 + 2 * len(names)
     panel = 2.6
-    fig = _figure((panel * ncols, panel * rows_h / cols_w * len(picks) + 1.0), dpi)
+    fig = agg_figure((panel * ncols, panel * rows_h / cols_w * len(picks) + 1.0), dpi)
     axes = fig.subplots(len(picks), ncols, squeeze=False)
     extent = (0, cols_w * comparison.cell_size, 0, rows_h * comparison.cell_size)
     for r, (i, step) in enumerate(zip(picks, labels)):

@@ -38,7 +38,8 @@ import numpy as np
 
 from .. import __version__
 from ..config import SimConfig
-from ..dataset import _from_dict, _jsonable, config_dict, config_difference
+from ..dataset import _from_dict, config_dict, config_difference
+from ..io import jsonable
 from ..env import EnvConfig
 from ..io import atomic_write, read_npz
 
@@ -61,7 +62,7 @@ def _config_meta(config) -> tuple[str, dict]:
     if isinstance(config, EnvConfig):
         return "EnvConfig", config_dict(config)
     if isinstance(config, SimConfig):
-        return "SimConfig", _jsonable(dataclasses.asdict(config), "config")
+        return "SimConfig", jsonable(dataclasses.asdict(config), "config")
     raise ValueError(f"config must be an EnvConfig or a SimConfig, got {type(config).__name__}")
 
 
@@ -216,7 +217,7 @@ def save_session(path, session: Session, user: dict | None = None) -> Path:
         "sha256": {name: _digest(a) for name, a in arrays.items()},
         "counts": {"steps": session.steps, "legs": len(session.leg_step), "commands": len(session.commands),
                    "poses": len(session.poses), "maps": len(session.maps)},
-        "user": _jsonable(dict(session.meta.get("user", {}) if user is None else user), "user"),
+        "user": jsonable(dict(session.meta.get("user", {}) if user is None else user), "user"),
     }
     blob = np.frombuffer(json.dumps(header, allow_nan=False).encode("utf-8"), np.uint8)
 
@@ -242,7 +243,7 @@ class SessionRecorder:
         self.path, self.config = Path(path), config
         self.sim_config = config.sim if isinstance(config, EnvConfig) else config
         self.target = None if target is None else self._map("target", target)
-        self.user = {} if user is None else _jsonable(dict(user), "user")
+        self.user = {} if user is None else jsonable(dict(user), "user")
         self._rows: dict[str, list] = {name: [] for name in ARRAYS}
         self._open = False
 
