@@ -442,7 +442,7 @@ def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, val
 
             # Rollout: T steps of the B envs. An env that ends is reset within the step (SAME_STEP); the value
             # of its final observation is kept where it truncated, for the bootstrap.
-            episode_returns, episode_lengths = [], []
+            episode_returns, episode_lengths, episode_ends = [], [], []
             for t in range(t_):
                 obs_buf[t] = obs
                 with torch.no_grad():
@@ -463,6 +463,7 @@ def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, val
                 for i in np.flatnonzero(term | trunc):
                     episode_returns.append(float(info["final_info"]["total_reward"][i]))
                     episode_lengths.append(int(info["final_info"]["actions"][i]))
+                    episode_ends.append((bool(info["final_info"]["done"][i]), bool(info["final_info"]["failed"][i])))
                 obs = torch.as_tensor(obs_np, device=device)
 
             with torch.no_grad():
@@ -518,6 +519,9 @@ def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, val
                 "episodes": len(episode_returns),
                 "episode_return": float(np.mean(episode_returns)) if episode_returns else math.nan,
                 "episode_length": float(np.mean(episode_lengths)) if episode_lengths else math.nan,
+                # the shares of the episodes that ended in this rollout: done (graded) and failed
+                "episode_done": float(np.mean([d for d, _ in episode_ends])) if episode_ends else math.nan,
+                "episode_failed": float(np.mean([f for _, f in episode_ends])) if episode_ends else math.nan,
                 "SPS": (global_step - start_step) / elapsed, "time": elapsed,
             })
             history.append(metrics)

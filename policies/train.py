@@ -505,6 +505,7 @@ def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
              "approx_kl": "losses/approx_kl", "clipfrac": "losses/clipfrac",
              "explained_variance": "losses/explained_variance", "SPS": "charts/SPS",
              "episode_return": "charts/episodic_return", "episode_length": "charts/episodic_length",
+             "episode_done": "charts/episodic_done", "episode_failed": "charts/episodic_failed",
              "bc_loss": "losses/bc_loss", "epochs": "charts/epochs", "curl_loss": "losses/curl_loss",
              "env_reward": "charts/env_reward", "expert_reward": "charts/expert_reward"}
     hooks, residual = {}, []

@@ -243,11 +243,14 @@ def test_train_ppo_is_deterministic_given_the_seed():
     assert [m for _, m in log1] == h1
     for a, b in zip(h1, h2):
         assert set(a) >= {"policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance",
-                          "SPS", "episode_return", "episode_length", "episodes", "learning_rate", "epochs"}
+                          "SPS", "episode_return", "episode_length", "episode_done", "episode_failed", "episodes",
+                          "learning_rate", "epochs"}
         same = {k: a[k] for k in a if k not in ("SPS", "time")}
         assert same == {k: b[k] for k in b if k not in ("SPS", "time")}
     assert sum(m["episodes"] for m in h1) > 0 and all(math.isfinite(m["episode_return"]) for m in h1
                                                       if m["episodes"])
+    assert all(0 <= m["episode_done"] <= 1 and 0 <= m["episode_failed"] <= 1 and m["episode_done"] + m["episode_failed"]
+               <= 1 for m in h1 if m["episodes"])
     assert all(torch.equal(a, b) for a, b in zip(w1, w2))
     assert not all(torch.equal(a, b) for a, b in zip(w1, [p.detach() for p in _nets(TINY)[0].parameters()]))
     assert torch.are_deterministic_algorithms_enabled() == deterministic
