@@ -71,7 +71,7 @@ def _evaluate(args) -> int:
     config = _config(args)
     result = evaluate(args.policy, args.scenario, args.episodes, seed=args.seed, config=config, backend=args.backend,
                       storage=args.storage, arch=args.arch, num_envs=args.num_envs, progress=True,
-                      record_maps=(0,) if args.figures else (), noise=_noise(args))
+                      record_maps=(0,) if args.figures else (), noise=_noise(args), sample=args.sample)
     print(to_markdown(result))
     if args.json:
         print(f"json: {write_json(result, args.json)}")
@@ -372,6 +372,9 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--json", help="write the table and its meta as JSON to this file")
     ev.add_argument("--csv", help="write the table as CSV (policy, scenario, metric, mean, std) to this file")
     ev.add_argument("--figures", help="write figures of episode 0 of every policy and scenario into this folder")
+    ev.add_argument("--sample", action="store_true",
+                    help="network policies draw their actions from their heads, seeded by --seed (the stochastic "
+                         "policy PPO trains), instead of the argmax; the draws depend on --num-envs too")
     _run_options(ev)
     _noise_flags(ev, "run every episode")
     ev.set_defaults(run=_evaluate, parser=ev)

@@ -137,14 +137,16 @@ def noise_meta(noise, trained: dict) -> dict:
 
 def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, backend: str = "taichi",
              storage: str = "ndarray", arch: str = "auto", num_envs: int | None = None, progress: bool = False,
-             record_maps=(), noise=None) -> Evaluation:
+             record_maps=(), noise=None, sample: bool = False) -> Evaluation:
     """Run ``episodes`` episodes (seeds ``seed + k``) of every policy in ``policies`` (names from
     ``policies.NAMES``, or checkpoint paths) on every scenario in ``scenarios`` (names from
     ``scenarios.SCENARIOS``) and summarize them. ``record_maps`` (False, True or episode indices) keeps those
     episodes' dH maps in every cell, for the figures. Each (policy, scenario) gets a fresh policy from
     ``make_policy(name, config, seed)``, so the random policy's draws repeat too. ``noise``: a
     ``uncertainty.NoiseConfig`` (None: none) every episode runs under, whatever noise a checkpoint was trained
-    under; both are recorded in the meta (``noise_meta``)."""
+    under; both are recorded in the meta (``noise_meta``). ``sample``: the network policies draw their actions
+    from their heads (seeded: episode draws depend on the seed and on ``num_envs``, the batch they are drawn in)
+    instead of taking the argmax; recorded in the meta as ``"sample": true``."""
     from . import __version__
     from .uncertainty import noise_of
 
@@ -164,13 +166,13 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
         for scenario in scenario_names:
             eps = run_episodes(policy, scenario, int(episodes), seed=int(seed), config=config, backend=backend,
                                storage=storage, arch=arch, num_envs=num_envs, record_maps=record_maps,
-                               progress=progress, noise=noise)
+                               progress=progress, noise=noise, sample=sample)
             runs[policy][scenario], values[policy][scenario] = eps, episode_values(eps)
             table[policy][scenario] = _stats(values[policy][scenario])
     meta = {"seed": int(seed), "episodes": int(episodes), "scenarios": scenario_names, "policies": policy_names,
             "backend": backend, "storage": storage, "config": jsonable(dataclasses.asdict(config), "config"),
             "version": __version__, "format": FORMAT,
-            **noise_meta(noise, {p: trained_noise(p) for p in policy_names})}
+            **noise_meta(noise, {p: trained_noise(p) for p in policy_names}), **({"sample": True} if sample else {})}
     return Evaluation(table, meta, runs, values)
 
 
@@ -287,7 +289,7 @@ def paired(evaluations: Sequence[Evaluation], baseline: str, metric: str = "rewa
                              f"of {sorted(ev.values) or 'no policy (a format 1 file?)'}")
         if not isinstance(ev.meta.get("seed"), int):
             raise ValueError(f"evaluation {i} must have an integer meta.seed, got {ev.meta.get('seed')!r}")
-        for key in ("backend", "storage", "config"):
+        for key in ("backend", "storage", "config", "sample"):  # sampled and argmax actions are two policies
             if ev.meta.get(key) != first.get(key):
                 raise ValueError(f"evaluation {i} must have the {key} of evaluation 0 for its episodes to pair")
         if NoiseConfig.from_dict(ev.meta.get("noise")) != NoiseConfig.from_dict(first.get("noise")):

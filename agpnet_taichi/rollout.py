@@ -115,9 +115,9 @@ class _Recorder:
 
 def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=None, backend: str = "taichi",
                  storage: str = "ndarray", arch: str = "auto", num_envs: int | None = None, record_maps=False,
-                 progress: bool = False, noise=None, record_true: bool = False) -> list[Episode]:
+                 progress: bool = False, noise=None, record_true: bool = False, sample: bool = False) -> list[Episode]:
     """Run ``episodes`` episodes of ``policy`` (an object with ``act``, or a name for
-    ``policies.make_policy(name, config, seed)``) on ``scenario``; episode k is reset with ``seed + k``. Returns
+    ``policies.make_policy(name, config, seed, sample)``) on ``scenario``; episode k is reset with ``seed + k``. Returns
     them ordered by k. ``num_envs`` slots (default min(episodes, 16); never more than ``episodes``) run on one
     vector env. ``record_maps`` (False, True, or a collection of episode indices) says whose dH maps and target
     zone are kept. ``progress`` shows a rich progress bar of finished episodes on stderr. ``noise``: a
@@ -148,7 +148,7 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
     if not isinstance(record_true, bool):
         raise ValueError(f"record_true must be True or False, got {record_true!r}")
     if isinstance(policy, str):
-        policy = make_policy(policy, config, seed)
+        policy = make_policy(policy, config, seed, sample)
     name = str(getattr(policy, "name", type(policy).__name__))
     seed, episodes = int(seed), int(episodes)
 

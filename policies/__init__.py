@@ -43,11 +43,14 @@ def shipped_net(name: str, env_config):
     return net
 
 
-def make_policy(name, env_config, seed: int = 0):
+def make_policy(name, env_config, seed: int = 0, sample: bool = False):
     """The policy for environments built with ``env_config``: ``name`` is one of ``NAMES`` (``seed`` seeds
-    the random policy; a ``SHIPPED`` name loads its checkpoint) or the path of a checkpoint file (``checkpoint.save_checkpoint``) of a ``PolicyNet``
-    made for ``env_config``, which acts by the argmax of its heads (``checkpoint.NetworkPolicy``, named after
-    the file's stem)."""
+    the random policy; a ``SHIPPED`` name loads its checkpoint) or the path of a checkpoint file
+    (``checkpoint.save_checkpoint``) of a ``PolicyNet`` made for ``env_config``, which acts by the argmax of its
+    heads, or with ``sample`` draws from them (seeded by ``seed``: the policy PPO trains) (``checkpoint.NetworkPolicy``,
+    named after the file's stem). ``sample`` leaves the other policies as they are."""
+    if not isinstance(sample, bool):
+        raise ValueError(f"sample must be a bool, got {sample!r}")
     if name == "snp":
         return SnPPolicy(env_config)
     if name == "random":
@@ -57,8 +60,8 @@ def make_policy(name, env_config, seed: int = 0):
     if name in SHIPPED or is_checkpoint_path(name):
         from .checkpoint import NetworkPolicy
         if name in SHIPPED:
-            return NetworkPolicy(shipped_net(name, env_config), name)
-        return NetworkPolicy.from_checkpoint(name, env_config)
+            return NetworkPolicy(shipped_net(name, env_config), name, sample=sample, seed=seed)
+        return NetworkPolicy.from_checkpoint(name, env_config, sample=sample, seed=seed)
     raise ValueError(f"policy must be one of {NAMES} or the path of a checkpoint file, got {name!r}"
                      + (" (no such file)" if isinstance(name, (str, os.PathLike)) else ""))
 

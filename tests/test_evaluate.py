@@ -440,3 +440,20 @@ def test_cli_collect(tmp_path, capsys):
     data = dataset.load_dataset(out)
     assert data.episodes() == 2
     assert f"dataset: {out}: 2 episodes, {len(data)} steps" in capsys.readouterr().out
+
+
+def test_sampled_actions_are_seeded_recorded_and_not_pooled_with_the_argmax(tmp_path):
+    """--sample: a network policy draws from its heads: the same seed gives the same episodes, another seed other
+    ones, the argmax others again; the meta says so, and paired refuses to pool sampled with argmax files."""
+    from agpnet_taichi.evaluate import evaluate, paired
+
+    config = dataclasses.replace(EnvConfig(), max_actions=3)
+    runs = {key: evaluate(["agpnet", "snp"], ["init"], 3, seed=seed, config=config, backend="light", sample=sample)
+            for key, (seed, sample) in {"a": (0, True), "a2": (0, True), "b": (1, True), "argmax": (0, False)}.items()}
+    actions = {k: [ep.actions.tolist() for ep in r.episodes["agpnet"]["init"]] for k, r in runs.items()}
+    assert actions["a"] == actions["a2"] and actions["a"] != actions["argmax"]
+    assert runs["a"].meta["sample"] is True and "sample" not in runs["argmax"].meta
+    assert [ep.actions.tolist() for ep in runs["a"].episodes["snp"]["init"]] == \
+        [ep.actions.tolist() for ep in runs["argmax"].episodes["snp"]["init"]]  # SnP does not sample
+    with pytest.raises(ValueError, match="sample of evaluation 0"):
+        paired([runs["argmax"], runs["b"]], baseline="snp")
