@@ -50,3 +50,16 @@ def test_agpnet_grades_init_sites_on_taichi():
     assert [e.done for e in episodes] == [True, True] and not any(e.failed for e in episodes)
     # the done bonus (10) less under five minutes of work (1 per minute): 9.66 and 7.69 for these weights
     assert all(e.graded_share >= 0.95 and e.total_reward > 5 for e in episodes)
+
+
+def test_rl_init_is_ppo_from_scratch_and_grades_init():
+    """``rl_init``: PPO from scratch on Init (docs/rl_init.md), a PolicyNet for the default config, strictly (it
+    was trained with the end penalty); by its argmax and drawing from its heads alike it finishes Init sites on the
+    light backend (3 of 3 here; 50 of 50 held-out episodes each in docs/rl_init.md), where random finishes none."""
+    net, meta = load_checkpoint(SHIPPED["rl_init"], EnvConfig())
+    assert meta["user"]["algo"] == "rl" and net.norm == "group"
+    assert SHIPPED["rl_init"].stat().st_size < 4 * 2**20
+    for sample in (False, True):
+        episodes = run_episodes("rl_init", "init", 3, seed=5000, backend="light", sample=sample)
+        assert sum(ep.done for ep in episodes) == 3
+    assert sum(ep.done for ep in run_episodes("random", "init", 3, seed=5000, backend="light")) == 0
