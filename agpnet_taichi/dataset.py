@@ -92,8 +92,9 @@ def _from_dict(cls, data: dict, where: str):
         else:
             kwargs[name] = value
     for name in names - set(data):
-        if _field_path(where, name) in ADDED_FIELDS:
-            kwargs[name] = ADDED_FIELDS[_field_path(where, name)]
+        path = _field_path(where, name)
+        if path in ADDED_FIELDS:
+            kwargs[name] = ADDED_FIELDS[path]
     return cls(**kwargs)
 
 

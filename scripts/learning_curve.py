@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import io as _stdio
 from pathlib import Path
 
 import numpy as np
@@ -70,12 +69,13 @@ def main(argv=None) -> int:
     fig.suptitle(args.title or f"{args.run.name}: training episodes", fontsize=10)
     atomic_write(args.out, lambda tmp: fig.savefig(tmp, format="png"))
     if args.csv:
-        buf = _stdio.StringIO()
-        writer = csv.writer(buf)
-        writer.writerow(["step", "done", "reward", "length"])
-        writer.writerows(zip(curve["step"].tolist(), *(np.round(curve[k], 6).tolist() for k in ("done", "reward",
-                                                                                               "length"))))
-        atomic_write(args.csv, lambda tmp: Path(tmp).write_text(buf.getvalue()))
+        def write_csv(tmp: str) -> None:
+            with open(tmp, "w", newline="") as f:
+                writer = csv.writer(f)
+                writer.writerow(["step", *TAGS])
+                writer.writerows(zip(curve["step"].tolist(), *(np.round(curve[k], 6).tolist() for k in TAGS)))
+
+        atomic_write(args.csv, write_csv)
     print(f"{len(curve['step'])} updates, last {args.window}: done {curve['done'][-args.window:].mean():.2f}, "
           f"reward {curve['reward'][-args.window:].mean():.2f}; wrote {args.out}")
     return 0
