@@ -9,8 +9,10 @@ from __future__ import annotations
 import contextlib
 import os
 import warnings
+from collections.abc import Callable, Sequence
 
 import taichi as ti
+from taichi.graph import Graph
 from taichi.lang.kernel_impl import Kernel
 from taichi.lang.misc import is_arch_supported
 
@@ -74,19 +76,70 @@ def current_arch() -> str | None:
     return _state["arch"]
 
 
+class Launches:
+    """A fixed sequence of kernel launches whose arguments are named: ``run(values)`` launches
+    ``kernel(*(values[name] for name in names))`` for each ``(kernel, names)`` of ``steps`` in order.
+
+    With ``graph`` (every array argument an ndarray) the sequence is compiled once, on its first run, into a
+    Taichi compute graph: a run is then one host call that binds the arguments in C++ (about 10 us a kernel on
+    this CPU against about 100 us for a launch from Python, where each argument is checked and converted), and
+    on a GPU one submission. Fields cannot be a graph's arguments (they are template arguments), so with
+    ``graph`` false the kernels are launched one by one, with the same arguments and the same results."""
+
+    def __init__(self, steps: Sequence[tuple[Callable, Sequence[str]]], graph: bool):
+        self.steps = [(kernel, tuple(names)) for kernel, names in steps]
+        self.names = tuple(dict.fromkeys(name for _, names in self.steps for name in names))
+        self.graph = graph
+        self._compiled: Graph | None = None
+
+    def _compile(self) -> Graph:
+        """The graph: one graph argument per name, typed by the kernels' annotations (which must agree)."""
+        args: dict = {}
+        builder = ti.graph.GraphBuilder()
+        for kernel, names in self.steps:
+            params = kernel._primal.arguments
+            if len(params) != len(names):
+                raise ValueError(f"{kernel.__name__} takes {len(params)} arguments, {len(names)} named")
+            for param, name in zip(params, names):
+                ann = param.annotation
+                arg = (ti.graph.Arg(ti.graph.ArgKind.NDARRAY, name, dtype=ann.dtype, ndim=ann.ndim)
+                       if hasattr(ann, "ndim") else ti.graph.Arg(ti.graph.ArgKind.SCALAR, name, dtype=ann))
+                kind = ann.to_string() if hasattr(ann, "to_string") else repr(ann)
+                known = args.setdefault(name, (arg, kind))
+                if known[1] != kind:
+                    raise ValueError(f"argument {name!r} is {known[1]} in one kernel and {kind} in another")
+            builder.dispatch(kernel, *(args[name][0] for name in names))
+        return builder.compile()
+
+    def run(self, values: dict) -> None:
+        if not self.graph:
+            for kernel, names in self.steps:
+                kernel(*(values[name] for name in names))
+            return
+        if self._compiled is None:
+            self._compiled = self._compile()
+        self._compiled.run({name: values[name] for name in self.names})
+
+
 @contextlib.contextmanager
 def count_launches():
-    """Count the Taichi kernel launches in a ``with`` block, Taichi's own (fill, copies to and from numpy)
-    included: ``with count_launches() as n: ...; n[0]``. For tests and benchmarks of the launch budget."""
+    """Count the host calls that launch Taichi kernels in a ``with`` block: each kernel launch (Taichi's own
+    fill and copies to and from numpy included) and each run of a compute graph (``Launches``), which launches
+    its kernels in one call: ``with count_launches() as n: ...; n[0]``. For tests and benchmarks of the launch
+    budget."""
     counter = [0]
-    launch = Kernel.launch_kernel
+    launch, run = Kernel.launch_kernel, Graph.run
 
     def counted(self, *args, **kwargs):
         counter[0] += 1
         return launch(self, *args, **kwargs)
 
-    Kernel.launch_kernel = counted
+    def counted_run(self, *args, **kwargs):
+        counter[0] += 1
+        return run(self, *args, **kwargs)
+
+    Kernel.launch_kernel, Graph.run = counted, counted_run
     try:
         yield counter
     finally:
-        Kernel.launch_kernel = launch
+        Kernel.launch_kernel, Graph.run = launch, run

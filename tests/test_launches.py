@@ -1,11 +1,13 @@
 """The launch budget (``kernels.runtime.count_launches``): a batched step and a batched reset launch as many
-kernels for many envs as for one (no loop over envs), and a leg's sub-step costs a fixed number of launches."""
+kernels for many envs as for one (no loop over envs), and a leg's sub-step costs a fixed number of host calls (one compute graph on ndarrays)."""
 
 import numpy as np
+import pytest
+import taichi as ti
 
 from agpnet_taichi import SimConfig, SoilSim
 from agpnet_taichi.env import EnvConfig, GradingVectorEnv
-from agpnet_taichi.kernels.runtime import count_launches
+from agpnet_taichi.kernels.runtime import Launches, count_launches, init
 from agpnet_taichi.observation import world_to_pixel
 
 CONFIG = EnvConfig(max_actions=50)
@@ -34,10 +36,12 @@ def test_a_batch_launches_as_many_kernels_as_one_env():
     assert _launches(4) == _launches(1)
 
 
-def test_a_sub_step_costs_six_launches():
+@pytest.mark.parametrize("storage, per_substep", [("ndarray", 1), ("fields", 6)])
+def test_a_sub_step_costs_one_host_call_on_ndarrays(storage, per_substep):
     """Per sub-step: push (which takes the sub-step's rows from the leg's plan on the device), four slip_pair
-    launches (eight sweeps) and spill; the leg's fixed part is the plan upload and the settle after it."""
-    sim = SoilSim(SimConfig.small_dozer(shape=(64, 96)), num_envs=2, arch="cpu")
+    kernels (eight sweeps) and spill, as one compute graph on ndarrays (one host call) and one launch each on
+    fields; the leg's fixed part is the plan upload, the parcels' flight and the settle after it."""
+    sim = SoilSim(SimConfig.small_dozer(shape=(64, 96)), num_envs=2, arch="cpu", storage=storage)
     sim.set_heights(np.full(sim.config.shape, 0.05))
     sim.drive([0.5, 1.6, 0.0], [1.5, 1.6, 0.0])                 # compiles
     counts = []
@@ -46,4 +50,33 @@ def test_a_sub_step_costs_six_launches():
             sim.drive([0.5, 1.6, 0.0], [0.5 + length, 1.6, 0.0])
         counts.append(n[0])
     extra_substeps = round(1.0 / sim.config.cell_size)
-    assert counts[1] - counts[0] == 6 * extra_substeps
+    assert counts[1] - counts[0] == per_substep * extra_substeps
+
+
+@ti.kernel
+def _axpy(x: ti.types.ndarray(ti.f32, ndim=1), y: ti.types.ndarray(ti.f32, ndim=1), a: ti.f32, n: ti.i32):
+    for i in range(n):
+        y[i] = a * x[i] + y[i]
+
+
+@pytest.mark.parametrize("graph", [True, False])
+def test_a_launch_sequence_runs_its_kernels_in_order_with_their_named_arguments(graph):
+    """y = 2 (3 x + y) + y... as a graph and as single launches: the same numbers, and the second run takes
+    the new values (a graph binds its arguments per run)."""
+    init(arch="cpu")
+    x, y = ti.ndarray(ti.f32, (4,)), ti.ndarray(ti.f32, (4,))
+    x.from_numpy(np.arange(4, dtype=np.float32))
+    y.from_numpy(np.ones(4, np.float32))
+    seq = Launches([(_axpy, ("x", "y", "a", "n")), (_axpy, ("y", "x", "b", "n"))], graph=graph)
+    seq.run({"x": x, "y": y, "a": 3.0, "b": 2.0, "n": 4})           # y = 3 x + y; x = 2 y + x
+    np.testing.assert_array_equal(y.to_numpy(), [1, 4, 7, 10])
+    np.testing.assert_array_equal(x.to_numpy(), [2, 9, 16, 23])
+    seq.run({"x": x, "y": y, "a": 0.0, "b": 1.0, "n": 2})           # y unchanged; x = y + x on 2 cells
+    np.testing.assert_array_equal(x.to_numpy(), [3, 13, 16, 23])
+
+
+def test_a_name_with_two_types_is_refused():
+    init(arch="cpu")
+    seq = Launches([(_axpy, ("x", "y", "a", "a"))], graph=True)
+    with pytest.raises(ValueError, match="argument 'a' is f32 in one kernel and i32 in another"):
+        seq.run({"x": ti.ndarray(ti.f32, (1,)), "y": ti.ndarray(ti.f32, (1,)), "a": 1.0})

@@ -15,7 +15,7 @@ def _run(every_row: bool, monkeypatch) -> tuple[np.ndarray, int]:
     sim = SoilSim(CFG, num_envs=3, backend="taichi", arch="cpu")
     impl = sim._impl
     if every_row:
-        monkeypatch.setattr(impl, "_since", lambda fresh: slippage.ALL_AWAKE)
+        monkeypatch.setattr(impl, "_since", lambda fresh, sweep: slippage.ALL_AWAKE)
     rng = np.random.default_rng(4)
     h = rng.integers(0, 3, size=(3, *CFG.shape)) * 0.01         # rough ground, steeper than repose here and there
     h[1, 30:34, 40:44] += 0.4                                     # a column in env 1
@@ -41,7 +41,7 @@ def test_short_sequences_and_odd_counts_equal_the_plain_scheme(sweeps, monkeypat
     for every_row in (False, True):
         sim = SoilSim(CFG, num_envs=1, backend="taichi", arch="cpu")
         if every_row:
-            monkeypatch.setattr(sim._impl, "_since", lambda fresh: slippage.ALL_AWAKE)
+            monkeypatch.setattr(sim._impl, "_since", lambda fresh, sweep: slippage.ALL_AWAKE)
         h = np.zeros(CFG.shape)
         h[20:23, 10:13] = 0.3
         h[50:52, 80:90] = 0.2

@@ -19,8 +19,7 @@ def _sweep(sim: SoilSim, wall: np.ndarray, window: np.ndarray) -> tuple[np.ndarr
     impl = sim._impl
     impl.wall.from_numpy(wall)
     before = impl.h.to_numpy()
-    extent = (int((window[:, 1] - window[:, 0]).max()), int((window[:, 3] - window[:, 2]).max()))
-    impl._sweeps(1, window, extent, impl._counts, fresh=True)
+    impl.settle(1, window)                                        # one sweep, every cell of the window
     after = impl.h.to_numpy()
     rate, share = impl.rate.to_numpy(), impl.share.to_numpy().astype(np.int64)
     ta, td = impl.thresholds

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import weakref
+from collections.abc import Callable
 
 import numpy as np
 import taichi as ti
@@ -18,6 +19,8 @@ SETTLE_CHUNK = 32
 """Sweeps between two looks at the per-sweep transfer counts in ``settle``."""
 PARTICLE_CHECK_STEPS = 25
 """Particle steps between two looks at how many parcels still move."""
+PARTICLE_LAUNCHES_PER_LOOK = 4
+"""Launches of PARTICLE_CHECK_STEPS particle steps (one compute graph on ndarrays) between two looks."""
 PARTICLE_MAX_TIME = 60.0
 """Simulated seconds after which parcels still moving are deposited where they are."""
 
@@ -73,6 +76,30 @@ class TaichiBackend:
             arr.fill(0)
         self.wall.from_numpy(np.zeros((b, nrow, ncol), np.uint8))  # fill() would warn of an i32 -> u8 cast
         self.thresholds = config.repose_thresholds()
+        self._settle_window = ti.ndarray(ti.i32, (b, 4))
+        self._sequences: dict[tuple, runtime.Launches] = {}
+        """The launch sequences (``_launches``), by kind and size."""
+        self._args = self._named_args()
+
+    def _named_args(self) -> dict:
+        """The arguments the launch sequences share, by name: the state arrays and the constants."""
+        c, m = self.config, self.config.machine
+        ta, td = self.thresholds
+        return {
+            "h": self.h, "scratch": self.scratch, "target": self.target, "wall": self.wall, "rate": self.rate,
+            "share": self.share, "counts": self._counts, "stamp": self._stamp, "spans": self._spans,
+            "blade": self._blade_now, "region": self._region_now, "floor": self._per_env_i["floor"],
+            "line_cells": self._line_cells, "hull_x": self._hull_x, "hull_y": self._hull_y, "parts": self.parts,
+            "quanta": self.quanta, "state": self.state, "cursor": self.cursor, "dt": self._per_env_f["dt"],
+            "elapsed": self._per_env_f["elapsed"], "spilled": self._totals["spilled"],
+            "moving": self._per_env_i["moving"],
+            "thr_axis": int(ta), "thr_diag": int(td), "dx": float(c.cell_size), "q": float(c.quantum),
+            "half_width": float(m.blade.width / 2), "load_half_width": float(c.load_half_width),
+            "load_length": float(c.load_length), "max_cut_q": int(c.quanta(m.max_cut_depth)),
+            "blade_q": int(c.quanta(m.blade.height)), "cell_volume": float(c.quantum_volume),
+            "capacity": float(m.blade.j1265_capacity), "empty_speed": float(m.forward_speed),
+            "loaded_speed": float(m.loaded_speed), "spill_speed": float(c.spill_speed),
+            "particle_dt": float(c.particle_dt), "gravity": float(c.gravity), "friction": float(c.friction)}
 
     def _grids(self, storage: str, shape: tuple[int, int, int], dtypes: dict) -> dict:
         """The (B, H, W) state arrays: ndarrays, or fields in an SNode tree of their own that is freed with
@@ -175,44 +202,60 @@ class TaichiBackend:
         return out
 
     # ---- slippage ----------------------------------------------------------------------------------------
-    def _sweeps(self, n: int, window: np.ndarray, extent: tuple[int, int], counts: ti.Ndarray,
-                fresh: bool = True) -> None:
-        """n Jacobi sweeps in ``window``, in pairs (one launch each) and a last single sweep; sweep k's
-        transfers are counted in counts[:, k % SETTLE_CHUNK]. Only rows with a change nearby in the previous
-        sweep are visited (``kernels.slippage``); ``fresh`` (the heights, mask or window changed since the last
-        sweep) visits the whole window first."""
-        ta, td = self.thresholds
-        for k in range(0, n - 1, 2):
-            self.k.slip_pair(self.h, self.scratch, self.wall, self.rate, self.share, window, *extent, ta, td,
-                             counts, k % SETTLE_CHUNK, self._stamp, self._spans, self._since(fresh and k == 0),
-                             self._sweep_id)
-            self._sweep_id += 2
-        if n % 2:
-            since = self._since(fresh and n == 1)
-            self.k.slip_rates(self.h, self.wall, window, *extent, ta, td, self.rate, self.share, self._stamp,
-                              self._spans, since)
-            self.k.slip_apply(self.h, self.scratch, self.wall, self.rate, self.share, window, *extent, ta, td,
-                              counts, (n - 1) % SETTLE_CHUNK, self._stamp, self._spans, since, self._sweep_id)
-            self._sweep_id += 1
-            self.k.copy_window(self.scratch, self.h, window, *extent)
+    def _launches(self, key: tuple, steps: Callable[[], list]) -> runtime.Launches:
+        """The launch sequence ``key``, built by ``steps`` on first use: a compute graph on ndarrays."""
+        if key not in self._sequences:
+            self._sequences[key] = runtime.Launches(steps(), graph=self.storage == "ndarray")
+        return self._sequences[key]
 
-    def _since(self, fresh: bool) -> int:
-        """The ``since`` of the next sweep: every row when ``fresh``, else those changed in the last sweep. The
-        sweep numbers start again (and the stamps are cleared) long before they could overflow."""
+    def _sweep_steps(self, n: int) -> list:
+        """n Jacobi sweeps in the window named "window": in pairs (one kernel each) and a last single sweep."""
+        grids = ("h", "scratch", "wall", "rate", "share", "window", "wh", "ww", "thr_axis", "thr_diag", "counts")
+        steps = [(self.k.slip_pair, (*grids, f"slot{p}", "stamp", "spans", f"since{p}", f"sweep{p}"))
+                 for p in range(n // 2)]
+        if n % 2:
+            steps += [(self.k.slip_rates, ("h", "wall", "window", "wh", "ww", "thr_axis", "thr_diag", "rate",
+                                           "share", "stamp", "spans", "since_last")),
+                      (self.k.slip_apply, (*grids, "slot_last", "stamp", "spans", "since_last", "sweep_last")),
+                      (self.k.copy_window, ("scratch", "h", "window", "wh", "ww"))]
+        return steps
+
+    def _sweep_values(self, n: int, fresh: bool) -> dict:
+        """The sweep numbers of the next n sweeps (``_sweep_steps``'s arguments): sweep k's transfers are counted
+        in counts[:, k % SETTLE_CHUNK]. Only rows with a change nearby in the previous sweep are visited
+        (``kernels.slippage``); ``fresh`` (the heights, mask or window changed since the last sweep) visits the
+        whole window first. The sweep numbers start again (and the stamps are cleared) long before they could
+        overflow."""
         if self._sweep_id > 2**30:
             self._stamp.fill(slippage.ALL_AWAKE)
-            self._sweep_id = 0
-            return slippage.ALL_AWAKE
-        return slippage.ALL_AWAKE if fresh else self._sweep_id - 1
+            self._sweep_id, fresh = 0, True
+        s = self._sweep_id
+        values = {}
+        for p in range(n // 2):
+            values.update({f"slot{p}": 2 * p % SETTLE_CHUNK, f"since{p}": self._since(fresh and p == 0, s + 2 * p),
+                           f"sweep{p}": s + 2 * p})
+        if n % 2:
+            values.update({"slot_last": (n - 1) % SETTLE_CHUNK, "since_last": self._since(fresh and n == 1, s + n - 1),
+                           "sweep_last": s + n - 1})
+        self._sweep_id += n
+        return values
+
+    @staticmethod
+    def _since(fresh: bool, sweep: int) -> int:
+        """The ``since`` of sweep number ``sweep``: every row when ``fresh``, else those the sweep before changed."""
+        return slippage.ALL_AWAKE if fresh else sweep - 1
 
     def settle(self, max_sweeps: int, window: np.ndarray | None = None) -> int:
         window = self.full_window if window is None else window
-        extent = _extent(window)
+        wh, ww = _extent(window)
+        self._settle_window.from_numpy(np.ascontiguousarray(window, np.int32))
         done = 0
         while done < max_sweeps:
             chunk = min(SETTLE_CHUNK, max_sweeps - done)
             self._counts.fill(0)
-            self._sweeps(chunk, window, extent, self._counts, fresh=done == 0)
+            sweeps = self._launches(("sweeps", chunk), lambda: self._sweep_steps(chunk))
+            sweeps.run({**self._args, "window": self._settle_window, "wh": wh, "ww": ww,
+                        **self._sweep_values(chunk, fresh=done == 0)})
             moved = self._counts.to_numpy()[:, :chunk].any(axis=0)
             if not moved.all():
                 return done + int(np.argmin(moved))
@@ -228,18 +271,22 @@ class TaichiBackend:
         return taken.to_numpy()
 
     def particles_to_rest(self) -> None:
-        """Advance parcels until all have deposited; parcels still moving after PARTICLE_MAX_TIME deposit
+        """Advance parcels until all have deposited, looking every PARTICLE_LAUNCHES_PER_LOOK launches (one
+        that finds no parcel moving changes nothing); parcels still moving after PARTICLE_MAX_TIME deposit
         where they are."""
         c = self.config
-        dt, moving = self._per_env_f["dt"], self._per_env_i["moving"]
-        dt.fill(PARTICLE_CHECK_STEPS * c.particle_dt)
-        args = (self.h, self.wall, self.parts, self.quanta, self.state, dt, c.particle_dt, c.cell_size, c.quantum,
-                c.gravity, c.friction)
-        for _ in range(math.ceil(PARTICLE_MAX_TIME / (PARTICLE_CHECK_STEPS * c.particle_dt))):
-            self.k.steps(*args, 0, moving)
-            if not moving.to_numpy().any():
+        self._per_env_f["dt"].fill(PARTICLE_CHECK_STEPS * c.particle_dt)
+        budget, done = math.ceil(PARTICLE_MAX_TIME / (PARTICLE_CHECK_STEPS * c.particle_dt)), 0
+        names = ("h", "wall", "parts", "quanta", "state", "dt", "particle_dt", "dx", "q", "gravity", "friction",
+                 "everything", "moving")
+        while done < budget:
+            m = min(PARTICLE_LAUNCHES_PER_LOOK, budget - done)
+            self._launches(("particles", m), lambda: [(self.k.steps, names)] * m).run({**self._args,
+                                                                                        "everything": 0})
+            done += m
+            if not self._per_env_i["moving"].to_numpy().any():
                 return
-        self.k.steps(*args, 1, moving)
+        self._launches(("particles", 1), lambda: [(self.k.steps, names)]).run({**self._args, "everything": 1})
 
     # ---- the blade ---------------------------------------------------------------------------------------
     def _upload(self, plan: LegPlan) -> tuple[ti.Ndarray, ti.Ndarray]:
@@ -258,31 +305,34 @@ class TaichiBackend:
         return tables, windows
 
     def drive(self, plan: LegPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Run the leg's sub-steps; returns the graded time, the quanta that changed place and the quanta
-        spilled per env."""
-        c, m = self.config, self.config.machine
+        """Run the leg's sub-steps, each one launch sequence (``_substep_steps``); returns the graded time, the
+        quanta that changed place and the quanta spilled per env."""
+        c = self.config
         elapsed, spilled, changed = self._per_env_f["elapsed"], self._total("spilled"), self._total("c")
         elapsed.fill(0)
         if plan.substeps.shape[0] == 0:
             return np.zeros(self.num_envs), np.zeros(self.num_envs, np.int64), np.zeros(self.num_envs, np.int64)
-        half = m.blade.width / 2
-        ta, td = self.thresholds
-        floor = self._per_env_i["floor"]
-        geometry = (c.cell_size, half, c.load_half_width, c.load_length)
         self.k.copy_window(self.h, self.before, plan.leg_window, *_extent(plan.leg_window))
         tables, windows = self._upload(plan)
-        blade, win, region = self._blade_now, self._window_now, self._region_now
+        n = c.slip_sweeps_per_substep
+        substep = self._launches(("substep", n), lambda: self._substep_steps(n))
+        leg = {**self._args, "tables": tables, "windows": windows, "window": self._window_now,
+               "wh": plan.extent[0], "ww": plan.extent[1]}
         for k in range(plan.substeps.shape[0]):
-            self.k.push(self.h, self.target, self.wall, tables, windows, k, blade, win, region, plan.extent[0],
-                        *geometry, c.quanta(m.max_cut_depth), ta, td, floor, self._line_cells, self._hull_x,
-                        self._hull_y)
-            self._sweeps(c.slip_sweeps_per_substep, win, plan.extent, self._counts)
-            self.k.spill(self.h, self.target, self.wall, blade, region, plan.extent[0], c.cell_size, c.quantum, half,
-                          c.load_half_width, c.load_length, c.quanta(m.blade.height), ta, c.quantum_volume,
-                          m.blade.j1265_capacity, m.forward_speed, m.loaded_speed, c.spill_speed, c.particle_dt,
-                          c.gravity, c.friction, self.parts, self.quanta, self.state, self.cursor, floor,
-                          self._per_env_f["dt"], elapsed, spilled, self._per_env_i["moving"])
+            substep.run({**leg, "k": k, **self._sweep_values(n, fresh=True)})
         self.particles_to_rest()
         self.settle(c.settle_sweeps_after_leg, plan.leg_window)
         self.k.abs_change(self.h, self.before, plan.leg_window, *_extent(plan.leg_window), changed)
         return elapsed.to_numpy().astype(np.float64), changed.to_numpy() // 2, spilled.to_numpy()
+
+    def _substep_steps(self, n: int) -> list:
+        """One sub-step: the blade's push (cut, carry, walls), n slippage sweeps in its window, then the load's
+        spill and the parcels' flight."""
+        push = ("h", "target", "wall", "tables", "windows", "k", "blade", "window", "region", "wh", "dx",
+                "half_width", "load_half_width", "load_length", "max_cut_q", "thr_axis", "thr_diag", "floor",
+                "line_cells", "hull_x", "hull_y")
+        spill = ("h", "target", "wall", "blade", "region", "wh", "dx", "q", "half_width", "load_half_width",
+                 "load_length", "blade_q", "thr_axis", "cell_volume", "capacity", "empty_speed", "loaded_speed",
+                 "spill_speed", "particle_dt", "gravity", "friction", "parts", "quanta", "state", "cursor", "floor",
+                 "dt", "elapsed", "spilled", "moving")
+        return [(self.k.push, push), *self._sweep_steps(n), (self.k.spill, spill)]
