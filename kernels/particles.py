@@ -21,11 +21,11 @@ def alloc_slot(state: ti.template(), cursor: ti.template(), b: ti.i32) -> ti.i32
     n = state.shape[1]
     found = -1
     start = cursor[b]
-    for k in range(n):
-        if found < 0:
-            slot = (start + k) % n
-            if state[b, slot] == FREE:
-                found = slot
+    for k in range(n):  # a serial loop: it stops at the first free slot
+        slot = start + k - ti.select(start + k >= n, n, 0)
+        if state[b, slot] == FREE:
+            found = slot
+            break
     if found >= 0:
         cursor[b] = (found + 1) % n
     return found
