@@ -72,7 +72,7 @@ def _field_path(where: str, name: str) -> str:
     return f"{where}.{name}".split(".", 1)[1]
 
 
-def _from_dict(cls, data: dict, where: str):
+def config_from_dict(cls, data: dict, where: str):
     """Rebuild the frozen dataclass ``cls`` from its ``config_dict`` form (lists back to tuples; a field in
     ``ADDED_FIELDS`` that the file lacks takes its value there)."""
     if not isinstance(data, dict):
@@ -86,7 +86,7 @@ def _from_dict(cls, data: dict, where: str):
     for name, value in data.items():
         hint = hints[name]
         if dataclasses.is_dataclass(hint):
-            kwargs[name] = _from_dict(hint, value, f"{where}.{name}")
+            kwargs[name] = config_from_dict(hint, value, f"{where}.{name}")
         elif isinstance(value, list):
             kwargs[name] = _tuples(value)
         else:
@@ -308,7 +308,7 @@ class Dataset:
 
     def env_config(self) -> EnvConfig:
         """The stored config as an ``EnvConfig`` (to evaluate a learner on the same MDP)."""
-        cfg = _from_dict(EnvConfig, self.config_dict, "config")
+        cfg = config_from_dict(EnvConfig, self.config_dict, "config")
         diff = config_difference(self.config_dict, config_dict(cfg))
         if diff:
             raise ValueError(f"{self.path}: the stored config does not rebuild exactly ({diff})")

@@ -22,7 +22,7 @@ import numpy as np
 from scipy.stats import binomtest
 
 from .io import atomic_write, jsonable
-from .rollout import Episode, _recorded, run_episodes
+from .rollout import Episode, recorded_episodes, run_episodes
 
 FORMAT = 2
 """Version of the JSON layout; bumped on any change to its keys or their meaning."""
@@ -156,7 +156,7 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
     if num_envs is not None and not (isinstance(num_envs, (int, np.integer)) and not isinstance(num_envs, bool)
                                      and 1 <= num_envs <= 4096):
         raise ValueError(f"num_envs must be None or an integer in [1, 4096], got {num_envs!r}")
-    _recorded(record_maps, int(episodes))
+    recorded_episodes(record_maps, int(episodes))
 
     table: dict = {}
     runs: dict = {}

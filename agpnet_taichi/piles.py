@@ -14,8 +14,11 @@ import numpy as np
 
 from .config import SimConfig
 
-_WEIGHT_SCALE = 4096
-_REACH_SIGMAS = 3.5
+WEIGHT_SCALE = 4096
+"""A stamp's Gaussian weights are integers, the density rounded to 1 / WEIGHT_SCALE of the peak (12 bits): the
+quanta are then split among the cells in exact integer arithmetic."""
+REACH_SIGMAS = 3.5
+"""How far (in sigmas) a pile's stamp reaches; leftover bumps keep this far from the dozer's footprint."""
 
 
 @dataclass(frozen=True)
@@ -55,7 +58,7 @@ def gaussian_stamp(config: SimConfig, center: np.ndarray, covariance: np.ndarray
     """The exact integer stamp of one Gaussian pile (see the module's docstring)."""
     dx = config.cell_size
     nrow, ncol = config.shape
-    reach = _REACH_SIGMAS * np.sqrt(np.diag(covariance))
+    reach = REACH_SIGMAS * np.sqrt(np.diag(covariance))
     j0 = max(0, int(np.floor((center[0] - reach[0]) / dx)))
     j1 = min(ncol, int(np.ceil((center[0] + reach[0]) / dx)) + 1)
     i0 = max(0, int(np.floor((center[1] - reach[1]) / dx)))
@@ -64,7 +67,7 @@ def gaussian_stamp(config: SimConfig, center: np.ndarray, covariance: np.ndarray
                          indexing="ij")
     d = np.stack([xs, ys], axis=-1)
     mahal = np.einsum("...i,ij,...j->...", d, np.linalg.inv(covariance), d)
-    weights = np.rint(_WEIGHT_SCALE * np.exp(-0.5 * mahal)).astype(np.int64)
+    weights = np.rint(WEIGHT_SCALE * np.exp(-0.5 * mahal)).astype(np.int64)
     if weights.sum() == 0:  # a pile narrower than a cell: everything into the cell holding its centre
         weights[np.unravel_index(np.argmin(mahal), mahal.shape)] = 1
     total_q = int(round(volume / config.quantum_volume))

@@ -85,7 +85,7 @@ def _is_int(value) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
-def _recorded(record_maps, episodes: int) -> set[int]:
+def recorded_episodes(record_maps, episodes: int) -> set[int]:
     """The episode indices whose maps are kept, from False, True or a collection of indices."""
     if record_maps is False or record_maps is None:
         return set()
@@ -143,7 +143,7 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
             else not callable(getattr(policy, "act", None)):
         raise ValueError(f"policy must be one of {NAMES}, the path of a checkpoint file or an object with "
                          f"act(obs), got {policy!r}")
-    recorded = _recorded(record_maps, episodes)
+    recorded = recorded_episodes(record_maps, episodes)
     noise = noise_of(noise)
     if not isinstance(record_true, bool):
         raise ValueError(f"record_true must be True or False, got {record_true!r}")

@@ -52,11 +52,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .config import SimConfig
+from .piles import REACH_SIGMAS
 
 SCENARIOS = ("random", "init", "continuous", "edge")
 
-_REACH_SIGMAS = 3.5
-"""How far (in sigmas) a pile's stamp reaches; leftover bumps keep this far from the dozer's footprint."""
 
 
 def _fail(name: str, accepted: str, value) -> None:
@@ -349,12 +348,12 @@ def _piles(rng: np.random.Generator, cfg: ScenarioConfig, centers: np.ndarray, v
 
 def _leftovers(rng: np.random.Generator, sc: SimConfig, cfg: ScenarioConfig, lay: _Layout, pose: np.ndarray):
     """Small bumps on the Edge platform ahead of the blade (a forward push can reach them; behind it, a bump
-    by the site's low-x border could not be pushed anywhere), kept ``_REACH_SIGMAS`` sigmas clear of the
+    by the site's low-x border could not be pushed anywhere), kept ``REACH_SIGMAS`` sigmas clear of the
     dozer's footprint."""
     n = int(rng.integers(cfg.edge_leftovers[0], cfg.edge_leftovers[1] + 1))
     _, height = sc.extent
     corners = machine_corners(sc, pose)
-    clear = _REACH_SIGMAS * cfg.leftover_sigma_range[1]
+    clear = REACH_SIGMAS * cfg.leftover_sigma_range[1]
     fx0, fy0 = corners.min(0) - clear
     fx1, fy1 = corners.max(0) + clear
     centers = np.zeros((0, 2))

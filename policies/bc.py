@@ -113,7 +113,7 @@ def split_episodes(episodes: int, holdout: float, rng: np.random.Generator) -> t
     return np.sort(order[n:]), np.sort(order[:n])
 
 
-def _predict(net: PolicyNet, obs: torch.Tensor, actions: torch.Tensor, batch: int) -> tuple[float, np.ndarray]:
+def predict_holdout(net: PolicyNet, obs: torch.Tensor, actions: torch.Tensor, batch: int) -> tuple[float, np.ndarray]:
     """The mean BC loss and the argmax actions over ``obs``, in eval mode and in batches."""
     net.eval()
     losses, chosen = [], []
@@ -181,7 +181,7 @@ def train_bc(dataset, config: BCConfig | None = None, net: PolicyNet | None = No
                 total += float(loss.detach()) * len(rows)
             record = {"epoch": epoch + 1, "train_loss": total / len(order)}
             if len(hold_rows):
-                record["holdout_loss"], chosen = _predict(net, hold_obs, hold_act, max(config.batch_size, 256))
+                record["holdout_loss"], chosen = predict_holdout(net, hold_obs, hold_act, max(config.batch_size, 256))
                 record.update(action_agreement(chosen, hold_act.numpy(), obs_cfg.pixel_grid))
             history["epochs"].append(record)
             advance()

@@ -570,7 +570,7 @@ def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
 
 
 def _train_bc(prep: Prepared, run: _Run, state: dict | None, progress: bool, stop_after: int | None) -> dict:
-    from .bc import _predict, action_agreement, bc_loss, split_episodes
+    from .bc import predict_holdout, action_agreement, bc_loss, split_episodes
 
     config, data, net = prep.config, prep.dataset, run.policy
     total, every = total_updates(config), config.checkpoint_every
@@ -594,7 +594,7 @@ def _train_bc(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
     def evaluate() -> dict:
         if not len(hold_rows):
             return {}
-        loss, chosen = _predict(net, obs[hold_rows], actions[hold_rows], max(config.batch_size, 256))
+        loss, chosen = predict_holdout(net, obs[hold_rows], actions[hold_rows], max(config.batch_size, 256))
         net.train()
         agree = action_agreement(chosen, actions[hold_rows].numpy(), prep.env_config.observation.pixel_grid)
         return {"eval/holdout_loss": loss, **{f"eval/{k}": v for k, v in agree.items()}}

@@ -1,6 +1,6 @@
 """Benchmark: training steps per second of ``agpnet train``'s algorithms, against a null environment.
 
-    python scripts/bench_train.py                                   # small scale, light and taichi (fields, cpu)
+    python scripts/bench_train.py                                   # small scale, light and taichi (ndarray, cpu)
     python scripts/bench_train.py --algos rl,rl+res --updates 4 --scales small,paper
 
 Each RL algorithm (rl, rl+bc, rl+cl, rl+res, ...) runs through ``policies.train.train`` (the same learner, run
@@ -129,7 +129,7 @@ def build_dataset(folder: Path, config: EnvConfig, episodes: int, actions: int) 
 def run_rl(algo, backend, config, dataset, args, folder, null: bool) -> dict:
     cfg = TrainConfig(algo=algo, out=str(folder), total_steps=(args.warmup + args.updates) * args.num_envs
                       * args.num_steps, scenario="random", dataset=str(dataset) if "bc" in algo else None,
-                      backend=backend, storage="fields", arch="cpu", num_envs=args.num_envs,
+                      backend=backend, storage=args.storage, arch="cpu", num_envs=args.num_envs,
                       num_steps=args.num_steps, num_minibatches=args.num_minibatches,
                       update_epochs=args.update_epochs, max_actions=config.max_actions,
                       checkpoint_every=10**9)
@@ -157,7 +157,9 @@ def run_bc(algo, config, dataset, args, folder) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algos", default="bc,rl,rl+bc,rl+cl,rl+res", help=f"comma list of {ALGOS}")
-    ap.add_argument("--backends", default="light,taichi", help="light, taichi (taichi: storage fields, arch cpu)")
+    ap.add_argument("--backends", default="light,taichi", help="light, taichi (arch cpu)")
+    ap.add_argument("--storage", default="ndarray", choices=("ndarray", "fields"),
+                    help="the Taichi backend's storage (default ndarray, the train default)")
     ap.add_argument("--scales", default="small", help="small (EnvConfig()), paper (600^2 site, as bench_env.py)")
     ap.add_argument("--updates", type=int, default=2, help="timed PPO updates per run")
     ap.add_argument("--warmup", type=int, default=1, help="untimed PPO updates (BC: gradient steps) first")

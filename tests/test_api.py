@@ -8,7 +8,7 @@ from agpnet_taichi.kernels import runtime
 
 from agpnet_taichi import BladeSpec, MachineSpec, SimConfig, SoilSim
 from agpnet_taichi.backends.light import PILE_AHEAD, pile_sigma
-from agpnet_taichi.piles import _REACH_SIGMAS
+from agpnet_taichi.piles import REACH_SIGMAS
 
 from .conftest import small_config
 
@@ -87,7 +87,7 @@ def test_leg_moves_soil_above_target_only(sim):
         # of the blade's edge, as far inside the site, that reaches 3.5 sigma (sigma at most the whole pile's).
         sigma = pile_sigma(CFG, 2e-3)
         centre = min(0.3 + m.blade_offset + PILE_AHEAD * sigma, CFG.extent[0] - PILE_AHEAD * sigma)
-        assert np.all(graded[..., : int((centre - _REACH_SIGMAS * sigma) / dx) - swept.start] == 0.01)
+        assert np.all(graded[..., : int((centre - REACH_SIGMAS * sigma) / dx) - swept.start] == 0.01)
     else:
         assert np.median(graded) == 0.01  # a little spill may land behind the blade
     ahead = after[:, rows, int((0.3 + m.blade_offset) / dx):]

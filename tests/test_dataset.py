@@ -216,12 +216,12 @@ def test_collect_small_light(tmp_path):
 
 def test_a_config_stored_before_the_end_penalty_reads_as_l_u_zero():
     """Files written before ``reward.unfinished`` existed were made without the penalty: they read as l_u = 0."""
-    from agpnet_taichi.dataset import ADDED_FIELDS, _from_dict, config_difference
+    from agpnet_taichi.dataset import ADDED_FIELDS, config_from_dict, config_difference
 
     assert ADDED_FIELDS == {"reward.unfinished": 0.0}
     old = config_dict(EnvConfig())
     del old["reward"]["unfinished"]
-    rebuilt = _from_dict(EnvConfig, old, "config")
+    rebuilt = config_from_dict(EnvConfig, old, "config")
     assert rebuilt.reward.unfinished == 0.0
     assert config_difference(old, config_dict(rebuilt)) is None
     assert "reward.unfinished: file 0.0, expected 5.0" in config_difference(old, config_dict(EnvConfig()))

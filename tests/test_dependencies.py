@@ -81,13 +81,15 @@ def test_every_declared_dependency_is_pinned(name):
     assert name in pins, f"{name} is a dependency without a tested pin in constraints.txt"
 
 
-def test_no_module_imports_another_modules_underscore_name_for_the_shared_seams():
-    """JSON conversion, the progress bar and the Agg figure are public seams (``io.jsonable``,
-    ``progress.ProgressBar``, ``figures.agg_figure``): no module borrows a private copy of them any more."""
+def test_no_module_imports_another_modules_underscore_name():
+    """Modules share only public names: JSON conversion (``io.jsonable``), the progress bar
+    (``progress.ProgressBar``), the Agg figure (``figures.agg_figure``), config rebuilding
+    (``dataset.config_from_dict``) and the rest. Function-level imports count too."""
     borrowed = []
-    for path in sorted(Path(ROOT, "agpnet_taichi").rglob("*.py")) + sorted(Path(ROOT, "policies").rglob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            if isinstance(node, ast.ImportFrom):
-                names = [a.name for a in node.names]
-                borrowed += [f"{path.name}: {n}" for n in names if n in ("_jsonable", "_ProgressBar", "_figure")]
+    for root in ("agpnet_taichi", "policies", "kernels"):
+        for path in sorted(Path(ROOT, root).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                if isinstance(node, ast.ImportFrom):
+                    borrowed += [f"{path.relative_to(ROOT)}:{node.lineno}: {a.name}" for a in node.names
+                                 if a.name.startswith("_") and not a.name.startswith("__")]
     assert borrowed == []

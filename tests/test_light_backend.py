@@ -9,7 +9,7 @@ import pytest
 from agpnet_taichi import SimConfig, SoilSim
 from agpnet_taichi.backends.light import PILE_AHEAD, forward_speed, pile_sigma
 from agpnet_taichi.env import EnvConfig, GradingEnv, GradingVectorEnv
-from agpnet_taichi.piles import _REACH_SIGMAS, _WEIGHT_SCALE
+from agpnet_taichi.piles import REACH_SIGMAS, WEIGHT_SCALE
 from agpnet_taichi.policies import SnPPolicy
 
 CFG = SimConfig.small_dozer(shape=(128, 192))
@@ -50,7 +50,7 @@ def test_a_push_leaves_a_smooth_gaussian_pile_ahead_of_the_blade():
     """A pile inside the blade's lane, pushed on flat ground at the target: all of it rides ahead and is left as
     one Gaussian pile of sigma ``pile_sigma``. The sampled Gaussian's steps between cells are at most its
     steepest slope, tan(repose) (mean value theorem; sigma >= a cell, so the samples sum to its volume); the
-    exact quantization adds at most the 12-bit rounding of the weights (half a weight in ``_WEIGHT_SCALE`` of the
+    exact quantization adds at most the 12-bit rounding of the weights (half a weight in ``WEIGHT_SCALE`` of the
     peak, in each of two cells) and one quantum in each of two cells, and the cut at 3.5 sigma scales all
     heights by 1 / (1 - exp(-3.5^2 / 2)). So tan(max slope) <= tan(repose) (1 + exp(-3.5^2 / 2) + 1.1 peak /
     (W dx tan(repose))) + 2 quantum / dx."""
@@ -64,7 +64,7 @@ def test_a_push_leaves_a_smooth_gaussian_pile_ahead_of_the_blade():
     assert sigma > 5 * CFG.cell_size  # a real pile, not a one-cell ridge
     tan_repose = math.tan(CFG.repose_angle)
     peak = volume / (2 * math.pi * sigma**2)
-    bound = tan_repose * (1 + math.exp(-_REACH_SIGMAS**2 / 2) + 1.1 * peak / (_WEIGHT_SCALE * CFG.cell_size
+    bound = tan_repose * (1 + math.exp(-REACH_SIGMAS**2 / 2) + 1.1 * peak / (WEIGHT_SCALE * CFG.cell_size
                                                                               * tan_repose)) \
         + 2 * CFG.quantum / CFG.cell_size
     slope = math.tan(math.radians(sim.max_slope()[0]))
@@ -101,7 +101,7 @@ def test_graded_time_is_the_load_dependent_formula_on_a_hand_built_case():
                                                                                     m.loaded_speed])
     # The lane is graded behind the pile's reach (its centre 2 sigma ahead of the edge at x = 5 m, 3.5 sigma
     # wide); the layer's soil is all in the pile.
-    reach = (PILE_AHEAD - _REACH_SIGMAS) * float(pile_sigma(CFG, 48 * 40 * depth * dx**2)) + 5.0
+    reach = (PILE_AHEAD - REACH_SIGMAS) * float(pile_sigma(CFG, 48 * 40 * depth * dx**2)) + 5.0
     after = sim.heights()[0]
     assert np.all(after[40:88, 40: int(reach / dx)] == 0)
     assert after.sum() == pytest.approx(layer.sum(), abs=CFG.quantum)

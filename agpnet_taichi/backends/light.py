@@ -17,7 +17,7 @@ import numpy as np
 
 from ..config import SimConfig
 from ..legs import LegPlan
-from ..piles import _REACH_SIGMAS, _WEIGHT_SCALE, Stamp
+from ..piles import REACH_SIGMAS, WEIGHT_SCALE, Stamp
 
 
 class LightBackend:
@@ -195,7 +195,7 @@ class LightBackend:
         extent = np.array(c.extent)
         margin = np.minimum(PILE_AHEAD * sigma[:, None], extent / 2)
         centre = np.clip(edge + PILE_AHEAD * sigma[:, None] * heading, margin, extent - margin)
-        reach = _REACH_SIGMAS * sigma
+        reach = REACH_SIGMAS * sigma
         i0 = np.clip(np.floor((centre[:, 1] - reach) / dx), 0, nrow).astype(np.int64)
         i1 = np.clip(np.ceil((centre[:, 1] + reach) / dx) + 1, 0, nrow).astype(np.int64)
         j0 = np.clip(np.floor((centre[:, 0] - reach) / dx), 0, ncol).astype(np.int64)
@@ -205,7 +205,7 @@ class LightBackend:
         j = j0[:, None, None] + np.arange(size[1])
         inside = (i < i1[:, None, None]) & (j < j1[:, None, None])
         r2 = ((j + 0.5) * dx - centre[:, 0, None, None]) ** 2 + ((i + 0.5) * dx - centre[:, 1, None, None]) ** 2
-        weights = np.where(inside, np.rint(_WEIGHT_SCALE * np.exp(-0.5 * r2 / sigma[:, None, None] ** 2)), 0)
+        weights = np.where(inside, np.rint(WEIGHT_SCALE * np.exp(-0.5 * r2 / sigma[:, None, None] ** 2)), 0)
         cum = np.cumsum(weights.reshape(envs.size, -1).astype(np.int64), axis=1)
         total = cum[:, -1:]
         if total.max() >= 1 << 31:  # W^2 would overflow int64: exact Python integers

@@ -47,7 +47,7 @@ class LinkLost(HardwareError):
     and the firmware's watchdog stops the motors in any case. Close the driver and open a new one."""
 
 
-def _real(value, name: str, lo: float, hi: float, inf_ok: bool = False) -> float:
+def checked_real(value, name: str, lo: float, hi: float, inf_ok: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ValueError(f"{name} must be a real number in [{lo}, {hi}], got {value!r}")
     value = float(value)
@@ -61,7 +61,7 @@ def _triple(value, name: str, lo: float, hi: float, inf_ok: bool = False) -> tup
         value = (value,) * 3
     if not (isinstance(value, (tuple, list)) and len(value) == 3):
         raise ValueError(f"{name} must be one number or three ({', '.join(MOTORS)}), got {value!r}")
-    return tuple(_real(v, f"{name}[{m}]", lo, hi, inf_ok) for v, m in zip(value, MOTORS))
+    return tuple(checked_real(v, f"{name}[{m}]", lo, hi, inf_ok) for v, m in zip(value, MOTORS))
 
 
 @dataclass(frozen=True)
@@ -81,7 +81,7 @@ class Limits:
         object.__setattr__(self, "max_velocity", _triple(self.max_velocity, "max_velocity", _EPS, 1.0))
         object.__setattr__(self, "max_acceleration",
                            _triple(self.max_acceleration, "max_acceleration", _EPS, math.inf, inf_ok=True))
-        object.__setattr__(self, "max_interval", _real(self.max_interval, "max_interval", 1e-3, 10.0))
+        object.__setattr__(self, "max_interval", checked_real(self.max_interval, "max_interval", 1e-3, 10.0))
 
 
 @dataclass(frozen=True)
@@ -95,7 +95,7 @@ class Sandbox:
 
     def __post_init__(self):
         for name in ("x0", "y0", "x1", "y1"):
-            object.__setattr__(self, name, _real(getattr(self, name), name, -1e6, 1e6))
+            object.__setattr__(self, name, checked_real(getattr(self, name), name, -1e6, 1e6))
         if not (self.x0 < self.x1 and self.y0 < self.y1):
             raise ValueError(f"a Sandbox needs x0 < x1 and y0 < y1, got x {self.x0}..{self.x1}, "
                              f"y {self.y0}..{self.y1}")
@@ -105,7 +105,7 @@ class Sandbox:
 
     def check(self, x, y) -> None:
         """Raise ``OutsideSandbox`` unless (x, y) lies in the rectangle."""
-        x, y = _real(x, "x", -math.inf, math.inf), _real(y, "y", -math.inf, math.inf)
+        x, y = checked_real(x, "x", -math.inf, math.inf), checked_real(y, "y", -math.inf, math.inf)
         if not self.contains(x, y):
             raise OutsideSandbox(f"target ({x:.3f}, {y:.3f}) m is outside the sandbox x in [{self.x0}, {self.x1}], "
                                  f"y in [{self.y0}, {self.y1}]")
@@ -142,7 +142,7 @@ class DozerDriver(abc.ABC):
             raise ValueError(f"sandbox must be a Sandbox or None, got {type(sandbox).__name__}")
         self.limits = limits
         self.sandbox = sandbox
-        self.watchdog_timeout = _real(watchdog_timeout, "watchdog_timeout", 1e-3, 60.0)
+        self.watchdog_timeout = checked_real(watchdog_timeout, "watchdog_timeout", 1e-3, 60.0)
         self._clock = clock
         self._lock = threading.RLock()
         self._estopped = False
@@ -153,7 +153,7 @@ class DozerDriver(abc.ABC):
     # ---- the interface ---------------------------------------------------------------------------------
     def command(self, left, right, blade) -> Applied:
         """Set the three velocities (fractions of full speed, each in [-1, 1]) within the limits."""
-        requested = tuple(_real(v, m, -1.0, 1.0) for v, m in zip((left, right, blade), MOTORS))
+        requested = tuple(checked_real(v, m, -1.0, 1.0) for v, m in zip((left, right, blade), MOTORS))
         with self._lock:
             self._check_open()
             if self._estopped:

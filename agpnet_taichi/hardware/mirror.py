@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .sim_dozer import SimDozer, _core, action_legs, apply_dumps, step_dumps
+from .sim_dozer import SimDozer, env_core, action_legs, apply_dumps, step_dumps
 
 
 @dataclass(frozen=True)
@@ -97,7 +97,7 @@ def run_episode(env, policy, driver, *, controller=None, recorder=None, measure=
     stamp = _Stamps(clock)
     obs, _ = env.reset(seed=seed)
     if isinstance(driver, SimDozer):  # the simulated machine starts where the env does
-        core = _core(env)
+        core = env_core(env)
         driver.set_pose(core.pose[0])
         if mirror:
             driver.sim.set_state(core.sim.get_state())

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 
-from .driver import DozerDriver, EStopLatched, LinkLost, Limits, Sandbox, _real
+from .driver import DozerDriver, EStopLatched, LinkLost, Limits, Sandbox, checked_real
 from .protocol import (PROTOCOL_VERSION, SEQ_MAX, Ack, EStop, Heartbeat, Hello, HelloReply, LineReader, Nak,
                        ProtocolError, ResetEStop, SetVelocity, Stop, decode, encode)
 
@@ -32,12 +32,12 @@ class SerialDozer(DozerDriver):
                  ack_timeout: float = 0.2, retries: int = 2, heartbeat_timeout: float | None = None,
                  baudrate: int = 115200):
         super().__init__(limits, sandbox)
-        self.ack_timeout = _real(ack_timeout, "ack_timeout", 1e-3, 10.0)
+        self.ack_timeout = checked_real(ack_timeout, "ack_timeout", 1e-3, 10.0)
         if not (isinstance(retries, int) and not isinstance(retries, bool) and 0 <= retries <= 10):
             raise ValueError(f"retries must be an integer in [0, 10], got {retries!r}")
         self.retries = retries
         if heartbeat_timeout is not None:
-            heartbeat_timeout = _real(heartbeat_timeout, "heartbeat_timeout", 1e-3, 60.0)
+            heartbeat_timeout = checked_real(heartbeat_timeout, "heartbeat_timeout", 1e-3, 60.0)
         if isinstance(port, str):
             import serial
 

@@ -38,7 +38,7 @@ import numpy as np
 
 from .. import __version__
 from ..config import SimConfig
-from ..dataset import _from_dict, config_dict, config_difference
+from ..dataset import config_from_dict, config_dict, config_difference
 from ..io import jsonable
 from ..env import EnvConfig
 from ..io import atomic_write, read_npz
@@ -357,7 +357,7 @@ def load_session(path) -> Session:
     if meta["config_kind"] not in classes:
         raise bad(f"meta config_kind must be one of {sorted(classes)}, got {meta['config_kind']!r}")
     try:
-        config = _from_dict(classes[meta["config_kind"]], meta["config"], "config")
+        config = config_from_dict(classes[meta["config_kind"]], meta["config"], "config")
     except (ValueError, TypeError) as err:
         raise bad(f"the stored config does not rebuild: {err}") from err
     diff = config_difference(meta["config"], _config_meta(config)[1])

@@ -42,7 +42,7 @@ def action_legs(env, action, index: int = 0) -> list[tuple[str, np.ndarray, np.n
     s at the machine, so that only the last leg (turn to the piles) may move it."""
     from ..observation import pixel_centres
 
-    core = _core(env)
+    core = env_core(env)
     if not (isinstance(index, (int, np.integer)) and 0 <= index < core.num_envs):
         raise ValueError(f"index must be an env index in [0, {core.num_envs - 1}], got {index!r}")
     a = np.asarray(action)
@@ -63,7 +63,7 @@ def action_legs(env, action, index: int = 0) -> list[tuple[str, np.ndarray, np.n
             for leg in plan_action(pose, p, s, face)]
 
 
-def _core(env):
+def env_core(env):
     if hasattr(env, "pose") and hasattr(env, "scenarios"):
         return env
     core = getattr(env, "core", None)
@@ -75,7 +75,7 @@ def step_dumps(env, index: int = 0) -> list[dict]:
     of ``SoilSim.drop`` (x, y, volume, height, radius, seed), with the seeds the step will draw from the env's
     generator (drawn here from a copy of it, so the env is left as it is). Call it before ``env.step``; it
     assumes, as ``GradingCore.step`` does, that nothing else draws from the env's generator during a step."""
-    core = _core(env)
+    core = env_core(env)
     rng = core.rngs[index]
     due = core.scenarios[index].dumps_after(int(core.actions[index]) + 1)
     if not due:
