@@ -125,6 +125,53 @@ def predict_holdout(net: PolicyNet, obs: torch.Tensor, actions: torch.Tensor, ba
     return sum(losses) / len(obs), np.concatenate(chosen)
 
 
+class BCLoop:
+    """BC's gradient steps, the one loop both ``train_bc`` and ``agpnet train`` run: shuffled batches of
+    ``train_rows``, a new permutation by ``rng`` each time they run out (an epoch; its last batch may be smaller).
+    ``extra_loss(step, obs)`` may add a loss to a step (the CURL loss of bc+cl: ``(loss, metrics)`` or None);
+    ``after_step()`` then runs after the optimizer's step (CURL's key update). ``state()`` and ``load`` resume
+    it exactly."""
+
+    def __init__(self, net: PolicyNet, obs: torch.Tensor, actions: torch.Tensor, train_rows: np.ndarray,
+                 rng: np.random.Generator, optimizer: torch.optim.Optimizer, batch_size: int,
+                 extra_loss=None, after_step=None):
+        self.net, self.obs, self.actions, self.train_rows = net, obs, actions, train_rows
+        self.rng, self.optimizer, self.batch_size = rng, optimizer, batch_size
+        self.extra_loss, self.after_step = extra_loss, after_step
+        self.order, self.pos, self.step = train_rows[rng.permutation(len(train_rows))], 0, 0
+
+    def state(self) -> dict:
+        return {"optimizer": self.optimizer.state_dict(), "rng": self.rng.bit_generator.state,
+                "order": self.order.copy(), "pos": self.pos}
+
+    def load(self, state: dict, step: int) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.rng.bit_generator.state = state["rng"]
+        self.order, self.pos, self.step = np.asarray(state["order"]), int(state["pos"]), int(step)
+
+    def run_step(self) -> dict:
+        """One gradient step; returns ``losses/bc_loss``, the extra loss's metrics and ``batch`` (its rows)."""
+        self.net.train()
+        if self.pos >= len(self.order):
+            self.order, self.pos = self.train_rows[self.rng.permutation(len(self.train_rows))], 0
+        rows = torch.from_numpy(self.order[self.pos:self.pos + self.batch_size])
+        self.pos += self.batch_size
+        lp, ls = self.net(self.obs[rows])
+        loss = bc_loss(lp, ls, self.actions[rows])
+        metrics = {"losses/bc_loss": float(loss.detach()), "batch": len(rows)}
+        extra = self.extra_loss(self.step, self.obs[rows]) if self.extra_loss is not None else None
+        if extra is not None:
+            loss = loss + extra[0]
+            metrics.update(extra[1])
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        if extra is not None and self.after_step is not None:
+            self.after_step()
+        self.step += 1
+        return metrics
+
+
 def train_bc(dataset, config: BCConfig | None = None, net: PolicyNet | None = None,
              progress: bool = False) -> tuple[PolicyNet, dict]:
     """Clone the expert of ``dataset`` (a ``dataset.Dataset``, or the path of one for ``load_dataset``) into
@@ -162,24 +209,19 @@ def train_bc(dataset, config: BCConfig | None = None, net: PolicyNet | None = No
     hold_rows = np.flatnonzero(np.isin(dataset.episode, hold_eps))
     hold_obs, hold_act = obs[hold_rows], actions[hold_rows]
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    loop = BCLoop(net, obs, actions, train_rows, rng, opt, config.batch_size)
+    steps_per_epoch = -(-len(train_rows) // config.batch_size)
 
     history = {"train_episodes": train_eps.tolist(), "holdout_episodes": hold_eps.tolist(),
                "train_steps": len(train_rows), "holdout_steps": len(hold_rows), "chance": 1.0 / obs_cfg.pixels,
                "epochs": []}
     with ProgressBar(progress, "bc epochs", config.epochs) as advance:
         for epoch in range(config.epochs):
-            net.train()
-            order = train_rows[rng.permutation(len(train_rows))]
             total = 0.0
-            for i in range(0, len(order), config.batch_size):
-                rows = torch.from_numpy(order[i:i + config.batch_size])
-                lp, ls = net(obs[rows])
-                loss = bc_loss(lp, ls, actions[rows])
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                total += float(loss.detach()) * len(rows)
-            record = {"epoch": epoch + 1, "train_loss": total / len(order)}
+            for _ in range(steps_per_epoch):
+                step = loop.run_step()
+                total += step["losses/bc_loss"] * step["batch"]
+            record = {"epoch": epoch + 1, "train_loss": total / len(train_rows)}
             if len(hold_rows):
                 record["holdout_loss"], chosen = predict_holdout(net, hold_obs, hold_act, max(config.batch_size, 256))
                 record.update(action_agreement(chosen, hold_act.numpy(), obs_cfg.pixel_grid))
@@ -189,4 +231,4 @@ def train_bc(dataset, config: BCConfig | None = None, net: PolicyNet | None = No
     return net, history
 
 
-__all__ = ["BCConfig", "action_agreement", "bc_loss", "split_episodes", "train_bc"]
+__all__ = ["BCConfig", "BCLoop", "action_agreement", "bc_loss", "split_episodes", "train_bc"]

@@ -570,7 +570,7 @@ def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
 
 
 def _train_bc(prep: Prepared, run: _Run, state: dict | None, progress: bool, stop_after: int | None) -> dict:
-    from .bc import predict_holdout, action_agreement, bc_loss, split_episodes
+    from .bc import BCLoop, action_agreement, predict_holdout, split_episodes
 
     config, data, net = prep.config, prep.dataset, run.policy
     total, every = total_updates(config), config.checkpoint_every
@@ -584,60 +584,48 @@ def _train_bc(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
     curl = run.curl
     opt = torch.optim.AdamW([*net.parameters(), *(curl.own_parameters() if curl is not None else ())], lr=lr,
                             weight_decay=1e-4)
-    order, pos, step = train_rows[rng.permutation(len(train_rows))], 0, 0
+
+    def curl_loss(step: int, batch: torch.Tensor):
+        # CL at updates 1, 1 + k, ...; not on an epoch's last batch if it holds one step (no negatives)
+        if curl is None or step % config.cl_period != 0 or len(batch) < 2:
+            return None
+        loss = curl.loss(batch)
+        return config.cl_weight * loss, {"losses/curl_loss": float(loss.detach())}
+
+    loop = BCLoop(net, obs, actions, train_rows, rng, opt, config.batch_size, curl_loss,
+                  None if curl is None else curl.update_key)
     if state is not None:
-        bc = state["bc"]
-        opt.load_state_dict(bc["optimizer"])
-        rng.bit_generator.state = bc["rng"]
-        order, pos, step = np.asarray(bc["order"]), int(bc["pos"]), int(state["update"])
+        loop.load(state["bc"], state["update"])
 
     def evaluate() -> dict:
         if not len(hold_rows):
             return {}
         loss, chosen = predict_holdout(net, obs[hold_rows], actions[hold_rows], max(config.batch_size, 256))
-        net.train()
         agree = action_agreement(chosen, actions[hold_rows].numpy(), prep.env_config.observation.pixel_grid)
         return {"eval/holdout_loss": loss, **{f"eval/{k}": v for k, v in agree.items()}}
 
     metrics: dict = {}
-    start, first = time.perf_counter(), step
-    with ProgressBar(progress, f"bc / {' + '.join(Path(d).name for d in config.datasets)}", total - step) as advance:
-        while step < total:
-            net.train()
-            if pos >= len(order):
-                order, pos = train_rows[rng.permutation(len(train_rows))], 0
-            rows = torch.from_numpy(order[pos:pos + config.batch_size])
-            pos += config.batch_size
-            lp, ls = net(obs[rows])
-            loss = bc_loss(lp, ls, actions[rows])
-            metrics = {"losses/bc_loss": float(loss.detach())}
-            # CL at updates 1, 1 + k, ...; not on an epoch's last batch if it holds one step (no negatives)
-            cl = curl is not None and step % config.cl_period == 0 and len(rows) >= 2
-            if cl:
-                curl_loss = curl.loss(obs[rows])
-                metrics["losses/curl_loss"] = float(curl_loss.detach())
-                loss = loss + config.cl_weight * curl_loss
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            if cl:
-                curl.update_key()
-            step += 1
+    start, first = time.perf_counter(), loop.step
+    with ProgressBar(progress, f"bc / {' + '.join(Path(d).name for d in config.datasets)}",
+                     total - loop.step) as advance:
+        while loop.step < total:
+            metrics = loop.run_step()
+            del metrics["batch"]
+            step = loop.step
             metrics.update({"charts/learning_rate": lr,
                             "charts/SPS": (step - first) / max(time.perf_counter() - start, 1e-9)})
             stop = stop_after is not None and step >= stop_after
             if step % every == 0 or step == total or stop:
                 metrics.update(evaluate())
                 run.scalars(step, metrics)
-                run.save(step, {"bc": {"optimizer": opt.state_dict(), "rng": rng.bit_generator.state,
-                                       "order": order.copy(), "pos": pos}})
+                run.save(step, {"bc": loop.state()})
             else:
                 run.scalars(step, metrics)
             advance()
             if stop:
                 break
     net.eval()
-    return {"update": step, "complete": step >= total, "metrics": metrics}
+    return {"update": loop.step, "complete": loop.step >= total, "metrics": metrics}
 
 
 __all__ = ["ALGOS", "TrainConfig", "check_config", "full_config", "stored_config", "total_updates", "train"]
