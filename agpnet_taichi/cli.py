@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 
@@ -155,12 +156,7 @@ def _outside_mask_flag(parser) -> None:
 def _train(args) -> int:
     from .policies.train import TrainConfig, check_config, train
 
-    fields = {f: getattr(args, f) for f in ("algo", "out", "total_steps", "scenario", "dataset", "seed", "backend",
-                                            "storage", "arch", "num_envs", "num_steps", "num_minibatches",
-                                            "update_epochs", "max_actions", "policy_net", "value_net",
-                                            "lambda_sigma", "outside_mask", "lr", "bc_coef", "batch_size", "holdout",
-                                            "checkpoint_every", "cl_every", "cl_coef", "cl_scope", "cl_pad",
-                                            "cl_noise", "cl_momentum", "norm", "init")}
+    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name != "noise"}
     if fields["dataset"] is not None:
         fields["dataset"] = fields["dataset"][0] if len(fields["dataset"]) == 1 else tuple(fields["dataset"])
     config = TrainConfig(**fields, noise=_noise(args))
@@ -307,6 +303,34 @@ def _noise_flags(parser, what: str, default: str = "none") -> None:
                              f"share HOLE_RATE in [0, 1) of its pixels without a reading (default {default})")
 
 
+def _config_flags(parser, cls, names) -> None:
+    """The flags of the dataclass ``cls``'s fields ``names``, from their declaration (``policies.train._option``):
+    --name-with-dashes, the field's default (a required field without one: a required flag), its help with
+    "(default X)" appended, and its choices, nargs, type or kind; a bool that defaults to True gives --no-NAME."""
+    for f in dataclasses.fields(cls):
+        if f.name not in names:
+            continue
+        meta, flag = f.metadata, "--" + f.name.replace("_", "-")
+        if isinstance(f.default, bool):
+            parser.add_argument(f"--no-{f.name.replace('_', '-')}", dest=f.name, action="store_false",
+                                help=meta["help"])
+            continue
+        kwargs = {k: meta[k] for k in ("choices", "nargs") if k in meta}
+        if f.default is dataclasses.MISSING:
+            kwargs["required"] = True
+            default_text = ""
+        else:
+            kwargs["default"] = f.default
+            default_text = "" if f.default is None else f" (default {f.default:g})" if isinstance(f.default, float) \
+                else f" (default {f.default})"
+        if meta.get("kind") == "positive":
+            kwargs["type"] = _positive_int
+        elif "type" in meta or (f.default is not None and f.default is not dataclasses.MISSING
+                                and "choices" not in meta):
+            kwargs["type"] = meta.get("type", type(f.default))
+        parser.add_argument(flag, help=meta["help"] + default_text, **kwargs)
+
+
 def _policy(text: str) -> str:
     """A policy name or the path of a checkpoint file (``make_policy`` reads the checkpoint itself)."""
     from .policies import NAMES, is_checkpoint_path
@@ -336,6 +360,7 @@ def main(argv: list[str] | None = None) -> int:
     from .evaluate import METRICS
     from .kernels.runtime import ARCHS
     from .policies import NAMES, POLICIES
+    from .policies.train import TrainConfig
     from .scenarios import SCENARIOS
     from .sim import BACKENDS
 
@@ -408,51 +433,10 @@ def main(argv: list[str] | None = None) -> int:
     collect.set_defaults(run=_collect, parser=collect)
     tr = sub.add_parser("train", help="train a learner (bc, rl, their hybrids) into a run folder: TensorBoard logs, "
                                       "checkpoints, --resume")
-    tr.add_argument("--algo", required=True, help="bc, bc+cl, rl, rl+bc, rl+bc+cl, rl+bc+cl+res, rl+bc+res, rl+cl or "
-                                                  "rl+res")
-    tr.add_argument("--scenario", choices=SCENARIOS, default="random", help="training scenario (default random)")
-    tr.add_argument("--total-steps", type=int, required=True,
-                    help="bc: gradient steps; rl, rl+bc: env steps (at least num-envs * num-steps)")
-    tr.add_argument("--out", required=True, help="run folder (runs/NAME)")
-    tr.add_argument("--dataset", nargs="+", help="expert dataset (.npz, agpnet collect), or several to train on "
-                                                 "together (DAgger's aggregate); required for the algos with bc")
-    tr.add_argument("--norm", choices=("batch", "group"), default=None,
-                    help="networks' normalization (default: batch for bc, group for rl; rl refuses batch)")
-    tr.add_argument("--init", default=None, help="policy checkpoint whose weights start the policy (e.g. a bc run's "
-                                                 "trained with --norm group, to fine-tune with rl+bc)")
-    tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--num-envs", type=_positive_int, default=8, help="rl: sites stepped together (default 8)")
-    tr.add_argument("--num-steps", type=_positive_int, default=64, help="rl: steps per env and rollout (default 64)")
-    tr.add_argument("--num-minibatches", type=_positive_int, default=4, help="rl: minibatches per epoch (default 4)")
-    tr.add_argument("--update-epochs", type=_positive_int, default=4, help="rl: epochs per batch (default 4)")
-    tr.add_argument("--policy-net", choices=("yolo", "resnet"), default="yolo", help="policy encoder (default yolo)")
-    tr.add_argument("--value-net", choices=("yolo", "resnet"), default="resnet", help="rl: value encoder "
-                                                                                     "(default resnet)")
-    tr.add_argument("--lambda-sigma", type=float, default=3.0, help="Gaussian prior's sigma factor in [1, 4] "
-                                                                   "(default 3)")
-    _outside_mask_flag(tr)
-    tr.add_argument("--lr", type=float, default=None, help="learning rate (default: bc 1e-3, rl 2.5e-4)")
-    tr.add_argument("--bc-coef", type=float, default=1.0, help="rl+bc: weight l_b of the BC loss (default 1)")
-    tr.add_argument("--cl-every", type=int, default=None,
-                    help="+cl: add the CURL loss every K updates, from the first (default 1)")
-    tr.add_argument("--cl-coef", type=float, default=None, help="+cl: weight of the CURL loss (default 1)")
-    tr.add_argument("--cl-scope", choices=("embedding", "encoder"), default=None,
-                    help="+cl: what the CURL loss trains: the embedding layer (the paper's) or the whole policy "
-                         "encoder (default embedding)")
-    tr.add_argument("--cl-pad", type=int, default=None,
-                    help="+cl: the augmentation's shift, pixels each way (default 2; 0: no shift)")
-    tr.add_argument("--cl-noise", type=float, default=None,
-                    help="+cl: the augmentation's height-offset standard deviation, channel-0 units (default 0)")
-    tr.add_argument("--cl-momentum", type=float, default=None,
-                    help="+cl: the key encoder's momentum, in [0, 1) (default 0.95)")
-    tr.add_argument("--batch-size", type=_positive_int, default=64, help="bc: steps per gradient step (default 64)")
-    tr.add_argument("--holdout", type=float, default=0.2, help="bc: share of episodes held out (default 0.2)")
-    tr.add_argument("--checkpoint-every", type=_positive_int, default=10,
-                    help="write the checkpoint and training state every K updates (default 10)")
+    _config_flags(tr, TrainConfig, [f.name for f in dataclasses.fields(TrainConfig) if f.name != "noise"])
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its training state")
     tr.add_argument("--stop-after", type=_positive_int, default=None,
                     help="stop (with a checkpoint) once the update counter reaches this; --resume continues")
-    _run_options(tr, num_envs=False)
     _noise_flags(tr, "rl*: train in envs")
     tr.set_defaults(run=_train, parser=tr)
     from .reproduce import BC_STEPS, RL_STEPS, SEED_EVAL, TABLES
@@ -479,23 +463,14 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--bc-steps", type=_positive_int, default=BC_STEPS,
                        help=f"bc, bc+cl: gradient steps (default {BC_STEPS})")
         p.add_argument("--rl-steps", type=_positive_int, default=RL_STEPS, help=f"rl*: env steps (default {RL_STEPS})")
-        p.add_argument("--num-envs", type=_positive_int, default=8, help="rl: sites stepped together (default 8)")
-        p.add_argument("--num-steps", type=_positive_int, default=64, help="rl: steps per env and rollout (default 64)")
-        p.add_argument("--num-minibatches", type=_positive_int, default=4, help="rl: minibatches (default 4)")
-        p.add_argument("--update-epochs", type=_positive_int, default=4, help="rl: epochs per batch (default 4)")
-        p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+        _config_flags(p, TrainConfig, ("num_envs", "num_steps", "num_minibatches", "update_epochs", "seed",
+                                       "policy_net", "value_net", "lambda_sigma", "outside_mask", "backend",
+                                       "storage", "arch", "max_actions"))
         p.add_argument("--scenario-train", choices=SCENARIOS, default="random", help="rl: training scenario "
                                                                                      "(default random)")
-        p.add_argument("--policy-net", choices=("yolo", "resnet"), default="yolo", help="policy encoder (default yolo)")
-        p.add_argument("--value-net", choices=("yolo", "resnet"), default="resnet", help="value encoder (default "
-                                                                                          "resnet)")
-        p.add_argument("--lambda-sigma", type=float, default=3.0, help="Gaussian prior's sigma factor in [1, 4] "
-                                                                       "(default 3)")
-        _outside_mask_flag(p)
         p.add_argument("--warm-start", action="store_true",
                        help="start the rl algos with bc from a bc run (--bc-steps on the same data, group norm) "
                             "instead of from scratch (the paper's)")
-        _run_options(p, num_envs=False)
         _noise_flags(p, "collect the expert data, train the rl algos and evaluate")
         p.set_defaults(run=_reproduce, parser=p)
     from .kernels import STORAGES

@@ -33,8 +33,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from agpnet_taichi.kernels import STORAGES
 from agpnet_taichi.progress import ProgressBar
+from agpnet_taichi.scenarios import SCENARIOS
+from agpnet_taichi.sim import ARCHS, BACKENDS
 from agpnet_taichi.uncertainty import NoiseConfig
+
+from .curl import MAX_PAD, SCOPES
+from .networks import NORMS, VARIANTS, check_lambda_sigma
 
 ALGOS = ("bc", "bc+cl", "rl", "rl+bc", "rl+bc+cl", "rl+bc+cl+res", "rl+bc+res", "rl+cl", "rl+res")
 STATE_FORMAT = "agpnet-training-state"
@@ -60,66 +66,69 @@ def _number(v) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+def _option(default=dataclasses.MISSING, help: str = "", **cli):
+    """A field of ``TrainConfig`` and its ``agpnet train`` flag (``cli`` builds the flags from these): the help,
+    and argparse's ``choices`` and ``nargs``, ``kind`` "positive" for an integer >= 1 and ``type`` where the
+    default is None. The flag's help gets "(default X)" from the default; a None default says its meaning in the
+    help."""
+    return dataclasses.field(default=default, metadata={"help": help, **cli})
+
+
 @dataclass(frozen=True)
 class TrainConfig:
-    """Every setting of ``agpnet train``; ``check_config`` validates it (field by field and together)."""
+    """Every setting of ``agpnet train``; ``check_config`` validates it (field by field and together). Each
+    field's help is its ``agpnet train`` flag's."""
 
-    algo: str
-    """One of ``ALGOS``."""
-    out: str
-    """The run folder."""
-    total_steps: int
-    """bc, bc+cl: gradient steps; rl*: env steps (actions over all envs), at least one PPO batch."""
-    scenario: str = "random"
-    dataset: str | tuple[str, ...] | None = None
-    """The expert dataset (.npz, ``agpnet collect``), or several (concatenated: DAgger's aggregate, all under one
-    config); required for the algos with bc, refused for the others."""
-    seed: int = 0
-    backend: str = "taichi"
-    storage: str = "ndarray"
-    arch: str = "auto"
-    num_envs: int = 8
-    num_steps: int = 64
-    num_minibatches: int = 4
-    update_epochs: int = 4
-    max_actions: int | None = None
-    """Episode length limit; None: EnvConfig's for rl, the dataset's for bc and rl+bc."""
-    policy_net: str = "yolo"
-    value_net: str = "resnet"
-    lambda_sigma: float = 3.0
-    outside_mask: bool = True
-    """The policy gives the pixels at least half outside the site probability 0 (``PolicyNet.outside_mask``), in
-    training as at act time; False: the paper's unmasked heads."""
-    lr: float | None = None
-    """None: 1e-3 for bc (AdamW, as ``BCConfig``), 2.5e-4 for rl (Adam, as ``PPOConfig``)."""
-    bc_coef: float = 1.0
-    """l_b of rl+bc (``PPOConfig.bc_coef``)."""
-    batch_size: int = 64
-    """bc: steps per gradient step."""
-    holdout: float = 0.2
-    """bc: share of the dataset's episodes held out for the eval/ metrics."""
-    checkpoint_every: int = 10
-    """Write the checkpoint and the training state every this many updates (bc: gradient steps)."""
-    cl_every: int | None = None
-    """+cl: add the CURL loss at updates 1, 1 + k, 1 + 2k, ... (all of such an update's minibatches); None: 1.
-    Refused for algos without cl."""
-    cl_coef: float | None = None
-    """+cl: the CURL loss's weight; None: 1. Refused for algos without cl."""
-    cl_scope: str | None = None
-    """+cl: what the CURL loss trains (``curl.SCOPES``); None: "embedding" (the paper's: ``encoder.embed`` only),
-    "encoder": the whole policy encoder. Refused for algos without cl."""
-    cl_pad: int | None = None
-    """+cl: ``HeightMapAugment``'s pad (the views' shift, pixels each way); None: 2. Refused for algos without cl."""
-    cl_noise: float | None = None
-    """+cl: ``HeightMapAugment``'s height_noise (channel-0 units); None: 0. Refused for algos without cl."""
-    cl_momentum: float | None = None
-    """+cl: the key encoder's momentum m, in [0, 1); None: 0.95. Refused for algos without cl."""
-    norm: str | None = None
-    """The networks' normalization (``networks.NORMS``); None: "batch" for bc, "group" for rl (PPO refuses batch
-    norm). Train bc with "group" to fine-tune its checkpoint with rl (``init``)."""
-    init: str | None = None
-    """A policy checkpoint (``checkpoint.save_checkpoint``, e.g. a bc run's) whose weights start the policy: it
-    must be a PolicyNet made for the same EnvConfig with the same policy_net, lambda_sigma and norm."""
+    algo: str = _option(help=", ".join(ALGOS))
+    out: str = _option(help="run folder (runs/NAME)")
+    total_steps: int = _option(help="bc: gradient steps; rl, rl+bc: env steps (at least num-envs * num-steps)",
+                               type=int)
+    scenario: str = _option("random", "training scenario", choices=SCENARIOS)
+    dataset: str | tuple[str, ...] | None = _option(
+        None, "expert dataset (.npz, agpnet collect), or several to train on together (DAgger's aggregate, all "
+              "under one config); required for the algos with bc, refused for the others", nargs="+")
+    seed: int = _option(0, "seeds the weights, the envs, the sampling and the shuffling")
+    backend: str = _option("taichi", "soil simulator", choices=BACKENDS)
+    storage: str = _option("ndarray", "height grids", choices=STORAGES)
+    arch: str = _option("auto", "Taichi architecture", choices=ARCHS)
+    num_envs: int = _option(8, "rl: sites stepped together", kind="positive")
+    num_steps: int = _option(64, "rl: steps per env and rollout", kind="positive")
+    num_minibatches: int = _option(4, "rl: minibatches per epoch", kind="positive")
+    update_epochs: int = _option(4, "rl: epochs per batch", kind="positive")
+    max_actions: int | None = _option(None, "truncate episodes after this many actions (default: EnvConfig's for "
+                                            "rl, the dataset's for bc and rl+bc)", kind="positive")
+    policy_net: str = _option("yolo", "policy encoder", choices=VARIANTS)
+    value_net: str = _option("resnet", "rl: value encoder", choices=VARIANTS)
+    lambda_sigma: float = _option(3.0, "Gaussian prior's sigma factor in [1, 4]")
+    outside_mask: bool = _option(True, "let the policy's heads choose pixels at least half outside the site (the "
+                                       "paper's; by default they get probability 0, in training and acting: "
+                                       "PolicyNet.outside_mask)")
+    lr: float | None = _option(None, "learning rate (default: bc 1e-3 with AdamW, as BCConfig; rl 2.5e-4 with "
+                                     "Adam, as PPOConfig)", type=float)
+    bc_coef: float = _option(1.0, "rl+bc: weight l_b of the BC loss (PPOConfig.bc_coef)")
+    batch_size: int = _option(64, "bc: steps per gradient step", kind="positive")
+    holdout: float = _option(0.2, "bc: share of the dataset's episodes held out for the eval/ metrics")
+    checkpoint_every: int = _option(10, "write the checkpoint and training state every K updates (bc: gradient "
+                                        "steps)", kind="positive")
+    cl_every: int | None = _option(None, "+cl: add the CURL loss at updates 1, 1 + K, 1 + 2K, ... (all of such "
+                                         "an update's minibatches; default 1)", type=int)
+    cl_coef: float | None = _option(None, "+cl: weight of the CURL loss (default 1)", type=float)
+    cl_scope: str | None = _option(None, "+cl: what the CURL loss trains: the embedding layer (the paper's: "
+                                         "encoder.embed only) or the whole policy encoder (default embedding)",
+                                   choices=SCOPES)
+    cl_pad: int | None = _option(None, "+cl: the augmentation's shift, pixels each way (HeightMapAugment's pad; "
+                                       "default 2; 0: no shift)", type=int)
+    cl_noise: float | None = _option(None, "+cl: the augmentation's height-offset standard deviation, channel-0 "
+                                           "units (default 0)", type=float)
+    cl_momentum: float | None = _option(None, "+cl: the key encoder's momentum, in [0, 1) (default 0.95)",
+                                        type=float)
+    norm: str | None = _option(None, "networks' normalization (default: batch for bc, group for rl; rl refuses "
+                                     "batch). Train bc with group to fine-tune its checkpoint with rl (--init)",
+                               choices=NORMS)
+    init: str | None = _option(None, "policy checkpoint whose weights start the policy (e.g. a bc run's trained "
+                                     "with --norm group, to fine-tune with rl+bc): a PolicyNet made for the same "
+                                     "EnvConfig with the same policy net, lambda sigma, norm and outside mask",
+                               type=str)
     noise: NoiseConfig = NoiseConfig()
     """rl*: the noise of the env PPO steps in (``--pose-noise``, ``--height-noise``; ``NoiseConfig.wrap_vector``).
     Refused for bc and bc+cl, which step no env (their observations are the dataset's, collected under whatever
@@ -226,25 +235,18 @@ def check_noise(config: TrainConfig) -> None:
 
 def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
     """Validate everything before anything is written; every problem is a ValueError with a clear message."""
-    from agpnet_taichi.kernels import STORAGES
-    from agpnet_taichi.scenarios import SCENARIOS
-    from agpnet_taichi.sim import ARCHS, BACKENDS
-
-    from .networks import VARIANTS, check_lambda_sigma
-
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
     if config.algo not in ALGOS:
         raise ValueError(f"algo must be one of {ALGOS}, got {config.algo!r}")
     if not (_int(config.total_steps) and config.total_steps >= 1):
         raise ValueError(f"total_steps must be an integer >= 1, got {config.total_steps!r}")
-    for name, accepted in (("scenario", SCENARIOS), ("backend", BACKENDS), ("storage", STORAGES), ("arch", ARCHS),
-                           ("policy_net", VARIANTS), ("value_net", VARIANTS)):
-        if getattr(config, name) not in accepted:
-            raise ValueError(f"{name} must be one of {tuple(accepted)}, got {getattr(config, name)!r}")
-    for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "batch_size", "checkpoint_every"):
-        if not (_int(getattr(config, name)) and getattr(config, name) >= 1):
-            raise ValueError(f"{name} must be an integer >= 1, got {getattr(config, name)!r}")
+    for f in dataclasses.fields(TrainConfig):  # the declared choices and positive integers of the set fields
+        value, required = getattr(config, f.name), f.default is not None
+        if required and f.metadata.get("choices") is not None and value not in f.metadata["choices"]:
+            raise ValueError(f"{f.name} must be one of {tuple(f.metadata['choices'])}, got {value!r}")
+        if required and f.metadata.get("kind") == "positive" and not (_int(value) and value >= 1):
+            raise ValueError(f"{f.name} must be an integer >= 1, got {value!r}")
     if not (_int(config.seed) and 0 <= config.seed < 2**63):
         raise ValueError(f"seed must be an integer in [0, 2^63), got {config.seed!r}")
     if config.max_actions is not None and not (_int(config.max_actions) and config.max_actions >= 1):
@@ -265,8 +267,6 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
     if config.cl_coef is not None and not (isinstance(config.cl_coef, (int, float)) and math.isfinite(config.cl_coef)
                                            and config.cl_coef > 0):
         raise ValueError(f"cl_coef must be None or a finite number > 0, got {config.cl_coef!r}")
-    from .curl import MAX_PAD, SCOPES
-
     if config.cl_scope is not None and config.cl_scope not in SCOPES:
         raise ValueError(f"cl_scope must be None or one of {SCOPES}, got {config.cl_scope!r}")
     if config.cl_pad is not None and not (_int(config.cl_pad) and 0 <= config.cl_pad <= MAX_PAD):
@@ -287,8 +287,6 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
         if small < 2:
             raise ValueError(f"+cl needs batches of at least 2 observations (CURL's negatives), got {small} "
                              f"({'--batch-size' if not is_rl(config.algo) else 'the PPO minibatch'})")
-
-    from .networks import NORMS
 
     if config.norm is not None and config.norm not in NORMS:
         raise ValueError(f"norm must be None or one of {NORMS}, got {config.norm!r}")

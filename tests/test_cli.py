@@ -63,3 +63,25 @@ def test_pushes_grade_and_conserve_mass_in_both_backends():
         assert r.mass_error_quanta == 0
         assert r.zone_volume_after < 0.5 * r.zone_volume_before
         assert r.sim_seconds > 0 and np.isfinite(r.moved_volume)
+
+
+def test_train_flags_are_the_train_config_fields(monkeypatch):
+    """``agpnet train``'s flags come from ``TrainConfig``'s declaration: every field but the noise (its own two
+    flags) has one, with the field's default, and a parsed command line rebuilds the config field for field."""
+    import dataclasses
+
+    from agpnet_taichi import cli
+    from agpnet_taichi.policies.train import TrainConfig
+
+    seen = {}
+    monkeypatch.setattr(cli, "_train", lambda args: seen.setdefault("args", args) and 0)
+    main(["train", "--algo", "rl", "--total-steps", "512", "--out", "runs/x", "--no-outside-mask", "--cl-pad", "1",
+          "--lambda-sigma", "2.5", "--dataset", "a.npz", "b.npz"])
+    args = seen["args"]
+    for f in dataclasses.fields(TrainConfig):
+        if f.name == "noise":
+            continue
+        assert hasattr(args, f.name), f.name
+        given = {"algo": "rl", "total_steps": 512, "out": "runs/x", "outside_mask": False, "cl_pad": 1,
+                 "lambda_sigma": 2.5, "dataset": ["a.npz", "b.npz"]}
+        assert getattr(args, f.name) == given.get(f.name, f.default), f.name
