@@ -110,7 +110,7 @@ def _render(args) -> int:
 
     config = _config(args)
     (episode,) = run_episodes(args.policy, args.scenario, 1, seed=args.seed, config=config, backend=args.backend,
-                              storage=args.storage, arch=args.arch, record_maps=True)
+                              storage=args.storage, arch=args.arch, record_maps=True, noise=_noise(args))
     print(f"{args.policy} on {args.scenario}, seed {args.seed}: {episode.length} actions, volume "
           f"{episode.volume:.3f} m^3, height {episode.height:.4f} m, time {episode.time:.1f} s, reward "
           f"{episode.total_reward:.2f}, {'done' if episode.done else 'failed' if episode.failed else 'truncated'}")
@@ -417,7 +417,8 @@ def main(argv: list[str] | None = None) -> int:
     render.add_argument("--seed", type=int, default=0)
     render.add_argument("--out", required=True, help="folder for the figures")
     _run_options(render, num_envs=False)
-    render.set_defaults(run=_render)
+    _noise_flags(render, "run the episode (the figures show the true soil and path)")
+    render.set_defaults(run=_render, parser=render)
     collect = sub.add_parser("collect", help="run a policy (the SnP expert) and write its episodes as a dataset")
     collect.add_argument("--policy", type=_policy, default="snp",
                          help=f"the acting policy: a name from {NAMES} or a checkpoint file (default snp)")

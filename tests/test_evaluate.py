@@ -431,6 +431,20 @@ def test_cli_figures_and_render(tmp_path, capsys, fake_figures):
     assert f"figure: {figs / 'greedy_edge_seed4.txt'}" in capsys.readouterr().out
 
 
+def test_cli_render_under_noise(tmp_path, capsys, fake_figures):
+    """render takes the noise flags: the episode runs under them (its observations differ from the clean run's,
+    its true path is what the figures draw), and a bad level is refused, naming the flag, before anything runs."""
+    run = ["render", "--policy", "snp", "--scenario", "init", "--seed", "4", "--out", str(tmp_path), "--backend",
+           "light", "--arch", "cpu", "--max-actions", "2"]
+    assert main(run) == 0 and main([*run, "--height-noise", "0.05", "0.2"]) == 0
+    (clean, *_), (noisy, *_) = fake_figures
+    assert not np.array_equal(clean.observations[0], noisy.observations[0])
+    assert noisy.maps.shape == clean.maps.shape and np.array_equal(clean.maps[0], noisy.maps[0])
+    with pytest.raises(SystemExit):
+        main([*run, "--height-noise", "0.05", "1.5"])
+    assert "--height-noise" in capsys.readouterr().err and len(fake_figures) == 2
+
+
 def test_cli_collect(tmp_path, capsys):
     from agpnet_taichi import dataset
 
