@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The hybrids from one BC start, on the lightweight backend: SnP's episodes, a group-norm BC policy cloned from
-# them (the start), rl+bc and rl+bc+cl fine-tuned from it at the train defaults, then all of them and SnP on
-# held-out seeds of the three scenarios. See docs/hybrids.md for what each produced.
+# them (the start), rl+bc, rl+bc+cl and rl+bc with l_b = 0.1 fine-tuned from it at the train defaults, then
+# all of them, SnP and the shipped policies on held-out seeds of the three scenarios on both backends, and the
+# argmax-cycle count. See docs/hybrids.md for what each produced.
 # Usage: scripts/train_hybrids.sh [WORK_DIR] [RL_STEPS] [SEED]
 set -euo pipefail
 work=${1:-runs/hybrids}
@@ -13,16 +14,31 @@ data="$work/snp150.npz"
 [ -f "$data" ] || agpnet collect --policy snp --episodes 150 --seed 0 --backend light --out "$data"
 [ -f "$work/bc/checkpoint.pt" ] || agpnet train --algo bc --norm group --dataset "$data" --total-steps 3000 \
     --seed "$seed" --backend light --out "$work/bc"
-for algo in rl+bc rl+bc+cl; do
-    run="$work/${algo//+/}"
-    resume=$([ -f "$run/training_state.pt" ] && echo --resume || true)
+fine_tune() {  # NAME ALGO [FLAGS...]
+    local run="$work/$1" algo=$2
+    shift 2
+    local resume=$([ -f "$run/training_state.pt" ] && echo --resume || true)
     agpnet train --algo "$algo" --init "$work/bc/checkpoint.pt" --dataset "$data" --scenario random \
-        --total-steps "$steps" --backend light --seed "$seed" --out "$run" $resume
+        --total-steps "$steps" --backend light --seed "$seed" --out "$run" "$@" $resume
     python scripts/learning_curve.py "$run" --out "$run/curve.png" --csv "$run/curve.csv" \
-        --title "$algo from BC on Random (light backend): training episodes"
-done
+        --title "$algo $* from BC on Random (light backend): training episodes"
+}
+fine_tune rlbc rl+bc
+fine_tune rlbccl rl+bc+cl
+fine_tune rlbc_b01 rl+bc --bc-coef 0.1
+policies=(snp "$work/bc/checkpoint.pt" "$work/rlbc/checkpoint.pt" "$work/rlbccl/checkpoint.pt"
+          "$work/rlbc_b01/checkpoint.pt" agpnet rl_init)
 for backend in light taichi; do
-    agpnet evaluate --policy snp "$work/bc/checkpoint.pt" "$work/rlbc/checkpoint.pt" "$work/rlbccl/checkpoint.pt" \
-        --scenario init continuous edge --episodes 50 --seed 5000 --backend "$backend" \
-        --json "$work/eval_$backend.json"
+    agpnet evaluate --policy "${policies[@]}" --scenario init continuous edge --episodes 50 --seed 5000 \
+        --backend "$backend" --json "$work/eval_$backend.json"
+    agpnet paired "$work/eval_$backend.json" --baseline "$work/bc/checkpoint.pt" > "$work/paired_${backend}_vs_bc.md"
+    agpnet paired "$work/eval_$backend.json" > "$work/paired_${backend}_vs_snp.md"
 done
+agpnet evaluate --policy "$work/bc/checkpoint.pt" "$work/rlbc/checkpoint.pt" --scenario init continuous edge \
+    --episodes 50 --seed 5000 --backend light --sample --json "$work/eval_light_sample.json"
+python scripts/argmax_cycles.py "${policies[@]:1}" > "$work/cycles_light.md"
+# the shipped-policy goal: 150 fresh seeds a scenario on Taichi
+agpnet evaluate --policy snp agpnet rl_init --scenario init continuous edge --episodes 150 --seed 8000 \
+    --backend taichi --num-envs 25 --json "$work/goal_taichi_8000.json"
+agpnet paired "$work/goal_taichi_8000.json" > "$work/goal_paired_reward.md"
+agpnet paired "$work/goal_taichi_8000.json" --metric time > "$work/goal_paired_time.md"
