@@ -147,12 +147,6 @@ def _evaluation_flags(parser, scenarios, episodes: int, per: str, seeds_note: st
                         help=f"evaluation episode k is reset with this + k (default {SEED_EVAL}{seeds_note})")
 
 
-def _outside_mask_flag(parser) -> None:
-    parser.add_argument("--no-outside-mask", dest="outside_mask", action="store_false",
-                        help="let the policy's heads choose pixels at least half outside the site (the paper's; "
-                             "by default they get probability 0, in training and acting)")
-
-
 def _train(args) -> int:
     from .policies.train import TrainConfig, check_config, train
 
@@ -315,19 +309,14 @@ def _config_flags(parser, cls, names) -> None:
             parser.add_argument(f"--no-{f.name.replace('_', '-')}", dest=f.name, action="store_false",
                                 help=meta["help"])
             continue
-        kwargs = {k: meta[k] for k in ("choices", "nargs") if k in meta}
-        if f.default is dataclasses.MISSING:
-            kwargs["required"] = True
-            default_text = ""
-        else:
-            kwargs["default"] = f.default
-            default_text = "" if f.default is None else f" (default {f.default:g})" if isinstance(f.default, float) \
-                else f" (default {f.default})"
-        if meta.get("kind") == "positive":
-            kwargs["type"] = _positive_int
-        elif "type" in meta or (f.default is not None and f.default is not dataclasses.MISSING
-                                and "choices" not in meta):
-            kwargs["type"] = meta.get("type", type(f.default))
+        required = f.default is dataclasses.MISSING
+        given = None if required else f.default
+        kwargs = {"required": required, "default": given, **{k: meta[k] for k in ("choices", "nargs") if k in meta}}
+        default_text = "" if given is None else f" (default {given:g})" if isinstance(given, float) \
+            else f" (default {given})"
+        kind = _positive_int if meta.get("kind") == "positive" else meta.get("type", type(given))
+        if kind is not type(None) and kind is not str:  # strings need no conversion
+            kwargs["type"] = kind
         parser.add_argument(flag, help=meta["help"] + default_text, **kwargs)
 
 

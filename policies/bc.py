@@ -149,8 +149,8 @@ class BCLoop:
         self.rng.bit_generator.state = state["rng"]
         self.order, self.pos, self.step = np.asarray(state["order"]), int(state["pos"]), int(step)
 
-    def run_step(self) -> dict:
-        """One gradient step; returns ``losses/bc_loss``, the extra loss's metrics and ``batch`` (its rows)."""
+    def run_step(self) -> tuple[dict, int]:
+        """One gradient step; returns its metrics (``losses/bc_loss`` and the extra loss's) and its rows."""
         self.net.train()
         if self.pos >= len(self.order):
             self.order, self.pos = self.train_rows[self.rng.permutation(len(self.train_rows))], 0
@@ -158,7 +158,7 @@ class BCLoop:
         self.pos += self.batch_size
         lp, ls = self.net(self.obs[rows])
         loss = bc_loss(lp, ls, self.actions[rows])
-        metrics = {"losses/bc_loss": float(loss.detach()), "batch": len(rows)}
+        metrics = {"losses/bc_loss": float(loss.detach())}
         extra = self.extra_loss(self.step, self.obs[rows]) if self.extra_loss is not None else None
         if extra is not None:
             loss = loss + extra[0]
@@ -169,7 +169,7 @@ class BCLoop:
         if extra is not None and self.after_step is not None:
             self.after_step()
         self.step += 1
-        return metrics
+        return metrics, len(rows)
 
 
 def train_bc(dataset, config: BCConfig | None = None, net: PolicyNet | None = None,
@@ -219,8 +219,8 @@ def train_bc(dataset, config: BCConfig | None = None, net: PolicyNet | None = No
         for epoch in range(config.epochs):
             total = 0.0
             for _ in range(steps_per_epoch):
-                step = loop.run_step()
-                total += step["losses/bc_loss"] * step["batch"]
+                metrics, rows = loop.run_step()
+                total += metrics["losses/bc_loss"] * rows
             record = {"epoch": epoch + 1, "train_loss": total / len(train_rows)}
             if len(hold_rows):
                 record["holdout_loss"], chosen = predict_holdout(net, hold_obs, hold_act, max(config.batch_size, 256))

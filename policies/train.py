@@ -607,8 +607,7 @@ def _train_bc(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
     with ProgressBar(progress, f"bc / {' + '.join(Path(d).name for d in config.datasets)}",
                      total - loop.step) as advance:
         while loop.step < total:
-            metrics = loop.run_step()
-            del metrics["batch"]
+            metrics = loop.run_step()[0]
             step = loop.step
             metrics.update({"charts/learning_rate": lr,
                             "charts/SPS": (step - first) / max(time.perf_counter() - start, 1e-9)})

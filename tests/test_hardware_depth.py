@@ -239,7 +239,8 @@ def _check_real(res, name):
     assert res.coverage > 0.98, f"{name}: the grid should lie inside the box"
     # the camera ~1.2 m above the sand, looking nearly straight down
     tilt = math.degrees(math.acos(abs(res.camera_pose.rotation[2, 2])))
-    assert 1.0 < res.camera_pose.position[2] < 1.4 and tilt < 10
+    assert 1.0 < res.camera_pose.position[2] < 1.4, f"{name}: camera height {res.camera_pose.position[2]:.3f} m"
+    assert tilt < 10, f"{name}: camera tilt {tilt:.1f} degrees"
     return tilt
 
 
