@@ -151,8 +151,9 @@ def _train(args) -> int:
     from .policies.train import TrainConfig, check_config, train
 
     fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name != "noise"}
-    if fields["dataset"] is not None:
-        fields["dataset"] = fields["dataset"][0] if len(fields["dataset"]) == 1 else tuple(fields["dataset"])
+    for name in ("dataset", "scenario"):  # nargs="+": one value as itself, several as a tuple
+        if isinstance(fields[name], list):
+            fields[name] = fields[name][0] if len(fields[name]) == 1 else tuple(fields[name])
     config = TrainConfig(**fields, noise=_noise(args))
     try:
         prepared = check_config(config, args.resume)

@@ -31,7 +31,7 @@ from .config import SimConfig
 from .observation import ObservationConfig, pixel_centres
 from .planner import plan_action
 from .reward import RewardConfig
-from .scenarios import SCENARIOS, ScenarioConfig, apply_scenarios, make_scenario
+from .scenarios import ScenarioConfig, apply_scenarios, make_scenario, scenario_names
 from .sim import SoilSim
 
 
@@ -73,14 +73,15 @@ class GradingCore:
     """The MDP for B sites at once on one batched simulator: what ``GradingEnv`` (B = 1) and
     ``GradingVectorEnv`` share. Env i draws all its randomness from its own generator, and its soil does not
     depend on the others (``legs.plan_leg``), so env i of a batch behaves as a single env with the same
-    generator."""
+    generator. ``scenario`` is one name or several (``scenarios.scenario_names``): env i always plays the
+    (i mod n)-th, so one vector env can train on Init and Edge at once."""
 
-    def __init__(self, scenario: str, config: EnvConfig, num_envs: int, backend: str, arch: str, storage: str):
-        if scenario not in SCENARIOS:
-            raise ValueError(f"scenario must be one of {SCENARIOS}, got {scenario!r}")
+    def __init__(self, scenario: str | tuple[str, ...], config: EnvConfig, num_envs: int, backend: str, arch: str,
+                 storage: str):
+        self.scenario_names = scenario_names(scenario)
         if not isinstance(config, EnvConfig):
             raise ValueError(f"config must be an EnvConfig, got {type(config).__name__}")
-        self.scenario_name, self.config, self.num_envs = scenario, config, num_envs
+        self.config, self.num_envs = config, num_envs
         self.sim = SoilSim(config.sim, num_envs=num_envs, backend=backend, arch=arch, storage=storage)
         obs = config.observation
         low = np.stack([np.full(obs.shape[1:], -1.0), np.zeros(obs.shape[1:])]).astype(np.float32)
@@ -109,7 +110,9 @@ class GradingCore:
         envs = np.asarray(envs, np.int64)
         if not len(envs):
             return
-        scenarios = [make_scenario(self.scenario_name, self.config.sim, self.config.scenario, rng) for rng in rngs]
+        names = self.scenario_names
+        scenarios = [make_scenario(names[i % len(names)], self.config.sim, self.config.scenario, rng)
+                     for i, rng in zip(envs, rngs)]
         apply_scenarios(self.sim, scenarios, envs)
         for i, rng, sc in zip(envs, rngs, scenarios):
             self.rngs[i], self.scenarios[i] = rng, sc
@@ -367,13 +370,14 @@ class GradingVectorEnv(gym.vector.VectorEnv):
       (``rollout.run_episodes`` queues episodes through the slots this way).
 
     ``reset(seed=S)`` seeds env i with S + i, or takes a list of B seeds (None entries, and the unmasked ones
-    with a mask, unused), so that env i behaves exactly as ``GradingEnv`` reset with that seed; an unseeded
+    with a mask, unused), so that env i behaves exactly as ``GradingEnv`` reset with that seed (and env i's
+    scenario, the (i mod n)-th where ``scenario`` names several: a mixed batch); an unseeded
     reset keeps each env's generator (fresh entropy only on its first reset), as ``gym.Env.reset`` does.
     """
 
     metadata = {"autoreset_mode": _AUTORESET.NEXT_STEP, "render_modes": []}
 
-    def __init__(self, num_envs: int, scenario: str = "random", config: EnvConfig | None = None,
+    def __init__(self, num_envs: int, scenario: str | tuple[str, ...] = "random", config: EnvConfig | None = None,
                  backend: str = "taichi", arch: str = "auto", storage: str = "ndarray",
                  autoreset_mode: gym.vector.AutoresetMode | str = gym.vector.AutoresetMode.NEXT_STEP):
         if not (isinstance(num_envs, int) and 1 <= num_envs <= 4096):

@@ -386,6 +386,16 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def scenario_names(scenario) -> tuple[str, ...]:
+    """``scenario`` as a tuple of names: one name of ``SCENARIOS``, or a non-empty sequence of them (a mixed
+    batch: env i of a vector env plays the (i mod n)-th; ``GradingCore``)."""
+    names = (scenario,) if isinstance(scenario, str) else tuple(scenario) if isinstance(scenario, (list, tuple)) \
+        else None
+    if not names or any(n not in SCENARIOS for n in names):
+        raise ValueError(f"scenario must be one of {SCENARIOS} or a non-empty sequence of them, got {scenario!r}")
+    return names
+
+
 def make_scenario(name: str, sim_config: SimConfig, config: ScenarioConfig | None = None,
                   rng: np.random.Generator | int | None = None) -> Scenario:
     """Build scenario ``name`` (one of ``SCENARIOS``) for ``sim_config``'s site, every random draw from ``rng``

@@ -31,7 +31,7 @@ from torch import nn
 from ..env import EnvConfig, GradingVectorEnv
 from ..kernels import STORAGES
 from ..progress import ProgressBar
-from ..scenarios import SCENARIOS
+from ..scenarios import scenario_names
 from ..sim import ARCHS, BACKENDS
 from .networks import log_prob_entropy  # one masked categorical for the rollout, the update and the nets
 
@@ -92,8 +92,9 @@ class PPOConfig:
     """l_b, the weight of the behaviour-cloning loss on the expert data (the paper's RL+BC); >= 0, 0 for plain
     PPO. The PPO loss keeps weight l_p = 1: only the ratio l_b / l_p matters, since Adam's steps hardly depend
     on the loss's scale."""
-    scenario: str = "random"
-    """The training scenario, one of ``scenarios.SCENARIOS``."""
+    scenario: str | tuple[str, ...] = "random"
+    """The training scenario, one of ``scenarios.SCENARIOS``, or several: env i trains on the (i mod n)-th
+    (``GradingCore``; e.g. ("init", "edge") with 8 envs: 4 each)."""
     backend: str = "taichi"
     """The simulator, one of ``sim.BACKENDS``: ``taichi`` (the env's default) or ``light`` (the paper's model,
     numpy; the tests train on it)."""
@@ -126,7 +127,9 @@ class PPOConfig:
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
         if self.target_kl is not None and not (_is_number(self.target_kl) and self.target_kl > 0):
             raise ValueError(f"target_kl must be None or a finite number > 0, got {self.target_kl!r}")
-        for name, accepted in (("scenario", SCENARIOS), ("backend", BACKENDS), ("storage", STORAGES),
+        if len(scenario_names(self.scenario)) > self.num_envs:
+            raise ValueError(f"scenario names at most num_envs ({self.num_envs}) scenarios, got {self.scenario!r}")
+        for name, accepted in (("backend", BACKENDS), ("storage", STORAGES),
                                ("arch", ARCHS)):
             if getattr(self, name) not in accepted:
                 raise ValueError(f"{name} must be one of {accepted}, got {getattr(self, name)!r}")
@@ -434,7 +437,8 @@ def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, val
         torch.set_rng_state(resume["torch_rng"])
         first, global_step = int(resume["iteration"]) + 1, int(resume["global_step"])
     history, start, start_step = [], time.perf_counter(), global_step
-    with ProgressBar(progress, f"ppo / {config.scenario}", config.num_iterations - first + 1) as advance:
+    label = "+".join(scenario_names(config.scenario))
+    with ProgressBar(progress, f"ppo / {label}", config.num_iterations - first + 1) as advance:
         for iteration in range(first, config.num_iterations + 1):
             lr = config.lr * (1.0 - (iteration - 1.0) / config.num_iterations) if config.anneal_lr else config.lr
             for group in optimizer.param_groups:

@@ -83,7 +83,9 @@ class TrainConfig:
     out: str = _option(help="run folder (runs/NAME)")
     total_steps: int = _option(help="bc: gradient steps; rl, rl+bc: env steps (at least num-envs * num-steps)",
                                type=int)
-    scenario: str = _option("random", "training scenario", choices=SCENARIOS)
+    scenario: str | tuple[str, ...] = _option(
+        "random", "rl: training scenario, or several to train on together (env i plays the (i mod n)-th: "
+                  "PPOConfig.scenario)", choices=SCENARIOS, nargs="+")
     dataset: str | tuple[str, ...] | None = _option(
         None, "expert dataset (.npz, agpnet collect), or several to train on together (DAgger's aggregate, all "
               "under one config); required for the algos with bc, refused for the others", nargs="+")
@@ -243,7 +245,9 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
         raise ValueError(f"total_steps must be an integer >= 1, got {config.total_steps!r}")
     for f in dataclasses.fields(TrainConfig):  # the declared choices and positive integers of the set fields
         value, required = getattr(config, f.name), f.default is not None
-        if required and f.metadata.get("choices") is not None and value not in f.metadata["choices"]:
+        values = value if f.metadata.get("nargs") and isinstance(value, tuple) else (value,)
+        if required and f.metadata.get("choices") is not None and any(v not in f.metadata["choices"]
+                                                                       for v in values):
             raise ValueError(f"{f.name} must be one of {tuple(f.metadata['choices'])}, got {value!r}")
         if required and f.metadata.get("kind") == "positive" and not (_int(value) and value >= 1):
             raise ValueError(f"{f.name} must be an integer >= 1, got {value!r}")

@@ -102,14 +102,17 @@ def test_no_nan_reaches_an_observation_at_the_site_corner():
     assert np.all(np.isfinite(obs)) and obs[1].max() == 1.0
 
 
-@pytest.mark.parametrize("backend", ["taichi", "light"])
-def test_vector_env_matches_single_envs(backend):
-    """Env i of a vector env reset with seed S is the single env reset with seed S + i, step by step."""
+@pytest.mark.parametrize("backend, scenario", [("taichi", "init"), ("light", "init"),
+                                               ("light", ("init", "edge"))])
+def test_vector_env_matches_single_envs(backend, scenario):
+    """Env i of a vector env reset with seed S is the single env reset with seed S + i, step by step; in a
+    mixed batch env i plays the (i mod n)-th scenario."""
     b, seed, steps = 3, 11, 3
     cfg = EnvConfig(max_actions=2)  # short episodes, so that an autoreset happens within the run
-    venv = agpnet_taichi.GradingVectorEnv(num_envs=b, scenario="init", config=cfg, backend=backend, arch="cpu",
+    venv = agpnet_taichi.GradingVectorEnv(num_envs=b, scenario=scenario, config=cfg, backend=backend, arch="cpu",
                                           autoreset_mode="same_step")
-    singles = [GradingEnv("init", cfg, backend=backend, arch="cpu") for _ in range(b)]
+    names = (scenario,) if isinstance(scenario, str) else scenario
+    singles = [GradingEnv(names[i % len(names)], cfg, backend=backend, arch="cpu") for i in range(b)]
     obs, _ = venv.reset(seed=seed)
     single_obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(singles)]
     assert all(np.array_equal(obs[i], single_obs[i]) for i in range(b))

@@ -14,6 +14,7 @@ from agpnet_taichi.scenarios import (
     apply_scenarios,
     make_scenario,
     pose_fits,
+    scenario_names,
 )
 
 SITE = SimConfig.small_dozer(shape=(128, 128))
@@ -206,6 +207,17 @@ def test_dumper_adds_the_configured_volume_exactly(backend, taichi_sim):
         assert d.volume == CFG.dump_volume
     if backend == "taichi":
         assert sim.max_slope()[0] <= SITE.repose_angle_deg + 0.5
+
+
+@pytest.mark.parametrize("bad", ["bogus", (), ("init", "bogus"), 3])
+def test_scenario_names_refuses_bad_input(bad):
+    with pytest.raises(ValueError, match="scenario must be one of .* or a non-empty sequence of them"):
+        scenario_names(bad)
+
+
+def test_scenario_names_takes_one_or_several():
+    assert scenario_names("edge") == ("edge",)
+    assert scenario_names(["init", "edge"]) == ("init", "edge")
 
 
 def test_unknown_scenario_names_the_accepted_ones():

@@ -166,6 +166,9 @@ def test_resume_matches_an_uninterrupted_run(tmp_path, dataset, algo, flags):
     (["--algo", "rl+bc+cl", "--total-steps", "8"], "--dataset is required"),
     (["--algo", "rl+res", "--total-steps", "8", "--dataset", "x.npz"], "--dataset is only used by the algos with bc"),
     (["--algo", "rl+res+cl", "--total-steps", "8"], "algo must be one of"),
+    (["--algo", "rl", "--total-steps", "8", "--scenario", "init", "edge", "continuous"],
+     "scenario names at most num_envs (2) scenarios"),
+    (["--algo", "rl", "--total-steps", "8", "--scenario", "init", "dune"], "invalid choice: 'dune'"),
 ])
 def test_bad_input_is_refused_before_anything_is_written(tmp_path, capsys, args, message):
     out = tmp_path / "run"
