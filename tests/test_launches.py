@@ -1,11 +1,13 @@
 """The launch budget (``kernels.runtime.count_launches``): a batched step and a batched reset launch as many
-kernels for many envs as for one (no loop over envs), and a leg's sub-step costs a fixed number of host calls (one compute graph on ndarrays)."""
+kernels for many envs as for one (no loop over envs), and a leg's sub-steps cost a few host calls (compute graphs
+of up to 32 sub-steps on ndarrays)."""
 
 import numpy as np
 import pytest
 import taichi as ti
 
 from agpnet_taichi import SimConfig, SoilSim
+from agpnet_taichi.backends.taichi_backend import TaichiBackend, substep_blocks
 from agpnet_taichi.env import EnvConfig, GradingVectorEnv
 from agpnet_taichi.kernels.runtime import Launches, count_launches, init
 from agpnet_taichi.observation import world_to_pixel
@@ -36,11 +38,16 @@ def test_a_batch_launches_as_many_kernels_as_one_env():
     assert _launches(4) == _launches(1)
 
 
-@pytest.mark.parametrize("storage, per_substep", [("ndarray", 1), ("fields", 6)])
-def test_a_sub_step_costs_one_host_call_on_ndarrays(storage, per_substep):
-    """Per sub-step: push (which takes the sub-step's rows from the leg's plan on the device), four slip_pair
-    kernels (eight sweeps) and spill, as one compute graph on ndarrays (one host call) and one launch each on
-    fields; the leg's fixed part is the plan upload, the parcels' flight and the settle after it."""
+@pytest.mark.parametrize("storage", ["ndarray", "fields"])
+def test_a_leg_costs_one_host_call_per_block_of_sub_steps_on_ndarrays(storage, monkeypatch):
+    """A leg's K sub-steps (push, which takes the sub-step's rows from the leg's plan on the device, four
+    slip_pair kernels of two sweeps each, and spill) run in blocks (``substep_blocks``: 41 = 32 + 8 + 1),
+    one compute graph each on ndarrays, and one launch a kernel on fields; the leg's fixed part is the plan
+    upload, the parcels' flight and the settle after it."""
+    substeps = []
+    drive = TaichiBackend.drive
+    monkeypatch.setattr(TaichiBackend, "drive", lambda self, plan: substeps.append(plan.substeps.shape[0])
+                        or drive(self, plan))
     sim = SoilSim(SimConfig.small_dozer(shape=(64, 96)), num_envs=2, arch="cpu", storage=storage)
     sim.set_heights(np.full(sim.config.shape, 0.05))
     sim.drive([0.5, 1.6, 0.0], [1.5, 1.6, 0.0])                 # compiles
@@ -49,8 +56,12 @@ def test_a_sub_step_costs_one_host_call_on_ndarrays(storage, per_substep):
         with count_launches() as n:
             sim.drive([0.5, 1.6, 0.0], [0.5 + length, 1.6, 0.0])
         counts.append(n[0])
-    extra_substeps = round(1.0 / sim.config.cell_size)
-    assert counts[1] - counts[0] == per_substep * extra_substeps
+    short, long = substeps[1:]
+    assert long - short == round(1.0 / sim.config.cell_size)
+    per_leg = (lambda k: len(substep_blocks(k))) if storage == "ndarray" else (lambda k: 6 * k)
+    assert counts[1] - counts[0] == per_leg(long) - per_leg(short)
+    if storage == "ndarray":
+        assert counts[1] <= 30, f"a {long}-sub-step leg took {counts[1]} host calls"
 
 
 @ti.kernel

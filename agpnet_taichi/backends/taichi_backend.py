@@ -19,10 +19,21 @@ SETTLE_CHUNK = 32
 """Sweeps between two looks at the per-sweep transfer counts in ``settle``."""
 PARTICLE_CHECK_STEPS = 25
 """Particle steps between two looks at how many parcels still move."""
-PARTICLE_LAUNCHES_PER_LOOK = 4
-"""Launches of PARTICLE_CHECK_STEPS particle steps (one compute graph on ndarrays) between two looks."""
+PARTICLE_LAUNCHES_PER_LOOK = (4, 32)
+"""Launches of PARTICLE_CHECK_STEPS particle steps (one compute graph on ndarrays) between two looks: the first
+look after 4, each later one after twice as many as the last, at most 32. A spill's parcels land within the
+first; a dumped load's fly longer and take a few looks, not one per 4 launches."""
+SUBSTEP_BLOCK = 32
+"""The most sub-steps of a leg one launch sequence runs (one compute graph on ndarrays): K sub-steps take one
+block per set bit of K (37 = 32 + 4 + 1), so a leg costs a few host calls, not one per sub-step."""
 PARTICLE_MAX_TIME = 60.0
 """Simulated seconds after which parcels still moving are deposited where they are."""
+
+
+def substep_blocks(substeps: int) -> list[int]:
+    """The block sizes that run ``substeps`` sub-steps in order (``SUBSTEP_BLOCK``): 37 -> [32, 4, 1]."""
+    full, rest = divmod(substeps, SUBSTEP_BLOCK)
+    return [SUBSTEP_BLOCK] * full + [1 << bit for bit in reversed(range(rest.bit_length())) if rest >> bit & 1]
 
 
 def _extent(window: np.ndarray) -> tuple[int, int]:
@@ -224,8 +235,10 @@ class TaichiBackend:
         """The sweep numbers of the next n sweeps (``_sweep_steps``'s arguments): sweep k's transfers are counted
         in counts[:, k % SETTLE_CHUNK]. Only rows with a change nearby in the previous sweep are visited
         (``kernels.slippage``); ``fresh`` (the heights, mask or window changed since the last sweep) visits the
-        whole window first. The sweep numbers start again (and the stamps are cleared) long before they could
-        overflow."""
+        whole window first. Sequences that start fresh may run again with the same numbers (a leg's sub-steps
+        do): a sweep reads only ``spans[since & 1]``, which the sweep numbered ``since`` cleared and wrote whole,
+        so an older stamp of that number adds no column. The sweep numbers start again (and the stamps are
+        cleared) long before they could overflow."""
         if self._sweep_id > 2**30:
             self._stamp.fill(slippage.ALL_AWAKE)
             self._sweep_id, fresh = 0, True
@@ -271,16 +284,18 @@ class TaichiBackend:
         return taken.to_numpy()
 
     def particles_to_rest(self) -> None:
-        """Advance parcels until all have deposited, looking every PARTICLE_LAUNCHES_PER_LOOK launches (one
-        that finds no parcel moving changes nothing); parcels still moving after PARTICLE_MAX_TIME deposit
-        where they are."""
+        """Advance parcels until all have deposited, looking after PARTICLE_LAUNCHES_PER_LOOK launches (one
+        that finds no parcel moving changes nothing, so the looks' spacing does not change the result); parcels
+        still moving after PARTICLE_MAX_TIME deposit where they are."""
         c = self.config
         self._per_env_f["dt"].fill(PARTICLE_CHECK_STEPS * c.particle_dt)
         budget, done = math.ceil(PARTICLE_MAX_TIME / (PARTICLE_CHECK_STEPS * c.particle_dt)), 0
         names = ("h", "wall", "parts", "quanta", "state", "dt", "particle_dt", "dx", "q", "gravity", "friction",
                  "everything", "moving")
+        per_look, most = PARTICLE_LAUNCHES_PER_LOOK
         while done < budget:
-            m = min(PARTICLE_LAUNCHES_PER_LOOK, budget - done)
+            m = min(per_look, budget - done)
+            per_look = min(2 * per_look, most)
             self._launches(("particles", m), lambda: [(self.k.steps, names)] * m).run({**self._args,
                                                                                         "everything": 0})
             done += m
@@ -308,26 +323,28 @@ class TaichiBackend:
         """Run the leg's sub-steps, each one launch sequence (``_substep_steps``); returns the graded time, the
         quanta that changed place and the quanta spilled per env."""
         c = self.config
-        elapsed, spilled, changed = self._per_env_f["elapsed"], self._total("spilled"), self._total("c")
-        elapsed.fill(0)
         if plan.substeps.shape[0] == 0:
             return np.zeros(self.num_envs), np.zeros(self.num_envs, np.int64), np.zeros(self.num_envs, np.int64)
+        elapsed, spilled, changed = self._per_env_f["elapsed"], self._total("spilled"), self._total("c")
+        elapsed.fill(0)
         self.k.copy_window(self.h, self.before, plan.leg_window, *_extent(plan.leg_window))
         tables, windows = self._upload(plan)
         n = c.slip_sweeps_per_substep
-        substep = self._launches(("substep", n), lambda: self._substep_steps(n))
         leg = {**self._args, "tables": tables, "windows": windows, "window": self._window_now,
-               "wh": plan.extent[0], "ww": plan.extent[1]}
-        for k in range(plan.substeps.shape[0]):
-            substep.run({**leg, "k": k, **self._sweep_values(n, fresh=True)})
+               "wh": plan.extent[0], "ww": plan.extent[1], **self._sweep_values(n, fresh=True)}
+        first = 0
+        for size in substep_blocks(plan.substeps.shape[0]):
+            block = self._launches(("substeps", n, size), lambda: self._substep_steps(n, size))
+            block.run({**leg, **{f"k{j}": first + j for j in range(size)}})
+            first += size
         self.particles_to_rest()
         self.settle(c.settle_sweeps_after_leg, plan.leg_window)
         self.k.abs_change(self.h, self.before, plan.leg_window, *_extent(plan.leg_window), changed)
         return elapsed.to_numpy().astype(np.float64), changed.to_numpy() // 2, spilled.to_numpy()
 
-    def _substep_steps(self, n: int) -> list:
-        """One sub-step: the blade's push (cut, carry, walls), n slippage sweeps in its window, then the load's
-        spill and the parcels' flight."""
+    def _substep_steps(self, n: int, size: int) -> list:
+        """``size`` sub-steps, the j-th of them sub-step number "kj" of the leg: each the blade's push (cut, carry,
+        walls), n slippage sweeps in its window, then the load's spill and the parcels' flight."""
         push = ("h", "target", "wall", "tables", "windows", "k", "blade", "window", "region", "wh", "dx",
                 "half_width", "load_half_width", "load_length", "max_cut_q", "thr_axis", "thr_diag", "floor",
                 "line_cells", "hull_x", "hull_y")
@@ -335,4 +352,7 @@ class TaichiBackend:
                  "load_length", "blade_q", "thr_axis", "cell_volume", "capacity", "empty_speed", "loaded_speed",
                  "spill_speed", "particle_dt", "gravity", "friction", "parts", "quanta", "state", "cursor", "floor",
                  "dt", "elapsed", "spilled", "moving")
-        return [(self.k.push, push), *self._sweep_steps(n), (self.k.spill, spill)]
+        sweeps = self._sweep_steps(n)
+        return [step for j in range(size) for step in
+                [(self.k.push, tuple(f"k{j}" if name == "k" else name for name in push)), *sweeps,
+                 (self.k.spill, spill)]]
