@@ -64,15 +64,43 @@ def _noise(args, default=None):
         args.parser.error(str(err))
 
 
+def _ray_flags(parser, what: str) -> None:
+    """--ray [ADDRESS] and --workers N (``distributed``)."""
+    parser.add_argument("--ray", nargs="?", const="auto", default=None, metavar="ADDRESS",
+                        help=f"run {what} on Ray: 'auto' (the default when given alone) starts a local cluster "
+                             "sized to this machine, HOST:PORT joins a running one (docs/distributed.md; needs "
+                             "the distributed extra)")
+    parser.add_argument("--workers", type=_positive_int, default=None,
+                        help="with --ray: shards (tasks of one CPU each) per policy and scenario (default: the "
+                             "cluster's CPUs)")
+
+
+def _check_ray(args) -> None:
+    """--workers only with --ray; --ray's address, Ray itself and the cluster joined (``distributed.connect``), or
+    the parser's error, before anything runs."""
+    from .distributed import connect
+
+    if args.ray is None:
+        if args.workers is not None:
+            args.parser.error("--workers needs --ray")
+        return
+    try:
+        connect(args.ray)
+    except (ValueError, RuntimeError) as err:
+        args.parser.error(f"--ray: {err}")
+
+
 def _evaluate(args) -> int:
     from .evaluate import evaluate, to_markdown, write_csv, write_json
 
     if args.figures:
         from .figures import write_episode_figures  # before the episodes run: fail early where it is missing
     config = _config(args)
+    _check_ray(args)
     result = evaluate(args.policy, args.scenario, args.episodes, seed=args.seed, config=config, backend=args.backend,
                       storage=args.storage, arch=args.arch, num_envs=args.num_envs, progress=True,
-                      record_maps=(0,) if args.figures else (), noise=_noise(args), sample=args.sample)
+                      record_maps=(0,) if args.figures else (), noise=_noise(args), sample=args.sample,
+                      ray=args.ray, workers=args.workers)
     print(to_markdown(result))
     if args.json:
         print(f"json: {write_json(result, args.json)}")
@@ -388,9 +416,10 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--csv", help="write the table as CSV (policy, scenario, metric, mean, std) to this file")
     ev.add_argument("--figures", help="write figures of episode 0 of every policy and scenario into this folder")
     ev.add_argument("--sample", action="store_true",
-                    help="network policies draw their actions from their heads, seeded by --seed (the stochastic "
-                         "policy PPO trains), instead of the argmax; the draws depend on --num-envs too")
+                    help="network policies draw their actions from their heads (the stochastic policy PPO "
+                         "trains), each episode from a generator seeded by its reset seed, instead of the argmax")
     _run_options(ev)
+    _ray_flags(ev, "the episodes, in shards")
     _noise_flags(ev, "run every episode")
     ev.set_defaults(run=_evaluate, parser=ev)
     pair = sub.add_parser("paired", help="every policy of one or more evaluate --json files against a baseline, "

@@ -82,8 +82,8 @@ def check_request(policies, scenarios, episodes, seed, config):
     scenario_names = _names(scenarios, SCENARIOS, "scenarios")
     if not (isinstance(episodes, (int, np.integer)) and not isinstance(episodes, bool) and episodes >= 1):
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
-    if not (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool)):
-        raise ValueError(f"seed must be an integer, got {seed!r}")
+    if not (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and seed >= 0):
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     config = EnvConfig() if config is None else config
     if not isinstance(config, EnvConfig):
         raise ValueError(f"config must be an EnvConfig or None, got {type(config).__name__}")
@@ -137,16 +137,20 @@ def noise_meta(noise, trained: dict) -> dict:
 
 def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, backend: str = "taichi",
              storage: str = "ndarray", arch: str = "auto", num_envs: int | None = None, progress: bool = False,
-             record_maps=(), noise=None, sample: bool = False) -> Evaluation:
+             record_maps=(), noise=None, sample: bool = False, ray: str | None = None,
+             workers: int | None = None) -> Evaluation:
     """Run ``episodes`` episodes (seeds ``seed + k``) of every policy in ``policies`` (names from
     ``policies.NAMES``, or checkpoint paths) on every scenario in ``scenarios`` (names from
     ``scenarios.SCENARIOS``) and summarize them. ``record_maps`` (False, True or episode indices) keeps those
-    episodes' dH maps in every cell, for the figures. Each (policy, scenario) gets a fresh policy from
-    ``make_policy(name, config, seed)``, so the random policy's draws repeat too. ``noise``: a
+    episodes' dH maps in every cell, for the figures. An episode's result depends on its seed alone (the
+    random policy's and a sampled network's draws come from the episode's own generator:
+    ``rollout.episode_rng``), not on ``num_envs`` or the order the episodes ran in. ``noise``: a
     ``uncertainty.NoiseConfig`` (None: none) every episode runs under, whatever noise a checkpoint was trained
     under; both are recorded in the meta (``noise_meta``). ``sample``: the network policies draw their actions
-    from their heads (seeded: episode draws depend on the seed and on ``num_envs``, the batch they are drawn in)
-    instead of taking the argmax; recorded in the meta as ``"sample": true``."""
+    from their heads instead of taking the argmax; recorded in the meta as ``"sample": true``. ``ray``: the
+    address of a Ray cluster ("auto": a local one) that runs each cell's episodes in ``workers`` shards
+    (``distributed.run_cells``): the table and the values are the local run's, bit for bit; the episodes not
+    recorded come back without their observations."""
     from . import __version__
     from .uncertainty import noise_of
 
@@ -158,17 +162,22 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
         raise ValueError(f"num_envs must be None or an integer in [1, 4096], got {num_envs!r}")
     recorded_episodes(record_maps, int(episodes))
 
-    table: dict = {}
-    runs: dict = {}
-    values: dict = {}
-    for policy in policy_names:
-        table[policy], runs[policy], values[policy] = {}, {}, {}
-        for scenario in scenario_names:
-            eps = run_episodes(policy, scenario, int(episodes), seed=int(seed), config=config, backend=backend,
-                               storage=storage, arch=arch, num_envs=num_envs, record_maps=record_maps,
-                               progress=progress, noise=noise, sample=sample)
-            runs[policy][scenario], values[policy][scenario] = eps, episode_values(eps)
-            table[policy][scenario] = _stats(values[policy][scenario])
+    cells = [(policy, scenario) for policy in policy_names for scenario in scenario_names]
+    options = dict(config=config, backend=backend, storage=storage, arch=arch, num_envs=num_envs, noise=noise,
+                   sample=sample)
+    if ray is None:
+        episodes_of = {cell: run_episodes(*cell, int(episodes), seed=int(seed), record_maps=record_maps,
+                                          progress=progress, **options) for cell in cells}
+    else:
+        from .distributed import run_cells
+
+        episodes_of = run_cells(cells, int(episodes), int(seed), ray, workers, record_maps, progress, **options)
+    table: dict = {p: {} for p in policy_names}
+    runs: dict = {p: {} for p in policy_names}
+    values: dict = {p: {} for p in policy_names}
+    for (policy, scenario), eps in episodes_of.items():
+        runs[policy][scenario], values[policy][scenario] = eps, episode_values(eps)
+        table[policy][scenario] = _stats(values[policy][scenario])
     meta = {"seed": int(seed), "episodes": int(episodes), "scenarios": scenario_names, "policies": policy_names,
             "backend": backend, "storage": storage, "config": jsonable(dataclasses.asdict(config), "config"),
             "version": __version__, "format": FORMAT,

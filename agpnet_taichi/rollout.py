@@ -6,7 +6,11 @@ reset with the next episode's seed, and a slot with nothing left to run stays fr
 of a batch behaves as a single env with the same seed, so the episodes of a deterministic policy do not depend
 on B. Under ``noise`` (an ``uncertainty.NoiseConfig``) the vector env is wrapped by ``NoiseConfig.wrap_vector``:
 the policy acts on, and the episode records, the noisy observations, while the legs run from the true pose;
-episode k's noise is drawn from generators seeded by its reset seed, so it does not depend on B either.
+episode k's noise is drawn from generators seeded by its reset seed, so it does not depend on B either. A
+policy that draws (``episode_rngs``: the random policy, a sampled network) gets one generator per episode,
+seeded by its reset seed (``episode_rng``), so its episodes do not depend on B or on the order they ran in; a
+network policy's logits do not depend on the batch (``NetworkPolicy`` runs its net row by row). So an episode's
+result depends on its seed alone, which lets ``distributed`` run the episodes in shards.
 """
 
 from __future__ import annotations
@@ -77,6 +81,15 @@ class Episode:
                 "done_rate": float(self.done)}
 
 
+POLICY_STREAM = 0x706F6C
+"""Mixed into an episode's reset seed for its policy's generator, so that the policy's draws are not the env's."""
+
+
+def episode_rng(seed: int) -> np.random.Generator:
+    """The generator of the policy's draws in the episode reset with ``seed`` (``episode_rngs``)."""
+    return np.random.default_rng([int(seed), POLICY_STREAM])
+
+
 MAX_DEFAULT_ENVS = 16
 """Slots of the vector env when ``num_envs`` is not given (fewer when there are fewer episodes)."""
 
@@ -103,6 +116,7 @@ class _Recorder:
 
     def __init__(self, k: int, seed: int, pose: np.ndarray, info: dict, i: int, dh, zone):
         self.k, self.seed = k, seed
+        self.rng = episode_rng(seed)
         self.observations: list[np.ndarray] = []
         self.true_observations: list[np.ndarray] = []
         self.actions: list[np.ndarray] = []
@@ -135,8 +149,8 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
         raise ValueError(f"scenario must be one of {SCENARIOS}, got {scenario!r}")
     if not (_is_int(episodes) and episodes >= 1):
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
-    if not _is_int(seed):
-        raise ValueError(f"seed must be an integer, got {seed!r}")
+    if not (_is_int(seed) and seed >= 0):
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     if num_envs is not None and not (_is_int(num_envs) and 1 <= num_envs <= 4096):
         raise ValueError(f"num_envs must be None or an integer in [1, 4096], got {num_envs!r}")
     if (policy not in NAMES and not is_checkpoint_path(policy)) if isinstance(policy, str) \
@@ -150,6 +164,7 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
     if isinstance(policy, str):
         policy = make_policy(policy, config, seed, sample)
     name = str(getattr(policy, "name", type(policy).__name__))
+    draws = bool(getattr(policy, "episode_rngs", False))
     seed, episodes = int(seed), int(episodes)
 
     b = min(episodes, MAX_DEFAULT_ENVS if num_envs is None else int(num_envs))
@@ -180,7 +195,8 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
         while any(r is not None for r in slots):
             active = np.array([r is not None for r in slots])
             ids = np.flatnonzero(active)
-            chosen = np.asarray(policy.act(obs[ids]))
+            chosen = np.asarray(policy.act(obs[ids], rngs=[slots[i].rng for i in ids]) if draws
+                                else policy.act(obs[ids]))
             if chosen.shape != (len(ids), 2) or not np.issubdtype(chosen.dtype, np.integer):
                 raise ValueError(f"policy.act must return integer actions of shape ({len(ids)}, 2), got "
                                  f"{chosen.dtype} {chosen.shape}")

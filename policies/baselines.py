@@ -8,16 +8,22 @@ from .snp import Geometry, SnPConfig, detect_piles, nearest_pile_pixel
 
 
 class RandomPolicy:
-    """Both pixels uniformly at random over the view, from its own seeded generator."""
+    """Both pixels uniformly at random over the view: row r from ``rngs[r]`` where ``act`` is given one numpy
+    generator per row (``rollout.run_episodes`` gives each episode its own: ``episode_rngs``), else from the
+    policy's own seeded generator."""
 
     name = "random"
+    episode_rngs = True
 
     def __init__(self, env_config, seed: int = 0):
         self.pixels = env_config.observation.pixels
         self.rng = np.random.default_rng(seed)
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        return self.rng.integers(0, self.pixels, size=(len(obs), 2), dtype=np.int64)
+    def act(self, obs: np.ndarray, rngs=None) -> np.ndarray:
+        rngs = [self.rng] * len(obs) if rngs is None else rngs
+        if len(rngs) != len(obs):
+            raise ValueError(f"rngs must hold one generator per row ({len(obs)}), got {len(rngs)}")
+        return np.array([rng.integers(0, self.pixels, size=2, dtype=np.int64) for rng in rngs]).reshape(-1, 2)
 
 
 class GreedyPolicy:

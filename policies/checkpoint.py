@@ -141,7 +141,13 @@ def load_checkpoint(path, config=None) -> tuple[nn.Module, dict]:
 class NetworkPolicy:
     """A ``PolicyNet`` as a policy: ``act(obs)`` takes (B, C, rows, cols) observations (numpy or torch) and
     returns (B, 2) int64 (p, s). By default the argmax of each head, deterministic; with ``sample=True`` the
-    actions are drawn from the heads by a torch generator seeded with ``seed``, so the draws repeat.
+    actions are drawn from the heads (Gumbel-max over the softmax), row r from ``rngs[r]`` where ``act`` is
+    given one numpy generator per row (``rollout.run_episodes`` gives each episode its own:
+    ``episode_rngs``), else from the policy's generator seeded with ``seed``; either way the draws repeat.
+
+    The net runs row by row: oneDNN picks its convolution kernels by batch size, so a row's logits in a batch
+    of 16 differ from its logits alone in the last bits, and an argmax could follow. Row by row, an episode's
+    actions do not depend on the batch it ran in (``run_episodes``' slots, the shards of ``distributed``).
 
     ``inside_only`` (default True) keeps p and s on pixels wholly inside the site (observation channel 1 == 0;
     ``mask_outside(..., wholly_inside=True)``): the env fails an action whose pixel centre lies outside, and a
@@ -162,7 +168,12 @@ class NetworkPolicy:
         if not (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and 0 <= seed < 2**63):
             raise ValueError(f"seed must be an integer in [0, 2^63), got {seed!r}")
         self.net, self.name, self.sample, self.inside_only = net, name, sample, inside_only
-        self.generator = torch.Generator().manual_seed(int(seed))
+        self.rng = np.random.default_rng(int(seed))
+
+    @property
+    def episode_rngs(self) -> bool:
+        """Whether ``act`` draws (takes ``rngs``): ``sample``."""
+        return self.sample
 
     @classmethod
     def from_checkpoint(cls, path, config=None, name: str | None = None, sample: bool = False,
@@ -174,19 +185,20 @@ class NetworkPolicy:
             raise ValueError(f"{path}: holds a {meta['network']}, not a PolicyNet")
         return cls(net, name if name is not None else Path(path).stem, sample, seed, inside_only)
 
-    def act(self, obs) -> np.ndarray:
+    def act(self, obs, rngs=None) -> np.ndarray:
         x = torch.as_tensor(np.asarray(obs, np.float32) if not isinstance(obs, torch.Tensor) else obs,
                             dtype=torch.float32)
         was_training = self.net.training
         self.net.eval()
         try:
             with torch.no_grad():
-                lp, ls = self.net(x)
+                heads = [self.net(x[r:r + 1]) for r in range(len(x))] or [self.net(x)]
         finally:
             self.net.train(was_training)
+        lp, ls = (torch.cat(h) for h in zip(*heads))
         if self.inside_only:
             lp, ls = mask_outside(lp, x, wholly_inside=True), mask_outside(ls, x, wholly_inside=True)
-        actions = sample(lp, ls, self.generator) if self.sample else mode(lp, ls)
+        actions = sample(lp, ls, [self.rng] * len(x) if rngs is None else rngs) if self.sample else mode(lp, ls)
         return actions.numpy().astype(np.int64)
 
 

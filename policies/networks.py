@@ -380,12 +380,16 @@ def allowed_pixels(outside: torch.Tensor, wholly_inside: bool = False) -> torch.
     return allowed | ~allowed.any(1, keepdim=True)
 
 
-def sample(logits_p: torch.Tensor, logits_s: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-    """Draw (p, s) from the two heads, independently: (B, 2) int64. ``generator`` makes the draws repeat."""
+def sample(logits_p: torch.Tensor, logits_s: torch.Tensor, rngs: Sequence[np.random.Generator]) -> torch.Tensor:
+    """Draw (p, s) from the two heads, independently: (B, 2) int64, row r by Gumbel-max from ``rngs[r]`` (the
+    same generator may serve several rows), so that a row's draw depends on its own logits and generator only,
+    not on the rows beside it."""
     _check_logits(logits_p, logits_s)
-    p = torch.multinomial(torch.softmax(logits_p.detach().float(), -1), 1, generator=generator)
-    s = torch.multinomial(torch.softmax(logits_s.detach().float(), -1), 1, generator=generator)
-    return torch.cat([p, s], 1)
+    if len(rngs) != len(logits_p):
+        raise ValueError(f"rngs must hold one generator per row ({len(logits_p)}), got {len(rngs)}")
+    logits = torch.stack([logits_p.detach(), logits_s.detach()], 1).double().numpy()  # (B, 2, P)
+    draws = np.array([rng.gumbel(size=logits.shape[1:]) for rng in rngs]).reshape(logits.shape)
+    return torch.from_numpy((logits + draws).argmax(-1).astype(np.int64))
 
 
 def mode(logits_p: torch.Tensor, logits_s: torch.Tensor) -> torch.Tensor:

@@ -51,12 +51,28 @@ def _undeclared(roots, declared: set[str]) -> list[str]:
     return sorted(missing)
 
 
+OPTIONAL = _names(PROJECT["optional-dependencies"]["distributed"])
+"""The extra that library code may import, lazily (inside functions): the package works without it."""
+
+
 def test_library_imports_are_declared_dependencies():
-    assert _undeclared(("agpnet_taichi", "kernels", "policies"), _names(PROJECT["dependencies"])) == []
+    assert _undeclared(("agpnet_taichi", "kernels", "policies"), _names(PROJECT["dependencies"]) | OPTIONAL) == []
+
+
+def test_the_optional_extra_is_imported_only_inside_functions():
+    """``import agpnet_taichi`` and every command work without Ray: no module imports it at its top level."""
+    top_level = []
+    for root in ("agpnet_taichi", "kernels", "policies"):
+        for path in sorted((ROOT / root).rglob("*.py")):
+            for node in ast.parse(path.read_text(), str(path)).body:
+                names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                    [node.module] if isinstance(node, ast.ImportFrom) and node.module else []
+                top_level += [f"{path.relative_to(ROOT)}: {n}" for n in names if n.split(".")[0] in OPTIONAL]
+    assert top_level == []
 
 
 def test_test_imports_are_declared():
-    declared = _names(PROJECT["dependencies"]) | _names(PROJECT["optional-dependencies"]["test"])
+    declared = _names(PROJECT["dependencies"]) | _names(PROJECT["optional-dependencies"]["test"]) | OPTIONAL
     assert _undeclared(("tests",), declared) == []
 
 

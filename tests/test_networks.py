@@ -140,7 +140,7 @@ def test_outside_mask_gives_pixels_at_least_half_outside_probability_zero():
         assert float(torch.softmax(masked[0].detach(), -1)[out[0]].sum()) == 0.0
     # the masked distribution stays finite: entropy and log-probs, and their gradients, have no NaN
     h = entropy(lp, ls)
-    a = sample(lp, ls, torch.Generator().manual_seed(0))
+    a = sample(lp, ls, [np.random.default_rng(0)] * len(lp))
     assert not out[0, a[0]].any()
     (h.sum() - log_prob(lp, ls, a).sum()).backward()
     assert torch.isfinite(h).all() and all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
@@ -208,9 +208,11 @@ def test_other_views_and_dozer_rows():
 def test_distribution_helpers():
     torch.manual_seed(0)
     lp, ls = torch.randn(5, P), torch.randn(5, P)
-    a = sample(lp, ls, torch.Generator().manual_seed(3))
+    rngs = lambda: [np.random.default_rng(3 + r) for r in range(5)]  # noqa: E731
+    a = sample(lp, ls, rngs())
     assert a.shape == (5, 2) and a.dtype == torch.int64
-    assert torch.equal(a, sample(lp, ls, torch.Generator().manual_seed(3)))
+    assert torch.equal(a, sample(lp, ls, rngs()))
+    assert torch.equal(a[2:3], sample(lp[2:3], ls[2:3], rngs()[2:3]))  # a row's draw ignores the other rows
     expected = torch.distributions.Categorical(logits=lp).log_prob(a[:, 0]) \
         + torch.distributions.Categorical(logits=ls).log_prob(a[:, 1])
     assert torch.allclose(log_prob(lp, ls, a), expected, atol=1e-5)
@@ -220,7 +222,14 @@ def test_distribution_helpers():
     # draws follow the distribution: a peaked head is sampled at its peak
     peaked = torch.full((2, P), -30.0)
     peaked[:, 7] = 0
-    assert (sample(peaked, peaked)[:, 0] == 7).all()
+    assert (sample(peaked, peaked, [np.random.default_rng(0)] * 2)[:, 0] == 7).all()
+    # Gumbel-max draws with the softmax's probabilities: 4000 draws of (0.5, 0.3, 0.2) within 4 binomial sigmas
+    n, probs = 4000, torch.tensor([0.5, 0.3, 0.2])
+    three = torch.full((n, P), -1e9)
+    three[:, :3] = probs.log()
+    draws = sample(three, three, [np.random.default_rng(5)] * n)
+    freq = torch.stack([(draws[:, 0] == k).double().mean() for k in range(3)])
+    assert (draws < 3).all() and torch.allclose(freq, probs.double(), atol=4 * math.sqrt(0.25 / n))
     with pytest.raises(ValueError, match=r"actions must be pixel indices in \[0, 576\)"):
         log_prob(lp, ls, torch.full((5, 2), P))
     with pytest.raises(ValueError, match="logits_p and logits_s must be tensors of the same shape"):

@@ -1,0 +1,100 @@
+"""Evaluation on Ray (``agpnet_taichi.distributed``): the shards give the local run's episodes bit for bit,
+whatever their number; bad addresses and a missing Ray give clear errors before anything runs."""
+
+import json
+import sys
+
+import numpy as np
+import pytest
+
+from agpnet_taichi.cli import main
+from agpnet_taichi.distributed import INSTALL_HINT, check_address, require_ray, shards
+from agpnet_taichi.env import EnvConfig
+from agpnet_taichi.evaluate import evaluate, write_json
+
+CONFIG = EnvConfig(max_actions=6)
+EVAL = dict(policies=["snp", "random", "agpnet"], scenarios=["init", "edge"], episodes=5, seed=40, config=CONFIG,
+            backend="light", sample=True)
+RAY_EVAL = {**EVAL, "policies": ["snp", "agpnet"], "scenarios": ["init"], "episodes": 4}
+
+
+@pytest.mark.parametrize("episodes, count", [(10, 3), (5, 5), (3, 8), (1, 1), (150, 16)])
+def test_shards_cover_the_episodes_in_order(episodes, count):
+    got = shards(episodes, count)
+    assert len(got) == min(episodes, count) and all(n >= 1 for _, n in got)
+    assert [k for first, n in got for k in range(first, first + n)] == list(range(episodes))
+    assert max(n for _, n in got) - min(n for _, n in got) <= 1
+
+
+@pytest.mark.parametrize("address", ["localhost", "10.0.0.1:port", "", "ray://", 6379, None])
+def test_a_bad_address_names_what_is_accepted(address):
+    with pytest.raises(ValueError, match="'auto' .* or HOST:PORT of a running cluster"):
+        check_address(address)
+
+
+def test_good_addresses():
+    assert [check_address(a) for a in ("auto", "10.0.0.1:6379", "head-node:6379", "ray://head:10001")] == \
+        ["auto", "10.0.0.1:6379", "head-node:6379", "ray://head:10001"]
+
+
+def test_missing_ray_says_how_to_install_it(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
+    with pytest.raises(RuntimeError, match="optional extra") as err:
+        require_ray()
+    assert INSTALL_HINT in str(err.value)
+    with pytest.raises(SystemExit) as exc:
+        main(["evaluate", "--policy", "snp", "--episodes", "1", "--backend", "light", "--ray"])
+    assert exc.value.code == 2 and INSTALL_HINT in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args, message", [(["--workers", "2"], "--workers needs --ray"),
+                                           (["--ray", "head"], "HOST:PORT"),
+                                           (["--ray", "auto", "--workers", "0"], "--workers"),
+                                           (["--ray", "127.0.0.1:1"], "no Ray cluster answers at 127.0.0.1:1")])
+def test_bad_ray_flags_stop_before_anything_runs(tmp_path, capsys, args, message):
+    if "127.0.0.1:1" in args:
+        pytest.importorskip("ray", reason="Ray is the distributed extra: pip install -e '.[distributed]'")
+    out = tmp_path / "e.json"
+    with pytest.raises(SystemExit) as exc:
+        main(["evaluate", "--policy", "snp", "--episodes", "1", "--backend", "light", "--json", str(out), *args])
+    assert exc.value.code == 2 and message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_episodes_do_not_depend_on_the_batch():
+    """The premise of the shards: an episode's result depends on its seed alone, for a deterministic, a random
+    and a sampled network policy."""
+    full = evaluate(**EVAL, num_envs=5)
+    for num_envs in (1, 2):
+        assert evaluate(**EVAL, num_envs=num_envs).values == full.values
+    later = evaluate(**{**EVAL, "episodes": 3, "seed": 42}, num_envs=3)  # episodes 2..4 alone
+    assert all(later.values[p][s][m] == full.values[p][s][m][2:] for p in later.values for s in later.values[p]
+               for m in later.values[p][s])
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray = pytest.importorskip("ray", reason="Ray is the distributed extra: pip install -e '.[distributed]'")
+    ray.init(num_cpus=2, include_dashboard=False, configure_logging=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_evaluate_on_ray_equals_the_local_run(local_ray, workers, tmp_path):
+    local = evaluate(**RAY_EVAL, record_maps=(0,))
+    remote = evaluate(**RAY_EVAL, record_maps=(0,), ray="auto", workers=workers)
+    assert remote.values == local.values and remote.table == local.table
+    assert write_json(remote, tmp_path / "r.json").read_bytes() == write_json(local, tmp_path / "l.json").read_bytes()
+    ep, ep_local = remote.episodes["snp"]["init"][0], local.episodes["snp"]["init"][0]
+    assert np.array_equal(ep.maps, ep_local.maps) and np.array_equal(ep.observations, ep_local.observations)
+    assert remote.episodes["snp"]["init"][1].observations.shape[0] == 0  # not recorded: no observations back
+
+
+def test_cli_evaluate_ray_writes_the_local_json(local_ray, tmp_path, capsys):
+    args = ["evaluate", "--policy", "random", "--scenario", "continuous", "--episodes", "3", "--seed", "7",
+            "--backend", "light", "--max-actions", "4"]
+    assert main([*args, "--json", str(tmp_path / "l.json")]) == 0
+    assert main([*args, "--json", str(tmp_path / "r.json"), "--ray", "--workers", "2"]) == 0
+    capsys.readouterr()
+    assert json.loads((tmp_path / "r.json").read_text()) == json.loads((tmp_path / "l.json").read_text())
