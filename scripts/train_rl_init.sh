@@ -16,3 +16,12 @@ for backend in light taichi; do
     agpnet evaluate --policy "$work/checkpoint.pt" snp random --scenario init --episodes 50 --seed 5000 \
         --backend "$backend" --json "$work/eval_$backend.json"
 done
+# rl_mix (policies/rl_mix.pt): the policy above fine-tuned on Edge, Init and Continuous together (docs/rl_init.md),
+# then the goal check on fresh Taichi seeds against SnP.
+mix=${work%/*}/rl_mix
+resume=$([ -f "$mix/training_state.pt" ] && echo --resume || true)
+AGPNET_CPU_THREADS=1 agpnet train --algo rl --init "$work/checkpoint.pt" --scenario edge init continuous \
+    --total-steps 102400 --backend light --lr 1e-4 --seed "$seed" --out "$mix" $resume
+agpnet evaluate --policy snp "$mix/checkpoint.pt" --scenario init continuous edge --episodes 150 --seed 11000 \
+    --json "$mix/goal_taichi_11000.json"
+agpnet paired "$mix/goal_taichi_11000.json" --baseline snp

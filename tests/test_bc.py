@@ -216,7 +216,7 @@ def test_checkpoint_as_a_policy_in_rollout_and_cli(tmp_path, trained, capsys):
     assert [e.policy for e in eps] == ["bc_yolo"] * 2 and all(1 <= e.length <= 8 for e in eps)
     again = run_episodes(policy, "edge", 2, seed=3, config=CFG, num_envs=1, **LIGHT)
     assert [e.actions.tolist() for e in again] == [e.actions.tolist() for e in eps]  # deterministic
-    with pytest.raises(ValueError, match=r"policy must be one of \('snp', 'random', 'greedy', 'agpnet', 'rl_init'\) or the path of a "
+    with pytest.raises(ValueError, match=r"policy must be one of \('snp', 'random', 'greedy', 'agpnet', 'rl_init', 'rl_mix'\) or the path of a "
                                          r"checkpoint file"):
         make_policy(str(tmp_path / "nothing.pt"), CFG)
     with pytest.raises(ValueError, match="made for another config"):
@@ -230,4 +230,4 @@ def test_checkpoint_as_a_policy_in_rollout_and_cli(tmp_path, trained, capsys):
     assert f"| {path} | edge |" in out and "| snp | edge |" in out
     with pytest.raises(SystemExit):
         main(["evaluate", "--policy", str(tmp_path / "nothing.pt"), "--backend", "light"])
-    assert "must be one of ('snp', 'random', 'greedy', 'agpnet', 'rl_init') or the path of a checkpoint file" in capsys.readouterr().err
+    assert "must be one of ('snp', 'random', 'greedy', 'agpnet', 'rl_init', 'rl_mix') or the path of a checkpoint file" in capsys.readouterr().err

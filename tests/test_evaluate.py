@@ -264,7 +264,7 @@ def test_markdown_table_layout():
 
 
 def test_evaluate_bad_input(tmp_path):
-    for kwargs, match in ((dict(policies=["snp", "expert"]), r"policies.*\('snp', 'random', 'greedy', 'agpnet', 'rl_init'\)"),
+    for kwargs, match in ((dict(policies=["snp", "expert"]), r"policies.*\('snp', 'random', 'greedy', 'agpnet', 'rl_init', 'rl_mix'\)"),
                           (dict(policies=[]), "policies"), (dict(policies=["snp", "snp"]), "policies"),
                           (dict(scenarios=["moon"]), "scenarios.*'init'"), (dict(episodes=0), "episodes.*>= 1"),
                           (dict(episodes=1.5), "episodes"), (dict(backend="gpu"), "backend"),

@@ -63,3 +63,16 @@ def test_rl_init_is_ppo_from_scratch_and_grades_init():
         episodes = run_episodes("rl_init", "init", 3, seed=5000, backend="light", sample=sample)
         assert sum(ep.done for ep in episodes) == 3
     assert sum(ep.done for ep in run_episodes("random", "init", 3, seed=5000, backend="light")) == 0
+
+
+def test_rl_mix_is_rl_init_fine_tuned_on_the_three_scenarios():
+    """``rl_mix``: rl_init fine-tuned by PPO on Edge, Init and Continuous at once (docs/rl_init.md), strictly for
+    the default config; by its argmax it finishes the light backend's sites of every paper scenario (3 of 3 each
+    here; 150 of 150 held-out Taichi episodes each in docs/rl_init.md)."""
+    net, meta = load_checkpoint(SHIPPED["rl_mix"], EnvConfig())
+    train = meta["user"]["train"]
+    assert meta["user"]["algo"] == "rl" and net.norm == "group"
+    assert train["scenario"] == ["edge", "init", "continuous"] and train["init"].endswith("rl_init.pt")
+    assert SHIPPED["rl_mix"].stat().st_size < 4 * 2**20
+    for scenario in ("init", "continuous", "edge"):
+        assert sum(ep.done for ep in run_episodes("rl_mix", scenario, 3, seed=5000, backend="light")) == 3
