@@ -20,7 +20,6 @@ import hashlib
 import json
 import math
 import os
-import typing
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +28,7 @@ import numpy as np
 
 from . import __version__
 from .env import EnvConfig
-from .io import atomic_write, jsonable, read_npz
+from .io import atomic_write, config_difference, config_dict, config_from_dict, jsonable, read_npz
 from .rollout import Episode
 
 FORMAT = "agpnet-dataset"
@@ -48,83 +47,6 @@ EPISODE_ARRAYS = {"episode_seed": np.int64, "episode_scenario": np.int64, "episo
 """The episode table: one row per episode (E rows)."""
 ARRAYS = {**STEP_ARRAYS, **EPISODE_ARRAYS}
 META_KEY = "meta"
-
-
-# --------------------------------------------------------------------------------------------------------------
-# Config <-> JSON
-
-
-def config_dict(config: EnvConfig) -> dict:
-    """``dataclasses.asdict(config)`` as JSON holds it (tuples become lists), the form stored in the file."""
-    if not isinstance(config, EnvConfig):
-        raise ValueError(f"config must be an EnvConfig, got {type(config).__name__}")
-    return jsonable(dataclasses.asdict(config), "config")
-
-
-ADDED_FIELDS = {"reward.unfinished": 0.0}
-"""Config fields added after files were written, each with the value that gives what those files were made with: a
-stored config without the field reads as that value (the end-of-episode penalty l_u came after the shipped
-checkpoint and older runs, which had none)."""
-
-
-def _field_path(where: str, name: str) -> str:
-    """A field's path as ``ADDED_FIELDS`` names it: ``config.reward`` + ``unfinished`` -> ``reward.unfinished``."""
-    return f"{where}.{name}".split(".", 1)[1]
-
-
-def config_from_dict(cls, data: dict, where: str):
-    """Rebuild the frozen dataclass ``cls`` from its ``config_dict`` form (lists back to tuples; a field in
-    ``ADDED_FIELDS`` that the file lacks takes its value there)."""
-    if not isinstance(data, dict):
-        raise ValueError(f"{where} must be a JSON object, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ValueError(f"{where} has fields {cls.__name__} does not know: {unknown}")
-    kwargs = {}
-    for name, value in data.items():
-        hint = hints[name]
-        if dataclasses.is_dataclass(hint):
-            kwargs[name] = config_from_dict(hint, value, f"{where}.{name}")
-        elif isinstance(value, list):
-            kwargs[name] = _tuples(value)
-        else:
-            kwargs[name] = value
-    for name in names - set(data):
-        path = _field_path(where, name)
-        if path in ADDED_FIELDS:
-            kwargs[name] = ADDED_FIELDS[path]
-    return cls(**kwargs)
-
-
-def _tuples(value):
-    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
-
-
-def _shown(value) -> str:
-    return repr(_tuples(value))
-
-
-def config_difference(stored, expected, path: str = "") -> str | None:
-    """The first field path where two ``config_dict`` forms differ, as ``"path: file X, expected Y"``, or None.
-    A field in ``ADDED_FIELDS`` that the stored form lacks counts as its value there."""
-    if isinstance(stored, dict) and isinstance(expected, dict):
-        for key in list(expected) + [k for k in stored if k not in expected]:
-            sub = f"{path}.{key}" if path else key
-            if key not in stored and sub in ADDED_FIELDS:
-                stored = {**stored, key: ADDED_FIELDS[sub]}
-            if key not in stored:
-                return f"{sub}: missing in the file, expected {_shown(expected[key])}"
-            if key not in expected:
-                return f"{sub}: in the file ({_shown(stored[key])}) but not in the expected config"
-            diff = config_difference(stored[key], expected[key], sub)
-            if diff:
-                return diff
-        return None
-    if stored != expected or isinstance(stored, bool) != isinstance(expected, bool):
-        return f"{path or 'config'}: file {_shown(stored)}, expected {_shown(expected)}"
-    return None
 
 
 def _digest(a: np.ndarray) -> str:
@@ -211,6 +133,8 @@ def write_dataset(path, episodes: list[Episode], config: EnvConfig, meta: dict |
     ``meta`` (JSON-serializable) is stored under ``meta["user"]``. Returns the path (no suffix is added)."""
     if not isinstance(path, (str, os.PathLike)) or Path(path).is_dir():
         raise ValueError(f"path must be a file path (str or os.PathLike, not a folder), got {path!r}")
+    if not isinstance(config, EnvConfig):
+        raise ValueError(f"config must be an EnvConfig, got {type(config).__name__}")
     cfg = config_dict(config)
     if meta is not None and not isinstance(meta, dict):
         raise ValueError(f"meta must be a dict (JSON-serializable) or None, got {type(meta).__name__}")
@@ -497,5 +421,5 @@ def concat_datasets(datasets: Sequence[Dataset]) -> Dataset:
     return Dataset(path=first.path, **arrays, meta=meta, config_dict=first.config_dict)
 
 
-__all__ = ["ARRAYS", "FORMAT", "FORMAT_VERSION", "Dataset", "collect_dataset", "concat_datasets", "config_dict",
-           "config_difference", "dataset_noise", "load_dataset", "relabel", "write_dataset"]
+__all__ = ["ARRAYS", "FORMAT", "FORMAT_VERSION", "Dataset", "collect_dataset", "concat_datasets", "dataset_noise",
+           "load_dataset", "relabel", "write_dataset"]

@@ -351,7 +351,7 @@ def write_json(report: FidelityReport, path) -> Path:
 def difference_figure(report: FidelityReport, config, path, *, dpi: float = 80) -> Path:
     """The final dH of each backend (one scale) and taichi - light (a symmetric scale) of the first replayed
     episode."""
-    from .figures import agg_figure
+    from .io import agg_figure
 
     def limit(x) -> float:  # robust: the light backend's ridges are tall spikes that would wash out the rest
         return max(float(np.percentile(np.abs(x), CLIP_PERCENTILE)), 1e-6)
@@ -378,7 +378,7 @@ def difference_figure(report: FidelityReport, config, path, *, dpi: float = 80) 
 def volume_figure(report: FidelityReport, path, *, dpi: float = 80) -> Path:
     """Volume left per step of every same-actions replay: one panel per (policy, scenario), taichi solid and
     light dashed, one colour per episode."""
-    from .figures import agg_figure
+    from .io import agg_figure
 
     cells = list(dict.fromkeys((p, s) for p, s, _, _ in report.volume_curves))
     cols = min(3, len(cells))

@@ -20,7 +20,7 @@ import numpy as np
 
 from .config import SimConfig
 from .env import EnvConfig
-from .io import atomic_write
+from .io import agg_figure, atomic_write
 from .planner import BLADE_DOWN, LEG_NAMES
 from .rollout import Episode
 
@@ -91,16 +91,6 @@ def _check_suffix(path, accepted: Sequence[str], what: str) -> Path:
 
 
 # --- drawing ------------------------------------------------------------------------------------------------
-
-
-def agg_figure(size: tuple[float, float], dpi: float):
-    """A figure on its own Agg canvas: no pyplot state, nothing to close."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=size, dpi=dpi, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
 
 
 def _panel_size(sim: SimConfig) -> tuple[float, float]:

@@ -1,11 +1,15 @@
-"""Files are written atomically: to a temporary file beside the target, then renamed over it."""
+"""The seams every layer shares for what it writes and reads: atomic files (written to a temporary file beside
+the target, then renamed over it), JSON (``jsonable``, and config dataclasses to and from JSON), format checks,
+.npz reading, and a Matplotlib figure on its own canvas. It imports nothing of the project."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
 import tempfile
+import typing
 import tokenize
 import zipfile
 import zlib
@@ -108,3 +112,92 @@ def read_npz(path: Path, fmt: str, version: int, required: Collection[str], bad:
         raise bad(f"the meta entry must be a JSON object, got {type(meta).__name__}")
     check_format(meta, fmt, version, bad)
     return arrays, meta
+
+
+# ---- config <-> JSON ------------------------------------------------------------------------------------
+
+
+def config_dict(config) -> dict:
+    """``dataclasses.asdict(config)`` of a config dataclass (an ``EnvConfig``, a ``TrainConfig``, ...) as JSON holds
+    it (tuples become lists), the form stored in files."""
+    if not dataclasses.is_dataclass(config) or isinstance(config, type):
+        raise ValueError(f"config must be a config dataclass such as EnvConfig, got {type(config).__name__}")
+    return jsonable(dataclasses.asdict(config), "config")
+
+
+ADDED_FIELDS = {"reward.unfinished": 0.0}
+"""Config fields added after files were written, each with the value that gives what those files were made with: a
+stored config without the field reads as that value (the end-of-episode penalty l_u came after the shipped
+checkpoint and older runs, which had none)."""
+
+
+def _field_path(where: str, name: str) -> str:
+    """A field's path as ``ADDED_FIELDS`` names it: ``config.reward`` + ``unfinished`` -> ``reward.unfinished``."""
+    return f"{where}.{name}".split(".", 1)[1]
+
+
+def config_from_dict(cls, data: dict, where: str):
+    """Rebuild the frozen dataclass ``cls`` from its ``config_dict`` form (lists back to tuples; a field in
+    ``ADDED_FIELDS`` that the file lacks takes its value there)."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{where} must be a JSON object, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"{where} has fields {cls.__name__} does not know: {unknown}")
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            kwargs[name] = config_from_dict(hint, value, f"{where}.{name}")
+        elif isinstance(value, list):
+            kwargs[name] = _tuples(value)
+        else:
+            kwargs[name] = value
+    for name in names - set(data):
+        path = _field_path(where, name)
+        if path in ADDED_FIELDS:
+            kwargs[name] = ADDED_FIELDS[path]
+    return cls(**kwargs)
+
+
+def _tuples(value):
+    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
+
+
+def _shown(value) -> str:
+    return repr(_tuples(value))
+
+
+def config_difference(stored, expected, path: str = "") -> str | None:
+    """The first field path where two ``config_dict`` forms differ, as ``"path: file X, expected Y"``, or None.
+    A field in ``ADDED_FIELDS`` that the stored form lacks counts as its value there."""
+    if isinstance(stored, dict) and isinstance(expected, dict):
+        for key in list(expected) + [k for k in stored if k not in expected]:
+            sub = f"{path}.{key}" if path else key
+            if key not in stored and sub in ADDED_FIELDS:
+                stored = {**stored, key: ADDED_FIELDS[sub]}
+            if key not in stored:
+                return f"{sub}: missing in the file, expected {_shown(expected[key])}"
+            if key not in expected:
+                return f"{sub}: in the file ({_shown(stored[key])}) but not in the expected config"
+            diff = config_difference(stored[key], expected[key], sub)
+            if diff:
+                return diff
+        return None
+    if stored != expected or isinstance(stored, bool) != isinstance(expected, bool):
+        return f"{path or 'config'}: file {_shown(stored)}, expected {_shown(expected)}"
+    return None
+
+
+# ---- figures ---------------------------------------------------------------------------------------------
+def agg_figure(size: tuple[float, float], dpi: float):
+    """A Matplotlib figure on its own Agg canvas: no pyplot state, nothing to close. Matplotlib is imported here,
+    lazily: only the commands that draw need it loaded."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size, dpi=dpi, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig

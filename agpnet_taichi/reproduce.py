@@ -181,7 +181,8 @@ class ExpertData:
     def check(self) -> None:
         """Refuse a file that exists but was collected under another config or (for a collected one) with other
         settings; writes nothing."""
-        from .dataset import config_dict, config_difference, load_dataset
+        from .dataset import load_dataset
+        from .io import config_dict, config_difference
 
         if self.path.exists() and not self.path.is_file():
             raise ValueError(f"dataset {self.path} must be a file, got a folder")
@@ -301,7 +302,7 @@ def check_run(run: Run, probe_out) -> None:
     """Check ``run`` before anything is written: its settings (``check_config``, on the dataset where it exists,
     else on a probe without it), and, where its folder already holds a run, that the stored config is the one
     it would write (refused otherwise, naming the folder and the first differing field)."""
-    from .dataset import config_difference
+    from .io import config_difference
     from .policies.train import CONFIG_FILE, check_config, check_noise, full_config, stored_config
 
     config, out = run.config, Path(run.config.out)
@@ -333,7 +334,7 @@ def train_run(run: Run, progress: bool = False) -> Path:
     """Train ``run`` or, where its folder holds it already, continue it (``train(..., resume=True)``; a complete
     run is not retrained, nothing is written); returns the checkpoint's path. A folder whose run was stopped
     before its first checkpoint (``config.json`` but no training state) is trained from the start."""
-    from .dataset import config_dict, config_difference
+    from .io import config_dict, config_difference
     from .policies.train import CONFIG_FILE, STATE_FILE, check_config, train
 
     out = Path(run.config.out)
@@ -383,7 +384,7 @@ def evaluate_policies(entries: Sequence[Entry], scenarios: Sequence[str], episod
     written for the same weights (the checkpoint's SHA-256) and settings, and written there (atomically)
     otherwise. ``noise`` (a ``NoiseConfig``; None: none) is the noise of the entries that name none; a noise is
     part of the cache key only where it is active, so the cells of clean evaluations cached before stay valid."""
-    from .dataset import config_dict
+    from .io import config_dict
     from .evaluate import Evaluation, evaluate, read_json, write_json
     from .policies import POLICIES, SHIPPED
 
@@ -579,7 +580,7 @@ def run_table(plan: TablePlan, progress: bool = False) -> Report:
     """Collect the expert data (if absent), train or resume every run, evaluate SnP and every checkpoint, write
     ``table1.md``, ``table1.json`` and ``table1.csv`` in ``plan.out``."""
     from . import __version__
-    from .dataset import config_dict
+    from .io import config_dict
     from .evaluate import FORMAT, Evaluation, to_markdown, write_csv, write_json
 
     ev = plan.eval
@@ -972,7 +973,7 @@ def run_noise(plan: NoisePlan, progress: bool = False) -> Report:
     and noisy side by side, with the paired comparisons), ``noise.json``, ``noise.csv`` and ``noise.png`` (the
     reward against the noise level) in ``plan.out``."""
     from . import __version__
-    from .dataset import config_dict
+    from .io import config_dict
     from .evaluate import (FORMAT, Evaluation, paired, paired_markdown, to_markdown, trained_noise, write_csv,
                            write_json)
     from .figures import noise_figure

@@ -35,7 +35,7 @@ def shipped_net(name: str, env_config):
     """The ``PolicyNet`` of the shipped policy ``name``. A network depends on the observation alone, so only the
     observation config must match ``env_config``'s (the episode limit, the reward and the scenarios may
     differ; a checkpoint path, by contrast, must match the whole config)."""
-    from agpnet_taichi.dataset import config_dict, config_difference
+    from agpnet_taichi.io import config_dict, config_difference
 
     from .checkpoint import load_checkpoint
 

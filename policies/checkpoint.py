@@ -3,7 +3,7 @@
 A checkpoint is one ``torch.save`` file, written atomically, that ``torch.load(weights_only=True)`` reads back:
 a dict of plain types (str, int, float, bool, None, lists, dicts) and the state dict's tensors, so loading
 one runs no pickled code. It holds the network's class and constructor arguments (the net is rebuilt, then its
-weights loaded), the ``EnvConfig`` it was made for (``dataset.config_dict``), and a SHA-256 of the state dict,
+weights loaded), the ``EnvConfig`` it was made for (``io.config_dict``), and a SHA-256 of the state dict,
 since a zip member of torch's format can be damaged without torch noticing. The layout is in
 ``docs/learners.md``.
 """
@@ -49,7 +49,7 @@ def save_checkpoint(path, net: nn.Module, meta: dict | None = None, *, config) -
     ``EnvConfig``), to ``path`` atomically; ``meta`` (JSON-like plain types: training settings, history) is
     stored under ``"user"``. Returns the path."""
     from agpnet_taichi import __version__
-    from agpnet_taichi.dataset import config_dict
+    from agpnet_taichi.io import config_dict
     from agpnet_taichi.io import jsonable
     from agpnet_taichi.io import atomic_write
 
@@ -87,7 +87,7 @@ def load_checkpoint(path, config=None) -> tuple[nn.Module, dict]:
     ``EnvConfig``), refuse a network made for another config, naming the first field that differs. Returns
     the net and the header: every entry but ``state_dict`` (``meta["user"]`` is what ``save_checkpoint`` was
     given). Every problem is a ValueError naming the file."""
-    from agpnet_taichi.dataset import config_dict, config_difference
+    from agpnet_taichi.io import config_dict, config_difference
     from agpnet_taichi.io import check_format
     from agpnet_taichi.env import EnvConfig
 

@@ -199,7 +199,7 @@ def stored_config(stored) -> dict:
 
 def full_config(config: TrainConfig, env_config) -> dict:
     """What ``config.json`` holds: the train config, the env config and (rl) the PPO config."""
-    from agpnet_taichi.dataset import config_dict
+    from agpnet_taichi.io import config_dict
     from agpnet_taichi.io import jsonable
 
     out = {"format": "agpnet-train-config", "train": dataclasses.asdict(config), "env": config_dict(env_config)}
@@ -333,7 +333,7 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
     if resume:
         if not stored_path.is_file() or not (out / STATE_FILE).is_file():
             raise ValueError(f"--resume: {out} holds no run to resume ({CONFIG_FILE} and {STATE_FILE} needed)")
-        from agpnet_taichi.dataset import config_difference
+        from agpnet_taichi.io import config_difference
 
         stored = stored_config(json.loads(stored_path.read_text()))
         diff = config_difference(stored, full)

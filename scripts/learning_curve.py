@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from agpnet_taichi.figures import agg_figure
+from agpnet_taichi.io import agg_figure
 from agpnet_taichi.io import atomic_write
 
 TAGS = {"done": "charts/episodic_done", "reward": "charts/episodic_return", "length": "charts/episodic_length"}

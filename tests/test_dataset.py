@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from agpnet_taichi import dataset as ds_mod
-from agpnet_taichi.dataset import ARRAYS, collect_dataset, config_dict, load_dataset, write_dataset
+from agpnet_taichi.dataset import ARRAYS, collect_dataset, load_dataset, write_dataset
+from agpnet_taichi.io import config_dict
 from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.observation import ObservationConfig
 from agpnet_taichi.rollout import Episode, run_episodes
@@ -216,7 +217,7 @@ def test_collect_small_light(tmp_path):
 
 def test_a_config_stored_before_the_end_penalty_reads_as_l_u_zero():
     """Files written before ``reward.unfinished`` existed were made without the penalty: they read as l_u = 0."""
-    from agpnet_taichi.dataset import ADDED_FIELDS, config_from_dict, config_difference
+    from agpnet_taichi.io import ADDED_FIELDS, config_difference, config_from_dict
 
     assert ADDED_FIELDS == {"reward.unfinished": 0.0}
     old = config_dict(EnvConfig())

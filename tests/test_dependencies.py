@@ -77,7 +77,7 @@ def test_test_imports_are_declared():
 
 
 def test_benchmark_imports_are_declared():
-    declared = _names(PROJECT["dependencies"]) | _names(PROJECT["optional-dependencies"]["bench"])
+    declared = _names(PROJECT["dependencies"]) | _names(PROJECT["optional-dependencies"]["bench"]) | OPTIONAL
     assert _undeclared(("scripts",), declared) == []
 
 
@@ -99,8 +99,8 @@ def test_every_declared_dependency_is_pinned(name):
 
 def test_no_module_imports_another_modules_underscore_name():
     """Modules share only public names: JSON conversion (``io.jsonable``), the progress bar
-    (``progress.ProgressBar``), the Agg figure (``figures.agg_figure``), config rebuilding
-    (``dataset.config_from_dict``) and the rest. Function-level imports count too."""
+    (``progress.ProgressBar``), the Agg figure (``io.agg_figure``), config rebuilding
+    (``io.config_from_dict``) and the rest. Function-level imports count too."""
     borrowed = []
     for root in ("agpnet_taichi", "policies", "kernels"):
         for path in sorted(Path(ROOT, root).rglob("*.py")):

@@ -10,8 +10,8 @@ RANK = {"kernels": 0, "sim": 1, "env": 2, "hardware": 3, "policies": 3, "experim
 """A module may import its own layer and those ranked lower; hardware and policies rank alike and do not import
 each other."""
 LAYERS = {
-    "sim": ("config", "piles", "legs", "backends", "sim", "view"),
-    "env": ("scenarios", "observation", "planner", "reward", "env", "uncertainty"),
+    "sim": ("config", "piles", "legs", "backends", "sim", "observation"),  # the view both backends sample
+    "env": ("scenarios", "planner", "reward", "env", "uncertainty"),
     "experiments": ("rollout", "evaluate", "dataset", "figures", "reproduce", "fidelity", "physics_suite", "demo",
                     "distributed"),
     "hardware": ("hardware", "perception"),

@@ -287,7 +287,7 @@ def comparison_figure(comparison: Comparison, path: str | os.PathLike, rows: int
     """Fig. 1 style: a row per selected step (up to ``rows``, evenly spread, the last included); columns the
     measured map, the simulated map of each backend (one height scale) and sim - real of each backend (one
     symmetric scale). Written atomically as PNG (or by the suffix: .png, .pdf, .svg)."""
-    from ..figures import agg_figure
+    from ..io import agg_figure
 
     path = Path(path)
     fmt = path.suffix.lower()[1:]

@@ -20,7 +20,7 @@ down. Row i of a stream belongs to step ``*_step[i]`` / came after ``*_after[i]`
 
 One file per session, a compressed ``.npz`` that numpy alone can read, written atomically
 (``io.atomic_write``): the arrays plus a ``meta`` entry of UTF-8 JSON with the format name and version, the
-config (a full ``EnvConfig`` or a bare ``SimConfig``, in ``dataset.config_dict`` form), the SHA-256 of every
+config (a full ``EnvConfig`` or a bare ``SimConfig``, in ``io.config_dict`` form), the SHA-256 of every
 array, the counts and a free ``user`` object, as ``dataset.py`` does. ``load_session`` checks all of it.
 """
 
@@ -38,7 +38,7 @@ import numpy as np
 
 from .. import __version__
 from ..config import SimConfig
-from ..dataset import config_from_dict, config_dict, config_difference
+from ..io import config_dict, config_difference, config_from_dict
 from ..io import jsonable
 from ..env import EnvConfig
 from ..io import atomic_write, read_npz
