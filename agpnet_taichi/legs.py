@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import SimConfig
+from .kernels.types import (BLADE_COLUMNS, COL_ACTIVE, COL_ADVANCE, COL_CX, COL_CY, COL_FX, COL_FY, COL_REF_X,
+                            COL_REF_Y)
 
 SIDE_MARGIN_CELLS = 3
 
@@ -22,7 +24,8 @@ SIDE_MARGIN_CELLS = 3
 @dataclass(frozen=True)
 class LegPlan:
     substeps: np.ndarray
-    """(n, B, 8) float32 blade table rows [cx, cy, fx, fy, advance, ref_x, ref_y, active] per sub-step."""
+    """(n, B, 8) float32 blade table rows per sub-step, their columns ``kernels.types.COL_*``: the blade's centre,
+    the heading, the advance, the reference point and whether the env's blade works."""
     windows: np.ndarray
     """(n, B, 4) int32 cell windows [i0, i1, j0, j1) around the blade per sub-step."""
     extent: tuple[int, int]
@@ -87,7 +90,10 @@ def plan_leg(config: SimConfig, start: np.ndarray, end: np.ndarray, blade_down: 
     fx, fy = np.cos(yaw), np.sin(yaw)
     cx, cy = x + m.blade_offset * fx, y + m.blade_offset * fy
     advance = np.broadcast_to(distance / np.maximum(steps, 1), (n, num_envs))
-    substeps = np.stack([cx, cy, fx, fy, advance, x, y, active.astype(np.float64)], axis=-1).astype(np.float32)
+    substeps = np.zeros((n, num_envs, BLADE_COLUMNS), np.float32)
+    for column, value in ((COL_CX, cx), (COL_CY, cy), (COL_FX, fx), (COL_FY, fy), (COL_ADVANCE, advance),
+                          (COL_REF_X, x), (COL_REF_Y, y), (COL_ACTIVE, active)):
+        substeps[..., column] = value
     windows = blade_windows(config, cx, cy, fx, fy)
     windows[~active] = 0
     if n:

@@ -13,8 +13,9 @@ import taichi as ti
 
 from .particles import advance_pass, alloc_slot, deposit_pass, emit
 from .slippage import fill_pass
-from .types import (BLADE, GRIDS, LOAD, Counts, ParticleInts, Particles, PerEnvF, PerEnvI, PlanTables, PlanWindows,
-                    Table, Totals, Windows)
+from .types import (BLADE, BLADE_COLUMNS, COL_ACTIVE, COL_ADVANCE, COL_CX, COL_CY, COL_FX, COL_FY, COL_REF_X, COL_REF_Y,
+                    GRIDS, LOAD, Counts, ParticleInts, Particles, PerEnvF, PerEnvI, PlanTables, PlanWindows, Table,
+                    Totals, Windows)
 
 WALL_DEPTH = 1.5
 """Thickness of the blade wall behind the edge, in cells: enough to block 8-neighbour flow at any angle."""
@@ -26,7 +27,7 @@ FRONT_DEPTH = 1.5
 def edge_of(blade: ti.template(), b):
     """Env b's cutting edge (cx, cy, fx, fy), read once per env or row: a loop that writes the heights would
     otherwise read the blade table again for every cell (the compiler cannot tell the two arrays apart)."""
-    return ti.math.vec4(blade[b, 0], blade[b, 1], blade[b, 2], blade[b, 3])
+    return ti.math.vec4(blade[b, COL_CX], blade[b, COL_CY], blade[b, COL_FX], blade[b, COL_FY])
 
 
 @ti.func
@@ -43,8 +44,8 @@ def edge_floor_pass(h: ti.template(), blade: ti.template(), dx, max_cut_q, floor
     machine's cut depth."""
     nrow, ncol = h.shape[1], h.shape[2]
     for b in range(h.shape[0]):
-        i = ti.math.clamp(ti.cast(ti.floor(blade[b, 6] / dx), ti.i32), 0, nrow - 1)
-        j = ti.math.clamp(ti.cast(ti.floor(blade[b, 5] / dx), ti.i32), 0, ncol - 1)
+        i = ti.math.clamp(ti.cast(ti.floor(blade[b, COL_REF_Y] / dx), ti.i32), 0, nrow - 1)
+        j = ti.math.clamp(ti.cast(ti.floor(blade[b, COL_REF_X] / dx), ti.i32), 0, ncol - 1)
         floor_q[b] = h[b, i, j] - max_cut_q
 
 
@@ -58,15 +59,15 @@ def region_pass(blade: ti.template(), win: ti.template(), region: ti.template(),
     for b in range(blade.shape[0]):
         behind, ahead = WALL_DEPTH * dx, ti.max(front_length, FRONT_DEPTH * dx)
         side = ti.max(load_half_width, half_width + 0.5 * dx)
-        fx, fy = blade[b, 2], blade[b, 3]
-        mx, my = blade[b, 0] + 0.5 * (ahead - behind) * fx, blade[b, 1] + 0.5 * (ahead - behind) * fy
+        fx, fy = blade[b, COL_FX], blade[b, COL_FY]
+        mx, my = blade[b, COL_CX] + 0.5 * (ahead - behind) * fx, blade[b, COL_CY] + 0.5 * (ahead - behind) * fy
         ex = 0.5 * (ahead + behind) * ti.abs(fx) + side * ti.abs(fy)
         ey = 0.5 * (ahead + behind) * ti.abs(fy) + side * ti.abs(fx)
         i0 = ti.max(win[b, 0], ti.cast(ti.floor((my - ey) / dx), ti.i32) - 1)
         i1 = ti.min(win[b, 1], ti.cast(ti.floor((my + ey) / dx), ti.i32) + 2)
         j0 = ti.max(win[b, 2], ti.cast(ti.floor((mx - ex) / dx), ti.i32) - 1)
         j1 = ti.min(win[b, 3], ti.cast(ti.floor((mx + ex) / dx), ti.i32) + 2)
-        active = blade[b, 7] > 0 and i0 < i1 and j0 < j1
+        active = blade[b, COL_ACTIVE] > 0 and i0 < i1 and j0 < j1
         region[b, 0], region[b, 1] = i0, ti.select(active, i1, i0)
         region[b, 2], region[b, 3] = j0, ti.select(active, j1, j0)
 
@@ -81,7 +82,7 @@ def cut_pass(h: ti.template(), target: ti.template(), wall: ti.template(), blade
     for b, ii in ti.ndrange(h.shape[0], wh):
         i = region[b, 0] + ii
         if i < region[b, 1]:
-            edge, d = edge_of(blade, b), blade[b, 4]
+            edge, d = edge_of(blade, b), blade[b, COL_ADVANCE]
             for j in range(region[b, 2], region[b, 3]):
                 v, u = blade_frame(edge, i, j, dx)
                 on_blade = ti.abs(u) <= half_width
@@ -118,7 +119,7 @@ def load_and_spill_pass(h: ti.template(), target: ti.template(), blade: ti.templ
     the top where the front strip stands above the blade."""
     for b in range(h.shape[0]):
         dt[b] = 0.0
-        if blade[b, 7] > 0:
+        if blade[b, COL_ACTIVE] > 0:
             edge = edge_of(blade, b)
             i0, i1, j0, j1 = region[b, 0], region[b, 1], region[b, 2], region[b, 3]
             floor = floor_q[b]
@@ -131,7 +132,7 @@ def load_and_spill_pass(h: ti.template(), target: ti.template(), blade: ti.templ
                         load += ti.max(h[b, i, j] - ti.max(target[b, i, j], floor), 0)
             share = ti.min(1.0, load * cell_volume / capacity)
             speed = empty_speed - (empty_speed - loaded_speed) * share
-            dt[b] = blade[b, 4] / speed
+            dt[b] = blade[b, COL_ADVANCE] / speed
             elapsed[b] += dt[b]
             f = ti.math.vec3(edge[2], edge[3], 0.0)
             lat = ti.math.vec3(-edge[3], edge[2], 0.0)
@@ -188,8 +189,8 @@ def carry_forward_pass(h: ti.template(), wall: ti.template(), blade: ti.template
     cell is stored as i << 16 | j (no integer division per cell; sites are under 2**15 cells a side)."""
     nrow, ncol = h.shape[1], h.shape[2]
     for b in range(h.shape[0]):
-        if blade[b, 7] > 0:
-            cx, cy, fx, fy = blade[b, 0], blade[b, 1], blade[b, 2], blade[b, 3]
+        if blade[b, COL_ACTIVE] > 0:
+            cx, cy, fx, fy = blade[b, COL_CX], blade[b, COL_CY], blade[b, COL_FX], blade[b, COL_FY]
             lines = ti.cast(ti.ceil(2 * half_width / dx), ti.i32)
             steps = ti.cast(ti.ceil(length / dx), ti.i32)
             for k in range(lines):
@@ -275,7 +276,7 @@ def build(storage: str) -> SimpleNamespace:
         """A sub-step's first half: sub-step k's blade rows and windows taken from the leg's plan (on the device:
         the slippage and ``spill`` read them from ``blade``, ``win`` and ``region``), the blade region, the edge
         height, the cut, and the load carried forward."""
-        for b, c in ti.ndrange(blade.shape[0], 8):
+        for b, c in ti.ndrange(blade.shape[0], BLADE_COLUMNS):
             blade[b, c] = tables[k, b, c]
             if c < 4:
                 win[b, c] = windows[k, b, c]

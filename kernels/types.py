@@ -26,6 +26,7 @@ Totals = ti.types.ndarray(dtype=ti.i64, ndim=1)
 PerEnvF = ti.types.ndarray(dtype=ti.f32, ndim=1)
 PerEnvI = ti.types.ndarray(dtype=ti.i32, ndim=1)
 Table = ti.types.ndarray(dtype=ti.f32, ndim=2)
+"""(B, 8) the blade table of the sub-step running, one row per env, its columns named below."""
 PlanTables = ti.types.ndarray(dtype=ti.f32, ndim=3)
 """(n, B, 8) a leg's blade table rows, sub-step by sub-step (``legs.LegPlan.substeps``), uploaded once per leg."""
 PlanWindows = ti.types.ndarray(dtype=ti.i32, ndim=3)
@@ -34,6 +35,19 @@ Particles = ti.types.ndarray(dtype=ti.f32, ndim=3)
 """(B, N, 6) particle position (x, y, z) and velocity (vx, vy, vz), SI units."""
 ParticleInts = ti.types.ndarray(dtype=ti.i32, ndim=2)
 """(B, N) per-particle integers: quanta carried, or state."""
+
+# Columns of the blade table (``Table``; a leg's rows are ``legs.LegPlan.substeps``).
+COL_CX, COL_CY = 0, 1
+"""The blade's centre (m)."""
+COL_FX, COL_FY = 2, 3
+"""The heading, a unit vector."""
+COL_ADVANCE = 4
+"""How far the blade moves in this sub-step (m)."""
+COL_REF_X, COL_REF_Y = 5, 6
+"""The machine's reference point (m), where the edge height is read."""
+COL_ACTIVE = 7
+"""1 where the env's blade works in this sub-step, 0 where its leg is over (or does not grade)."""
+BLADE_COLUMNS = 8
 
 # Particle states.
 FREE = 0

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..config import SimConfig
+from ..kernels.types import COL_ACTIVE, COL_ADVANCE, COL_CX, COL_CY, COL_FX, COL_FY
 from ..legs import LegPlan
 from ..piles import REACH_SIGMAS, WEIGHT_SCALE, Stamp
 
@@ -97,9 +98,10 @@ class LightBackend:
         if envs.size == 0:
             return elapsed, moved, np.zeros(num_envs, np.int64)
         table = plan.substeps[:, envs].astype(np.float64).transpose(1, 0, 2)  # (E, n, 8)
-        active = table[..., 7] > 0  # a prefix of the sub-steps
+        active = table[..., COL_ACTIVE] > 0  # a prefix of the sub-steps
+        heading = table[..., [COL_FX, COL_FY]]
         turned = np.zeros(active.shape, bool)
-        turned[:, 1:] = np.any(table[:, 1:, 2:4] != table[:, :-1, 2:4], axis=-1)
+        turned[:, 1:] = np.any(heading[:, 1:] != heading[:, :-1], axis=-1)
         piece = np.cumsum(turned, axis=1)
         pieces = np.where(active, piece, -1).max(axis=1) + 1
         load = np.zeros((envs.size, self.lines), np.int64)
@@ -109,12 +111,14 @@ class LightBackend:
             here = active[mine] & (piece[mine] == p)
             first = table[mine, here.argmax(axis=1)]
             count = here.sum(axis=1)
-            load[mine], carried, cells, delta = self._sweep(envs[mine], first[:, :2], first[:, 2:4], first[:, 4],
-                                                            count, load[mine])
-            elapsed[envs[mine]] += graded_time(self.config, first[:, 4], carried, count)
+            load[mine], carried, cells, delta = self._sweep(envs[mine], first[:, [COL_CX, COL_CY]],
+                                                            first[:, [COL_FX, COL_FY]], first[:, COL_ADVANCE], count,
+                                                            load[mine])
+            elapsed[envs[mine]] += graded_time(self.config, first[:, COL_ADVANCE], carried, count)
             changes.append((cells, delta))
         last = table[np.arange(envs.size), active.sum(axis=1) - 1]
-        changes.append(self._leave_pile(envs, last[:, :2], last[:, 2:4], load.sum(axis=1)))
+        changes.append(self._leave_pile(envs, last[:, [COL_CX, COL_CY]], last[:, [COL_FX, COL_FY]],
+                                        load.sum(axis=1)))
         return elapsed, self._moved(changes), np.zeros(num_envs, np.int64)
 
     @property
