@@ -227,8 +227,16 @@ def _reproduce(args) -> int:
             plan = reproduce.plan_ablations(args.out, algo=args.algo, tables=args.tables, **common)
     except ValueError as err:
         args.parser.error(str(err))
+    if args.train_cpus is not None and args.ray is None:
+        args.parser.error("--train-cpus needs --ray")
+    _check_ray(args)
+    cluster = None
+    if args.ray is not None:
+        from .distributed import Cluster
+
+        cluster = Cluster(args.ray, args.workers, args.train_cpus)
     run = reproduce.run_table if args.reproduce == "table" else reproduce.run_ablations
-    report = run(plan, progress=True)
+    report = run(plan, progress=True, cluster=cluster)
     print(report.markdown)
     for path in report.paths:
         print(f"wrote: {path}")
@@ -492,6 +500,11 @@ def main(argv: list[str] | None = None) -> int:
                        help="start the rl algos with bc from a bc run (--bc-steps on the same data, group norm) "
                             "instead of from scratch (the paper's)")
         _noise_flags(p, "collect the expert data, train the rl algos and evaluate")
+        _ray_flags(p, "the datasets, the training runs (tasks of --train-cpus CPUs) and the evaluations")
+        p.add_argument("--train-cpus", type=_positive_int, default=None,
+                       help="with --ray: CPUs (and torch and Taichi threads) of each training run's task (default: "
+                            "this machine's torch threads, as a local run; the checkpoints equal the local ones "
+                            "only at the same thread count)")
         p.set_defaults(run=_reproduce, parser=p)
     from .kernels import STORAGES
     from .reproduce import (DAGGER_EPISODES, EXPERT_EPISODES, FINETUNE_LR, FINETUNE_STEPS, NOISE, NOISE_EPISODES,

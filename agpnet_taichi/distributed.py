@@ -1,7 +1,9 @@
 """Scale-out on Ray (the optional extra: ``pip install -c constraints.txt -e ".[distributed]"``).
 
 ``run_cells`` runs the episodes of several (policy, scenario) cells as Ray tasks, each a contiguous shard of a
-cell's episodes on a simulator of its own. An episode's result depends on its reset seed alone
+cell's episodes on a simulator of its own. ``Cluster.train`` runs the reproduce commands' expert datasets and
+training runs as tasks scheduled by their dependencies (a dataset before the runs that read it, a warm start's
+bc run before the runs it starts). An episode's result depends on its reset seed alone
 (``rollout.run_episodes``: env i of a batch is a single env; a drawing policy takes the episode's own generator;
 a network's logits do not depend on the batch), so the shards give the episodes of the local run bit for bit,
 whatever their number. docs/distributed.md says how to start a cluster and what scales.
@@ -17,6 +19,8 @@ import os
 import re
 import socket
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
 
 from .progress import ProgressBar
 
@@ -121,13 +125,92 @@ def run_cells(cells: Sequence[tuple[str, str]], episodes: int, seed: int, addres
     task = ray.remote(num_cpus=1, max_retries=3)(_shard)
     refs = {cell: [task.remote(*cell, first, count, seed, recorded, options)
                    for first, count in shards(episodes, workers)] for cell in cells}
-    pending = [r for rs in refs.values() for r in rs]
-    with ProgressBar(progress, f"ray: {len(pending)} shards", len(pending)) as advance:
-        while pending:
-            finished, pending = ray.wait(pending, num_returns=1)
-            ray.get(finished)  # a failed shard raises here, not after the others
-            advance()
+    every = [r for rs in refs.values() for r in rs]
+    _wait(ray, every, progress, f"ray: {len(every)} shards")
     return {cell: [ep for shard in ray.get(rs) for ep in shard] for cell, rs in refs.items()}
 
 
-__all__ = ["INSTALL_HINT", "check_address", "connect", "require_ray", "run_cells", "set_threads", "shards"]
+def _wait(ray, refs: list, progress: bool, description: str) -> None:
+    """Wait for every task of ``refs``, advancing a progress bar; a failed task raises as soon as it fails."""
+    pending = list(refs)
+    with ProgressBar(progress, description, len(pending)) as advance:
+        while pending:
+            finished, pending = ray.wait(pending, num_returns=1)
+            ray.get(finished)
+            advance()
+
+
+def _collect(data, backend: str, storage: str, arch: str) -> str:
+    """Task: an expert dataset collected where it is absent (``reproduce.ExpertData.ensure``)."""
+    import ray
+
+    set_threads(max(1, int(ray.get_runtime_context().get_assigned_resources().get("CPU", 1))))
+    return str(data.ensure(backend, storage, arch))
+
+
+def _train(run, *after) -> str:
+    """Task: a training run trained or resumed (``reproduce.train_run``) once the tasks ``after`` (its dataset, its
+    warm start) are done, on as many threads as it holds CPUs."""
+    import ray
+
+    from .reproduce import train_run
+
+    set_threads(max(1, int(ray.get_runtime_context().get_assigned_resources().get("CPU", 1))))
+    return str(train_run(run))
+
+
+@dataclass(frozen=True)
+class Cluster:
+    """Where a reproduce command runs: the Ray cluster at ``address`` (``connect``). Evaluation cells run in
+    ``workers`` shards each (``run_cells``; default the cluster's CPUs); each training run is a task of
+    ``train_cpus`` CPUs, on as many torch and Taichi threads (default: this process's torch threads, what a local
+    run trains on). Torch's sums depend on the thread count, so a run's checkpoint equals the local run's where
+    the threads are the same; the evaluations equal it whatever the shards."""
+
+    address: str
+    workers: int | None = None
+    train_cpus: int | None = None
+
+    def __post_init__(self):
+        check_address(self.address)
+        for name in ("workers", "train_cpus"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+                raise ValueError(f"{name} must be None or an integer >= 1, got {value!r}")
+
+    def threads(self) -> int:
+        import torch  # lazy, as in set_threads
+
+        return self.train_cpus or torch.get_num_threads()
+
+    def train(self, runs: Sequence, datasets: Sequence, backend: str, storage: str, arch: str,
+              progress: bool = False) -> dict[str, Path]:
+        """Every dataset of ``datasets`` (``reproduce.ExpertData``) collected where absent and every run of
+        ``runs`` (``reproduce.Run``) trained or resumed, as Ray tasks; returns each run's checkpoint by name. A
+        killed driver leaves the finished runs and datasets on disk, and a rerun resumes from them."""
+        ray = connect(self.address)
+        cpus = self.threads()
+        largest = max((n["Resources"].get("CPU", 0) for n in ray.nodes() if n.get("Alive")), default=0)
+        if cpus > largest:
+            raise ValueError(f"train_cpus must be at most the CPUs of the cluster's largest machine ({int(largest)}), "
+                             f"got {cpus}")
+        collect = ray.remote(num_cpus=1)(_collect)
+        train = ray.remote(num_cpus=cpus)(_train)
+        collected = {str(d.path): collect.remote(d, backend, storage, arch) for d in datasets}
+        trained: dict = {}
+
+        def submit(run):
+            key = str(run.config.out)
+            if key not in trained:
+                after = ([submit(run.pretrain)] if run.pretrain is not None else []) + \
+                    ([collected[str(run.data.path)]] if run.data is not None else [])
+                trained[key] = train.remote(run, *after)
+            return trained[key]
+
+        refs = [submit(run) for run in runs]
+        _wait(ray, [*collected.values(), *trained.values()], progress, f"ray: {len(trained)} training runs")
+        return {run.name: Path(ray.get(ref)) for run, ref in zip(runs, refs)}
+
+
+__all__ = ["INSTALL_HINT", "Cluster", "check_address", "connect", "require_ray", "run_cells", "set_threads",
+           "shards"]

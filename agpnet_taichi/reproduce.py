@@ -377,13 +377,15 @@ def _normal(value):
 
 def evaluate_policies(entries: Sequence[Entry], scenarios: Sequence[str], episodes: int, seed: int,
                       backend: str = "taichi", storage: str = "ndarray", arch: str = "auto", cache_dir=None,
-                      progress: bool = False, noise=None):
+                      progress: bool = False, noise=None, cluster=None):
     """An ``evaluate.Evaluation`` (no meta) of every entry on every scenario (``episodes`` episodes, seeds ``seed +
     k``): ``table[name][scenario][metric] = {"mean", "std"}`` and, where known, the per-episode ``values``. With
     ``cache_dir``, each (entry, scenario) cell is read from ``cache_dir/NAME_SCENARIO.json`` where that file was
     written for the same weights (the checkpoint's SHA-256) and settings, and written there (atomically)
     otherwise. ``noise`` (a ``NoiseConfig``; None: none) is the noise of the entries that name none; a noise is
-    part of the cache key only where it is active, so the cells of clean evaluations cached before stay valid."""
+    part of the cache key only where it is active, so the cells of clean evaluations cached before stay valid.
+    ``cluster`` (a ``distributed.Cluster``; None: this process) runs each cell's episodes in shards on Ray, with
+    the same results."""
     from .io import config_dict
     from .evaluate import Evaluation, evaluate, read_json, write_json
     from .policies import POLICIES, SHIPPED
@@ -420,7 +422,9 @@ def evaluate_policies(entries: Sequence[Entry], scenarios: Sequence[str], episod
                         values[entry.name][scenario] = cached.values[entry.name][scenario]
                     continue
             ev = evaluate([entry.policy], [scenario], episodes, seed=seed, config=entry.env_config, backend=backend,
-                          storage=storage, arch=arch, progress=progress, noise=entry_noise)
+                          storage=storage, arch=arch, progress=progress, noise=entry_noise,
+                          ray=None if cluster is None else cluster.address,
+                          workers=None if cluster is None else cluster.workers)
             stats, per_episode = ev.table[entry.policy][scenario], ev.values[entry.policy][scenario]
             out[entry.name][scenario], values[entry.name][scenario] = stats, per_episode
             if path is not None:
@@ -450,9 +454,21 @@ class EvalSettings:
     noise: NoiseConfig = NO_NOISE
     """The noise every entry that names none is evaluated under."""
 
-    def evaluate(self, entries: Sequence[Entry], cache_dir, progress: bool = False):
+    def evaluate(self, entries: Sequence[Entry], cache_dir, progress: bool = False, cluster=None):
         return evaluate_policies(entries, self.scenarios, self.episodes, self.seed_eval, self.backend, self.storage,
-                                 self.arch, cache_dir=cache_dir, progress=progress, noise=self.noise)
+                                 self.arch, cache_dir=cache_dir, progress=progress, noise=self.noise,
+                                 cluster=cluster)
+
+    def train(self, runs: Sequence[Run], datasets: Sequence[ExpertData], progress: bool = False,
+              cluster=None) -> dict[str, Path]:
+        """Each run's checkpoint by name, once ``datasets`` are collected (where absent) and ``runs`` trained or
+        resumed (``train_run``): here, one after the other, or as Ray tasks on ``cluster``
+        (``distributed.Cluster.train``)."""
+        if cluster is not None:
+            return cluster.train(runs, datasets, self.backend, self.storage, self.arch, progress)
+        for data in datasets:
+            data.ensure(self.backend, self.storage, self.arch, progress)
+        return {run.name: train_run(run, progress) for run in runs}
 
     def meta(self) -> dict:
         """The settings under the keys of ``evaluate``'s meta (``noise`` only where there is some)."""
@@ -576,20 +592,19 @@ def paper_table(evaluation, labels: dict[str, str] | None = None) -> str:
     return "\n".join(lines)
 
 
-def run_table(plan: TablePlan, progress: bool = False) -> Report:
+def run_table(plan: TablePlan, progress: bool = False, cluster=None) -> Report:
     """Collect the expert data (if absent), train or resume every run, evaluate SnP and every checkpoint, write
-    ``table1.md``, ``table1.json`` and ``table1.csv`` in ``plan.out``."""
+    ``table1.md``, ``table1.json`` and ``table1.csv`` in ``plan.out``; on Ray with ``cluster`` (a
+    ``distributed.Cluster``)."""
     from . import __version__
     from .io import config_dict
     from .evaluate import FORMAT, Evaluation, to_markdown, write_csv, write_json
 
     ev = plan.eval
-    if plan.data is not None:
-        plan.data.ensure(ev.backend, ev.storage, ev.arch, progress)
-    checkpoints = {run.name: train_run(run, progress) for run in plan.runs}
+    checkpoints = ev.train(plan.runs, [plan.data] if plan.data is not None else [], progress, cluster)
     entries = [Entry("snp", "snp", plan.env_config)] + [Entry(r.name, str(checkpoints[r.name]), r.env_config)
                                                         for r in plan.runs]
-    result = ev.evaluate(entries, plan.out / EVAL_DIR, progress)
+    result = ev.evaluate(entries, plan.out / EVAL_DIR, progress, cluster)
     table = result.table
     meta = {**ev.meta(), "policies": list(table), "config": config_dict(plan.env_config), "version": __version__, "format": FORMAT,
             "checkpoints": {name: str(path) for name, path in checkpoints.items()},
@@ -609,10 +624,10 @@ def run_table(plan: TablePlan, progress: bool = False) -> Report:
 def reproduce_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, seed_eval: int = SEED_EVAL,
                     dataset=None, dataset_episodes: int = 150, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
                     options: dict | None = None, progress: bool = False, warm_start: bool = False,
-                    noise=None) -> Report:
+                    noise=None, cluster=None) -> Report:
     """``run_table(plan_table(...))``: the paper's Table I end to end, into the folder ``out``."""
     return run_table(plan_table(out, algos, scenarios, episodes, seed_eval, dataset, dataset_episodes, bc_steps,
-                                rl_steps, options, warm_start, noise), progress)
+                                rl_steps, options, warm_start, noise), progress, cluster)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -791,19 +806,17 @@ def _ablation_markdown(report: dict) -> str:
     return "\n\n".join(parts) + "\n"
 
 
-def run_ablations(plan: AblationPlan, progress: bool = False) -> Report:
+def run_ablations(plan: AblationPlan, progress: bool = False, cluster=None) -> Report:
     """Collect the expert data needed (if absent), train or resume every run, evaluate them, write
-    ``ablations.md`` and ``ablations.json`` in ``plan.out``."""
+    ``ablations.md`` and ``ablations.json`` in ``plan.out``; on Ray with ``cluster`` (a ``distributed.Cluster``)."""
     from . import __version__
 
     ev = plan.eval
-    for data in plan.data:
-        data.ensure(ev.backend, ev.storage, ev.arch, progress)
     runs = list(dict.fromkeys(c.run.name for c in plan.cells if c.run is not None))
     by_name = {c.run.name: c.run for c in plan.cells if c.run is not None}
-    checkpoints = {name: train_run(by_name[name], progress) for name in runs}
+    checkpoints = ev.train([by_name[n] for n in runs], plan.data, progress, cluster)
     results = ev.evaluate([Entry(n, str(checkpoints[n]), by_name[n].env_config) for n in runs], plan.out / EVAL_DIR,
-                          progress).table
+                          progress, cluster).table
     tables: dict = {}
     for c in plan.cells:
         entry = {"label": c.label, "value": c.value, "status": "ok" if c.run is not None else "not run",
@@ -835,11 +848,11 @@ def reproduce_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=D
                         lambdas=LAMBDAS, scenarios=PAPER_SCENARIOS, episodes: int = 20, seed_eval: int = SEED_EVAL,
                         dataset_episodes: int = 50, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
                         options: dict | None = None, progress: bool = False, warm_start: bool = False,
-                        noise=None) -> Report:
+                        noise=None, cluster=None) -> Report:
     """``run_ablations(plan_ablations(...))``: the paper's ablation tables end to end, into the folder ``out``."""
     return run_ablations(plan_ablations(out, algo, tables, downsample, networks, lambdas, scenarios, episodes,
                                         seed_eval, dataset_episodes, bc_steps, rl_steps, options, warm_start, noise),
-                         progress)
+                         progress, cluster)
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -7,10 +7,14 @@ import sys
 import numpy as np
 import pytest
 
+from agpnet_taichi import reproduce
 from agpnet_taichi.cli import main
-from agpnet_taichi.distributed import INSTALL_HINT, check_address, require_ray, shards
+from agpnet_taichi.dataset import write_dataset
+from agpnet_taichi.distributed import INSTALL_HINT, Cluster, check_address, require_ray, shards
 from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.evaluate import evaluate, write_json
+from agpnet_taichi.policies.checkpoint import load_checkpoint
+from agpnet_taichi.rollout import run_episodes
 
 CONFIG = EnvConfig(max_actions=6)
 EVAL = dict(policies=["snp", "random", "agpnet"], scenarios=["init", "edge"], episodes=5, seed=40, config=CONFIG,
@@ -98,3 +102,38 @@ def test_cli_evaluate_ray_writes_the_local_json(local_ray, tmp_path, capsys):
     assert main([*args, "--json", str(tmp_path / "r.json"), "--ray", "--workers", "2"]) == 0
     capsys.readouterr()
     assert json.loads((tmp_path / "r.json").read_text()) == json.loads((tmp_path / "l.json").read_text())
+
+
+def test_reproduce_table_on_ray_equals_the_local_run(local_ray, tmp_path, one_torch_thread):
+    """The dataset, a warm start's bc run, the rl+bc run it starts (after it) and the evaluations as Ray tasks:
+    the same checkpoints (the tasks train on one thread, as this process) and the same table."""
+    cfg = EnvConfig(max_actions=3)
+    episodes = run_episodes("snp", "init", 2, seed=0, config=cfg, backend="light")
+    data = str(write_dataset(tmp_path / "snp.npz", episodes, cfg))
+    args = dict(algos=["bc", "rl+bc"], scenarios=["init"], episodes=2, dataset=data, bc_steps=5, rl_steps=8,
+                warm_start=True, options={"backend": "light", "arch": "cpu", "max_actions": 3, "num_envs": 2,
+                                          "num_steps": 4, "num_minibatches": 1, "update_epochs": 1})
+    local = reproduce.reproduce_table(tmp_path / "local", **args)
+    remote = reproduce.reproduce_table(tmp_path / "ray", **args, cluster=Cluster("auto", workers=2))
+    assert remote.data.table == local.data.table and remote.data.values == local.data.values
+    for run in ("runs/bc_start", "runs/bc", "runs/rl_bc"):
+        digests = [load_checkpoint(tmp_path / side / run / "checkpoint.pt")[1]["sha256"] for side in ("local", "ray")]
+        assert digests[0] == digests[1], run
+
+
+def test_a_training_task_larger_than_every_machine_is_refused(local_ray, tmp_path):
+    with pytest.raises(ValueError, match=r"train_cpus must be at most the CPUs of the cluster's largest machine \(2\)"):
+        Cluster("auto", train_cpus=3).train([], [], "light", "ndarray", "cpu")
+
+
+@pytest.mark.parametrize("field, value", [("workers", 0), ("train_cpus", -1), ("address", "nowhere")])
+def test_a_bad_cluster_is_refused(field, value):
+    with pytest.raises(ValueError, match=field.replace("address", "ray address")):
+        Cluster(**{"address": "auto", field: value})
+
+
+def test_train_cpus_needs_ray(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["reproduce", "table", "--out", str(tmp_path / "t"), "--backend", "light", "--train-cpus", "1"])
+    assert exc.value.code == 2 and "--train-cpus needs --ray" in capsys.readouterr().err
+    assert not (tmp_path / "t").exists()

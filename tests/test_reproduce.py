@@ -260,7 +260,8 @@ def test_no_outside_mask_reaches_every_run(tmp_path, dataset, monkeypatch):
     assert {r.config.outside_mask for r in reproduce.plan_table(tmp_path / "t", dataset=dataset, **BUDGET,
                                                                 options=OPTIONS).runs} == {True}
     seen = []
-    monkeypatch.setattr(reproduce, "run_table", lambda plan, progress: seen.append(plan) or reproduce.Report(None, ""))
+    monkeypatch.setattr(reproduce, "run_table",
+                        lambda plan, progress, cluster: seen.append(plan) or reproduce.Report(None, ""))
     assert main(["reproduce", "table", "--out", str(tmp_path / "c"), "--no-outside-mask", "--dataset", dataset,
                  "--backend", "light", "--arch", "cpu", "--max-actions", str(MAX_ACTIONS)]) == 0
     assert {r.config.outside_mask for r in seen[0].runs} == {False} and not (tmp_path / "c").exists()
@@ -304,7 +305,8 @@ def test_warm_start_trains_one_bc_run_first_and_starts_the_rl_algos_with_bc_from
     with pytest.raises(ValueError, match="warm_start must be True or False"):
         reproduce.plan_table(tmp_path / "bad", dataset=dataset, **BUDGET, options=OPTIONS, warm_start="yes")
     seen = []
-    monkeypatch.setattr(reproduce, "run_ablations", lambda plan, progress: seen.append(plan) or reproduce.Report(None, ""))
+    monkeypatch.setattr(reproduce, "run_ablations",
+                        lambda plan, progress, cluster: seen.append(plan) or reproduce.Report(None, ""))
     assert main(["reproduce", "ablations", "--out", str(tmp_path / "c"), "--warm-start", "--backend", "light",
                  "--arch", "cpu", "--max-actions", str(MAX_ACTIONS)]) == 0
     assert seen[0].warm_start and all(c.run.pretrain is not None for c in seen[0].cells if c.run is not None)
