@@ -76,9 +76,9 @@ def _ray_flags(parser, what: str) -> None:
 
 
 def _check_ray(args) -> None:
-    """--workers only with --ray; --ray's address, Ray itself and the cluster joined (``distributed.connect``), or
+    """--workers only with --ray; --ray's address, Ray itself and the cluster joined (``ray_cluster.connect``), or
     the parser's error, before anything runs."""
-    from .distributed import connect
+    from .ray_cluster import connect
 
     if args.ray is None:
         if args.workers is not None:

@@ -8,67 +8,19 @@ bc run before the runs it starts). An episode's result depends on its reset seed
 a network's logits do not depend on the batch), so the shards give the episodes of the local run bit for bit,
 whatever their number. docs/distributed.md says how to start a cluster and what scales.
 
-Ray is imported here only, and lazily (it is an optional extra): without it every command works as before and
-``--ray`` says how to install it.
+Ray is imported lazily (it is an optional extra; ``ray_cluster`` joins the cluster): without it every command works
+as before and ``--ray`` says how to install it.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import os
-import re
-import socket
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from .progress import ProgressBar
-
-INSTALL_HINT = 'pip install -c constraints.txt -e ".[distributed]"'
-ADDRESS = re.compile(r"(ray://)?[A-Za-z0-9_.-]+:[0-9]{1,5}")
-"""A running cluster's address, as ``ray start --head`` prints it (HOST:PORT), or Ray Client's ray://HOST:PORT."""
-CONNECT_TIMEOUT_S = 10.0
-"""How long ``connect`` waits for a cluster's port to answer."""
-
-
-def require_ray():
-    """The ray module, or a RuntimeError that says how to install it."""
-    try:
-        import ray
-    except ImportError as err:
-        raise RuntimeError(f"--ray needs Ray, an optional extra of agpnet-taichi: {INSTALL_HINT}") from err
-    return ray
-
-
-def check_address(address: str) -> str:
-    """``address``: "auto" (a local Ray cluster sized to this machine) or a running cluster's HOST:PORT."""
-    if not (isinstance(address, str) and (address == "auto" or ADDRESS.fullmatch(address))):
-        raise ValueError(f"ray address must be 'auto' (a local cluster) or HOST:PORT of a running cluster (as "
-                         f"'ray start --head' prints it), got {address!r}")
-    return address
-
-
-def connect(address: str, num_cpus: int | None = None):
-    """Join the Ray cluster at ``address`` (``check_address``), starting a local one for "auto" with
-    ``num_cpus`` CPUs (default: this machine's); once per process. Returns the ray module."""
-    address = check_address(address)
-    ray = require_ray()
-    if ray.is_initialized():
-        return ray
-    if address == "auto":
-        ray.init(num_cpus=num_cpus, include_dashboard=False, configure_logging=False, log_to_driver=False)
-        return ray
-    host, port = address.removeprefix("ray://").rsplit(":", 1)
-    try:  # ray.init retries an address where nothing answers for minutes: knock first
-        socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT_S).close()
-    except OSError as err:
-        raise RuntimeError(f"no Ray cluster answers at {address} ({err}); start one with 'ray start --head' "
-                           f"(docs/distributed.md)") from err
-    try:
-        ray.init(address=address, configure_logging=False, log_to_driver=False)
-    except (ConnectionError, TimeoutError, RuntimeError) as err:
-        raise RuntimeError(f"could not join the Ray cluster at {address}: {err}") from err
-    return ray
+from .ray_cluster import check_address, connect, set_threads
 
 
 def shards(episodes: int, count: int) -> list[tuple[int, int]]:
@@ -82,16 +34,6 @@ def shards(episodes: int, count: int) -> list[tuple[int, int]]:
         out.append((first, n))
         first += n
     return out
-
-
-def set_threads(threads: int) -> None:
-    """Bound Taichi's (``kernels.runtime.init`` reads AGPNET_CPU_THREADS at its first simulator) and torch's CPU
-    threads in this process, so that workers sharing a machine do not oversubscribe it."""
-    import torch  # lazy: a shard of the SnP or random policy needs no torch until it loads a network
-
-    os.environ["AGPNET_CPU_THREADS"] = str(threads)
-    os.environ["OMP_NUM_THREADS"] = str(threads)
-    torch.set_num_threads(threads)
 
 
 def _shard(policy: str, scenario: str, first: int, count: int, seed: int, recorded: frozenset, options: dict):
@@ -212,5 +154,4 @@ class Cluster:
         return {run.name: Path(ray.get(ref)) for run, ref in zip(runs, refs)}
 
 
-__all__ = ["INSTALL_HINT", "Cluster", "check_address", "connect", "require_ray", "run_cells", "set_threads",
-           "shards"]
+__all__ = ["Cluster", "run_cells", "shards"]

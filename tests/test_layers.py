@@ -16,7 +16,7 @@ LAYERS = {
                     "distributed"),
     "hardware": ("hardware", "perception"),
     "cli": ("cli",),
-    "shared": ("io", "progress", "__version__"),
+    "shared": ("io", "progress", "ray_cluster", "__version__"),
 }
 KNOWN_BREAKS = {
     ("policies", "agpnet_taichi.dataset"):
