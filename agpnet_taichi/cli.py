@@ -187,7 +187,17 @@ def _train(args) -> int:
         prepared = check_config(config, args.resume)
     except ValueError as err:
         args.parser.error(str(err))
-    summary = train(config, resume=args.resume, progress=True, stop_after=args.stop_after, prepared=prepared)
+    if args.ray is not None and config.workers is None:
+        args.parser.error("--ray needs --workers")
+    if config.workers is not None:
+        from .ray_cluster import connect
+
+        try:
+            connect(args.ray or "auto")
+        except (ValueError, RuntimeError) as err:
+            args.parser.error(f"--ray: {err}")
+    summary = train(config, resume=args.resume, progress=True, stop_after=args.stop_after, prepared=prepared,
+                    ray=args.ray or "auto")
     state = "complete" if summary["complete"] else "stopped (continue with --resume)"
     print(f"train {args.algo}: {summary['out']}: update {summary['update']} of {summary['total_updates']}, {state}")
     print(f"checkpoint: {Path(args.out) / 'checkpoint.pt'}")
@@ -462,6 +472,9 @@ def main(argv: list[str] | None = None) -> int:
     tr = sub.add_parser("train", help="train a learner (bc, rl, their hybrids) into a run folder: TensorBoard logs, "
                                       "checkpoints, --resume")
     _config_flags(tr, TrainConfig, [f.name for f in dataclasses.fields(TrainConfig) if f.name != "noise"])
+    tr.add_argument("--ray", default=None, metavar="ADDRESS",
+                    help="with --workers: the Ray cluster, 'auto' (the default) a local one sized to this machine, "
+                         "HOST:PORT a running one (docs/distributed.md)")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its training state")
     tr.add_argument("--stop-after", type=_positive_int, default=None,
                     help="stop (with a checkpoint) once the update counter reaches this; --resume continues")

@@ -19,10 +19,11 @@ See docs/ppo.md for the algorithm as implemented, the settings, the metrics and 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -337,7 +338,7 @@ def train_ppo(config: PPOConfig, env_config: EnvConfig | None, policy_net: nn.Mo
               on_update: Callable[[int, Callable[[], dict]], bool | None] | None = None,
               wrap_env: Callable[[GradingVectorEnv], object] | None = None,
               extra_loss: Callable[[int, torch.Tensor], dict | None] | None = None, extra_params=(),
-              after_step: Callable[[], None] | None = None) -> list[dict]:
+              after_step: Callable[[], None] | None = None, workers=None) -> list[dict]:
     """Train ``policy_net`` and ``value_net`` in place with PPO on ``config.scenario`` under ``env_config``
     (``EnvConfig()`` for None); returns the metrics of every update (docs/ppo.md), also passed to
     ``log(step, metrics)`` as they come, ``step`` being the env steps taken so far.
@@ -360,7 +361,10 @@ def train_ppo(config: PPOConfig, env_config: EnvConfig | None, policy_net: nn.Mo
     ``restore_state``/``close``). ``extra_loss(iteration, obs_minibatch)`` returns None or a dict of scalar
     tensors: its ``"loss"`` is added to the minibatch's loss, its other entries are averaged into the metrics;
     ``extra_params`` (the extra loss's own parameters) join the optimizer, and ``after_step()`` runs after each
-    optimizer step at which the extra loss ran (e.g. CURL's momentum update)."""
+    optimizer step at which the extra loss ran (e.g. CURL's momentum update).
+
+    ``workers`` (``policies.workers.RolloutPool``; None: the local ``RolloutWorker``) collects the rollouts in
+    Ray actors instead, each stepping a shard of the envs; it builds its own envs (``wrap_env`` must be None)."""
     if not isinstance(config, PPOConfig):
         raise ValueError(f"config must be a PPOConfig, got {type(config).__name__}")
     env_config = EnvConfig() if env_config is None else env_config
@@ -376,6 +380,8 @@ def train_ppo(config: PPOConfig, env_config: EnvConfig | None, policy_net: nn.Mo
     extra_params = list(extra_params)
     if extra_params and extra_loss is None:
         raise ValueError("extra_params are only used with an extra_loss")
+    if workers is not None and wrap_env is not None:
+        raise ValueError("wrap_env must be None with workers (the pool wraps its own envs)")
     if resume is not None and not (isinstance(resume, dict) and _RESUME_KEYS <= set(resume)):
         raise ValueError(f"resume must be None or a training state with the keys {sorted(_RESUME_KEYS)}")
     obs_shape, pixels = env_config.observation.shape, env_config.observation.pixels
@@ -392,26 +398,124 @@ def train_ppo(config: PPOConfig, env_config: EnvConfig | None, policy_net: nn.Mo
                      torch.is_deterministic_algorithms_warn_only_enabled())
     torch.manual_seed(config.seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
-    envs = GradingVectorEnv(config.num_envs, config.scenario, env_config, backend=config.backend, arch=config.arch,
-                            storage=config.storage, autoreset_mode="same_step")  # final_obs for the bootstrap
+    if workers is None:
+        envs = GradingVectorEnv(config.num_envs, config.scenario, env_config, backend=config.backend,
+                                arch=config.arch, storage=config.storage, autoreset_mode="same_step")  # final_obs
+        collector = RolloutWorker(envs if wrap_env is None else wrap_env(envs), policy_net, value_net)
+    else:
+        collector = workers
     try:
-        if wrap_env is not None:
-            envs = wrap_env(envs)
-        return _train(config, envs, policy_net, value_net, expert, bc_loss, progress, log, resume, on_update,
+        return _train(config, collector, policy_net, value_net, expert, bc_loss, progress, log, resume, on_update,
                       extra_loss, extra_params, after_step)
     finally:
-        envs.close()
+        collector.close()
         torch.use_deterministic_algorithms(deterministic[0], warn_only=deterministic[1])
+
+
+@dataclass
+class Rollout:
+    """One rollout of T steps of B envs: what PPO's update needs (``RolloutWorker.collect``)."""
+
+    obs: torch.Tensor
+    """(T, B, C, rows, cols) the observation each action was chosen from."""
+    actions: torch.Tensor
+    """(T, B, 2) int64 (p, s)."""
+    logps: torch.Tensor
+    values: torch.Tensor
+    rewards: torch.Tensor
+    terminated: torch.Tensor
+    truncated: torch.Tensor
+    final_values: torch.Tensor
+    """(T, B) the value of the final observation where an episode truncated at step t (the bootstrap), else 0."""
+    last_value: torch.Tensor
+    """(B,) the value of the observation after the last step."""
+    returns: list = field(default_factory=list)
+    lengths: list = field(default_factory=list)
+    ends: list = field(default_factory=list)
+    """The return, length and (done, failed) of every episode that ended in the rollout."""
+
+    @staticmethod
+    def concat(parts: list[Rollout]) -> Rollout:
+        """The rollouts of env shards side by side (shard i's envs after shard i - 1's), as one env batch."""
+        tensors = {f.name: torch.cat([getattr(p, f.name) for p in parts], dim=0 if f.name == "last_value" else 1)
+                   for f in dataclasses.fields(Rollout) if f.name not in ("returns", "lengths", "ends")}
+        return Rollout(**tensors, **{k: [x for p in parts for x in getattr(p, k)] for k in ("returns", "lengths", "ends")})
+
+
+class RolloutWorker:
+    """Steps a vector env with the policy's draws and hands back each rollout. The local run's holds the
+    learner's own nets and env; ``policies.workers`` puts one in each Ray actor, with copies of the nets that
+    take the learner's weights before every rollout."""
+
+    def __init__(self, envs, policy_net: nn.Module, value_net: nn.Module):
+        self.envs, self.policy_net, self.value_net = envs, policy_net, value_net
+        self.obs: torch.Tensor | None = None
+
+    def reset(self, seed: int) -> None:
+        """The first episodes: env i reset with seed + i."""
+        obs, _ = self.envs.reset(seed=seed)
+        self.obs = torch.as_tensor(obs, device=self._device())
+
+    def save_state(self) -> tuple[dict, torch.Tensor]:
+        """The env's state and the current observations, for the training state."""
+        return self.envs.save_state(), self.obs.detach().cpu().clone()
+
+    def restore_state(self, env_state: dict, obs: torch.Tensor) -> None:
+        self.envs.restore_state(env_state)
+        self.obs = torch.as_tensor(obs, device=self._device())
+
+    def _device(self):
+        return next(self.policy_net.parameters()).device
+
+    def close(self) -> None:
+        self.envs.close()
+
+    def collect(self, num_steps: int, generator: torch.Generator, iteration: int = 0) -> Rollout:
+        """T = ``num_steps`` steps of the B envs, the actions drawn with ``generator``. An env that ends is reset
+        within the step (SAME_STEP); the value of its final observation is kept where it truncated, for the
+        bootstrap. (``iteration`` is for the workers' pool, which seeds its shards' draws by it.)"""
+        device, envs, obs = self._device(), self.envs, self.obs
+        t_, b_ = num_steps, obs.shape[0]
+        obs_buf = torch.zeros((t_, *obs.shape), device=device)
+        actions = torch.zeros((t_, b_, 2), dtype=torch.long, device=device)
+        logps, rewards, values, final_values = (torch.zeros((t_, b_), device=device) for _ in range(4))
+        terminated, truncated = (torch.zeros((t_, b_), dtype=torch.bool, device=device) for _ in range(2))
+        roll = Rollout(obs_buf, actions, logps, values, rewards, terminated, truncated, final_values,
+                       torch.zeros(b_, device=device))
+        for t in range(t_):
+            obs_buf[t] = obs
+            with torch.no_grad():
+                logits_p, logits_s = self.policy_net(obs)
+                values[t] = self.value_net(obs)
+                actions[t] = sample_actions(logits_p, logits_s, generator)
+                logps[t] = log_prob_entropy(logits_p, logits_s, actions[t])[0]
+            obs_np, reward, term, trunc, info = envs.step(actions[t].cpu().numpy())
+            rewards[t] = torch.as_tensor(reward, device=device)
+            terminated[t] = torch.as_tensor(term, device=device)
+            truncated[t] = torch.as_tensor(trunc, device=device)
+            if trunc.any():
+                with torch.no_grad():
+                    final = torch.as_tensor(np.stack(info["final_obs"][trunc]), device=device)
+                    final_values[t, torch.as_tensor(trunc, device=device)] = self.value_net(final)
+            for i in np.flatnonzero(term | trunc):
+                roll.returns.append(float(info["final_info"]["total_reward"][i]))
+                roll.lengths.append(int(info["final_info"]["actions"][i]))
+                roll.ends.append((bool(info["final_info"]["done"][i]), bool(info["final_info"]["failed"][i])))
+            obs = torch.as_tensor(obs_np, device=device)
+        with torch.no_grad():
+            roll.last_value = self.value_net(obs)
+        self.obs = obs
+        return roll
 
 
 _RESUME_KEYS = frozenset({"iteration", "global_step", "optimizer", "generator", "torch_rng", "env", "obs"})
 
 
-def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, value_net: nn.Module, expert,
+def _train(config: PPOConfig, collector, policy_net: nn.Module, value_net: nn.Module, expert,
            bc_loss, progress: bool, log, resume: dict | None = None, on_update=None, extra_loss=None,
            extra_params=(), after_step=None) -> list[dict]:
-    """The loop of ``train_ppo``, on a built vector env and checked inputs; ``expert`` is None or the checked
-    (observations, actions) arrays, with ``bc_loss``."""
+    """The loop of ``train_ppo``, on a built ``RolloutWorker`` (or the workers' pool) and checked inputs;
+    ``expert`` is None or the checked (observations, actions) arrays, with ``bc_loss``."""
     device = next(policy_net.parameters()).device
     generator = torch.Generator().manual_seed(config.seed)
     params = list({id(p): p for p in [*(p for net in (policy_net, value_net) for p in net.parameters()),
@@ -421,17 +525,10 @@ def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, val
         expert_obs, expert_actions = (torch.as_tensor(a, device=device) for a in expert)
 
     t_, b_ = config.num_steps, config.num_envs
-    obs_buf = torch.zeros((t_, b_, *envs.single_observation_space.shape), device=device)
-    actions = torch.zeros((t_, b_, 2), dtype=torch.long, device=device)
-    logps, rewards, values, final_values = (torch.zeros((t_, b_), device=device) for _ in range(4))
-    terminated, truncated = (torch.zeros((t_, b_), dtype=torch.bool, device=device) for _ in range(2))
-
-    obs_np, _ = envs.reset(seed=config.seed)
-    obs = torch.as_tensor(obs_np, device=device)
+    collector.reset(config.seed)
     first, global_step = 1, 0
     if resume is not None:
-        envs.restore_state(resume["env"])
-        obs = torch.as_tensor(resume["obs"], device=device)
+        collector.restore_state(resume["env"], resume["obs"])
         optimizer.load_state_dict(resume["optimizer"])
         generator.set_state(resume["generator"])
         torch.set_rng_state(resume["torch_rng"])
@@ -444,36 +541,13 @@ def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, val
             for group in optimizer.param_groups:
                 group["lr"] = lr
 
-            # Rollout: T steps of the B envs. An env that ends is reset within the step (SAME_STEP); the value
-            # of its final observation is kept where it truncated, for the bootstrap.
-            episode_returns, episode_lengths, episode_ends = [], [], []
-            for t in range(t_):
-                obs_buf[t] = obs
-                with torch.no_grad():
-                    logits_p, logits_s = policy_net(obs)
-                    values[t] = value_net(obs)
-                    actions[t] = sample_actions(logits_p, logits_s, generator)
-                    logps[t] = log_prob_entropy(logits_p, logits_s, actions[t])[0]
-                obs_np, reward, term, trunc, info = envs.step(actions[t].cpu().numpy())
-                global_step += b_
-                rewards[t] = torch.as_tensor(reward, device=device)
-                terminated[t] = torch.as_tensor(term, device=device)
-                truncated[t] = torch.as_tensor(trunc, device=device)
-                final_values[t] = 0.0
-                if trunc.any():
-                    with torch.no_grad():
-                        final = torch.as_tensor(np.stack(info["final_obs"][trunc]), device=device)
-                        final_values[t, torch.as_tensor(trunc, device=device)] = value_net(final)
-                for i in np.flatnonzero(term | trunc):
-                    episode_returns.append(float(info["final_info"]["total_reward"][i]))
-                    episode_lengths.append(int(info["final_info"]["actions"][i]))
-                    episode_ends.append((bool(info["final_info"]["done"][i]), bool(info["final_info"]["failed"][i])))
-                obs = torch.as_tensor(obs_np, device=device)
-
-            with torch.no_grad():
-                next_values = torch.cat([values[1:], value_net(obs)[None]])
-            next_values = torch.where(terminated | truncated, final_values, next_values)
-            advantages, returns = gae(rewards, values, next_values, terminated, truncated, config.gamma,
+            roll = collector.collect(t_, generator, iteration)
+            global_step += t_ * b_
+            obs_buf, actions, logps, values = roll.obs, roll.actions, roll.logps, roll.values
+            episode_returns, episode_lengths, episode_ends = roll.returns, roll.lengths, roll.ends
+            next_values = torch.cat([values[1:], roll.last_value[None]])
+            next_values = torch.where(roll.terminated | roll.truncated, roll.final_values, next_values)
+            advantages, returns = gae(roll.rewards, values, next_values, roll.terminated, roll.truncated, config.gamma,
                                       config.gae_lambda)
 
             # Update: epochs of shuffled minibatches over the flattened batch.
@@ -533,10 +607,11 @@ def _train(config: PPOConfig, envs: GradingVectorEnv, policy_net: nn.Module, val
                 log(global_step, metrics)
             advance()
             if on_update is not None:
-                def snapshot(iteration=iteration, global_step=global_step, obs=obs) -> dict:
+                def snapshot(iteration=iteration, global_step=global_step) -> dict:
+                    env, obs = collector.save_state()
                     return {"iteration": iteration, "global_step": global_step, "optimizer": optimizer.state_dict(),
                             "generator": generator.get_state(), "torch_rng": torch.get_rng_state(),
-                            "env": envs.save_state(), "obs": obs.detach().cpu().clone()}
+                            "env": env, "obs": obs}
                 if on_update(iteration, snapshot):
                     break
     return history

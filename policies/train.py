@@ -131,6 +131,9 @@ class TrainConfig:
                                      "with --norm group, to fine-tune with rl+bc): a PolicyNet made for the same "
                                      "EnvConfig with the same policy net, lambda sigma, norm and outside mask",
                                type=str)
+    workers: int | None = _option(None, "rl: collect the rollouts in this many Ray actors, each stepping a shard of "
+                                        "the envs (policies.workers; --ray gives the cluster, default a local one; "
+                                        "1 equals the local run bit for bit)", kind="positive", type=int)
     noise: NoiseConfig = NoiseConfig()
     """rl*: the noise of the env PPO steps in (``--pose-noise``, ``--height-noise``; ``NoiseConfig.wrap_vector``).
     Refused for bc and bc+cl, which step no env (their observations are the dataset's, collected under whatever
@@ -191,9 +194,11 @@ def _ppo_config(config: TrainConfig):
 
 def stored_config(stored) -> dict:
     """A ``config.json`` as ``full_config`` writes it today: a run written before the noise setting existed ran
-    without noise (``train.noise`` filled in), so that it still resumes and compares equal."""
-    if isinstance(stored, dict) and isinstance(stored.get("train"), dict) and "noise" not in stored["train"]:
-        stored = {**stored, "train": {**stored["train"], "noise": NoiseConfig().to_dict()}}
+    without noise, and one written before rollout workers ran without them (``train.noise`` and
+    ``train.workers`` filled in), so that it still resumes and compares equal."""
+    if isinstance(stored, dict) and isinstance(stored.get("train"), dict):
+        added = {"noise": NoiseConfig().to_dict(), "workers": None}
+        stored = {**stored, "train": {**added, **stored["train"]}}
     return stored
 
 
@@ -235,6 +240,21 @@ def check_noise(config: TrainConfig) -> None:
                          f"not reach; use an algo without +res")
 
 
+def check_workers(config: TrainConfig) -> None:
+    """Refuse rollout workers where they cannot run (``check_config`` calls it)."""
+    if config.workers is None:
+        return
+    if not (_int(config.workers) and config.workers >= 1):
+        raise ValueError(f"workers must be None or an integer >= 1, got {config.workers!r}")
+    if not is_rl(config.algo):
+        raise ValueError(f"--workers: {config.algo} steps no env; only the rl algos collect rollouts")
+    if "res" in parts(config.algo):
+        raise ValueError(f"--workers: {config.algo}'s residual reward peeks at SnP's action on the learner's env; "
+                         f"use an algo without +res")
+    if _int(config.num_envs) and config.workers > config.num_envs:
+        raise ValueError(f"workers must be at most num_envs ({config.num_envs}), got {config.workers}")
+
+
 def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
     """Validate everything before anything is written; every problem is a ValueError with a clear message."""
     if not isinstance(config, TrainConfig):
@@ -264,6 +284,7 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
     if not (isinstance(config.holdout, (int, float)) and 0 <= config.holdout < 1):
         raise ValueError(f"holdout must be a number in [0, 1), got {config.holdout!r}")
     check_noise(config)
+    check_workers(config)
 
     dataset = None
     if config.cl_every is not None and not (_int(config.cl_every) and config.cl_every >= 1):
@@ -448,11 +469,12 @@ class _Run:
 
 
 def train(config: TrainConfig, resume: bool = False, progress: bool = False, stop_after: int | None = None,
-          prepared: Prepared | None = None) -> dict:
+          prepared: Prepared | None = None, ray: str = "auto") -> dict:
     """Run (or, with ``resume``, continue) the training ``config`` describes; ``stop_after`` stops once the update
     counter reaches it (writing the checkpoint and the training state there), as a kill after a checkpoint
     would. Returns a summary: ``out``, ``update``, ``total_updates``, ``complete`` and the last metrics.
-    ``prepared``: what ``check_config(config, resume)`` returned (so the dataset is not read twice)."""
+    ``prepared``: what ``check_config(config, resume)`` returned (so the dataset is not read twice). ``ray``: the
+    Ray cluster of ``config.workers`` (``ray_cluster.connect``; "auto": a local one)."""
     prep = prepared if prepared is not None and prepared.config == config else check_config(config, resume)
     if stop_after is not None and not (_int(stop_after) and stop_after >= 1):
         raise ValueError(f"stop_after must be None or an integer >= 1, got {stop_after!r}")
@@ -484,7 +506,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = False, sto
         if not is_rl(config.algo):
             summary = _train_bc(prep, run, state, progress, stop_after)
         else:
-            summary = _train_rl(prep, run, state, progress, stop_after)
+            summary = _train_rl(prep, run, state, progress, stop_after, ray)
     finally:
         run.close()
         torch.set_num_threads(threads)
@@ -496,7 +518,8 @@ def _step_of(config: TrainConfig, update: int) -> int:
     return update if not is_rl(config.algo) else update * config.num_envs * config.num_steps
 
 
-def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, stop_after: int | None) -> dict:
+def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, stop_after: int | None,
+              ray: str = "auto") -> dict:
     from .ppo import train_ppo
 
     config, every, total = prep.config, prep.config.checkpoint_every, total_updates(prep.config)
@@ -509,7 +532,8 @@ def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
              "episode_return": "charts/episodic_return", "episode_length": "charts/episodic_length",
              "episode_done": "charts/episodic_done", "episode_failed": "charts/episodic_failed",
              "bc_loss": "losses/bc_loss", "epochs": "charts/epochs", "curl_loss": "losses/curl_loss",
-             "env_reward": "charts/env_reward", "expert_reward": "charts/expert_reward"}
+             "env_reward": "charts/env_reward", "expert_reward": "charts/expert_reward",
+             "restarts": "workers/restarts"}
     hooks, residual = {}, []
     if run.curl is not None:
         curl, period, weight = run.curl, config.cl_period, config.cl_weight
@@ -548,12 +572,21 @@ def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
             return env
 
         hooks["wrap_env"] = wrap_env
-    elif config.noise.active:  # check_config refuses noise with +res: one wrap_env at a time
+    elif config.noise.active and config.workers is None:  # check_config refuses noise with +res
         hooks["wrap_env"] = config.noise.wrap_vector
+    pool = None
+    if config.workers is not None:  # the workers wrap their own envs with the noise
+        from .workers import RolloutPool
+
+        pool = RolloutPool(ray, config.workers, prep.ppo_config, prep.env_config, run.policy, run.value,
+                           config.noise)
+        hooks["workers"] = pool
 
     def log(step: int, metrics: dict) -> None:
         if residual:
             metrics = {**metrics, **residual[0].drain()}
+        if pool is not None:
+            metrics = {**metrics, "restarts": pool.restarts}
         last.clear()
         last.update(metrics)
         run.scalars(step, {tb: metrics.get(key) for key, tb in names.items()})

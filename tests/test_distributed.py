@@ -138,3 +138,65 @@ def test_train_cpus_needs_ray(tmp_path, capsys):
         main(["reproduce", "table", "--out", str(tmp_path / "t"), "--backend", "light", "--train-cpus", "1"])
     assert exc.value.code == 2 and "--train-cpus needs --ray" in capsys.readouterr().err
     assert not (tmp_path / "t").exists()
+
+
+# ---- PPO's rollout workers (policies.workers) --------------------------------------------------------------------
+TRAIN = dict(algo="rl", total_steps=24, scenario=("init", "edge"), backend="light", num_envs=3, num_steps=4,
+             num_minibatches=2, update_epochs=1, max_actions=3)
+"""Three PPO updates of 12 env steps; three envs, so that two workers hold shards of 2 and 1."""
+
+
+def _train_run(out, **kw):
+    from agpnet_taichi.policies.train import TrainConfig, train
+
+    summary = train(TrainConfig(out=str(out), **{**TRAIN, **kw}))
+    return summary, load_checkpoint(out / "checkpoint.pt")[1]["sha256"]
+
+
+def test_one_rollout_worker_equals_the_local_run(local_ray, tmp_path, one_torch_thread):
+    assert _train_run(tmp_path / "w1", workers=1)[1] == _train_run(tmp_path / "local")[1]
+
+
+def test_a_run_with_workers_resumes_as_if_it_had_not_stopped(local_ray, tmp_path, one_torch_thread):
+    from agpnet_taichi.policies.train import TrainConfig, train
+
+    straight = _train_run(tmp_path / "straight", workers=2)[1]
+    config = TrainConfig(out=str(tmp_path / "stopped"), workers=2, **TRAIN)
+    assert not train(config, stop_after=1)["complete"]
+    assert train(config, resume=True)["complete"]
+    assert load_checkpoint(tmp_path / "stopped" / "checkpoint.pt")[1]["sha256"] == straight
+
+
+def test_a_killed_worker_is_restarted_and_the_run_says_so(local_ray, tmp_path, one_torch_thread, monkeypatch):
+    from agpnet_taichi.policies import workers
+
+    calls, collect = [], workers.RolloutPool.collect
+
+    def kill_once(self, *args, **kwargs):
+        calls.append(len(calls))
+        if len(calls) == 2:  # the second update's rollout: worker 0 dies first
+            local_ray.kill(self.actors[0])
+        out = collect(self, *args, **kwargs)
+        assert self.restarts == (1 if len(calls) >= 2 else 0)
+        return out
+
+    monkeypatch.setattr(workers.RolloutPool, "collect", kill_once)
+    with pytest.warns(RuntimeWarning, match="rollout worker 0 .* died at update 2; restarted"):
+        summary, _ = _train_run(tmp_path / "killed", workers=2)
+    assert summary["complete"] and summary["metrics"]["restarts"] == 1
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--algo", "bc", "--dataset", __file__, "--workers", "2"], "--workers: bc steps no env"),
+    (["--algo", "rl", "--workers", "5"], "workers must be at most num_envs (2)"),
+    (["--algo", "rl+res", "--workers", "2"], "residual reward peeks"),
+    (["--algo", "rl", "--ray", "auto"], "--ray needs --workers"),
+])
+def test_bad_worker_flags_stop_before_anything_is_written(tmp_path, capsys, args, message):
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--out", str(out), "--total-steps", "8", "--num-envs", "2", "--num-steps", "4",
+              "--num-minibatches", "2", "--backend", "light", *args])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and message in err, err
+    assert not out.exists()
