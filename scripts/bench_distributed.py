@@ -1,7 +1,12 @@
-"""Benchmark: ``agpnet evaluate`` locally against Ray with 1 and 2 workers, in one run on this machine.
+"""Benchmark: ``agpnet evaluate`` and PPO's rollouts locally against Ray with 1 and 2 workers, in one run here.
 
     python scripts/bench_distributed.py                               # snp on init, 16 episodes, Taichi
     python scripts/bench_distributed.py --backend light --episodes 64 --policy agpnet
+    python scripts/bench_distributed.py --ppo --rollouts 3            # PPO rollouts of 8 envs x 16 steps, Taichi
+
+With ``--ppo`` it times rollouts instead (``ppo.RolloutWorker.collect`` against ``policies.workers.RolloutPool``
+with 1 and 2 workers) at the train defaults' nets and 8 envs, after one untimed rollout (the kernels compile),
+and prints the pickled size of the weights each rollout sends.
 
 The local run has one thread (``AGPNET_CPU_THREADS=1``, torch 1 thread), as each Ray worker has (``distributed``:
 one CPU a task). Ray starts a local cluster of 2 CPUs; a warm-up evaluation (untimed) starts its worker processes
@@ -29,7 +34,12 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--backend", default="taichi")
     ap.add_argument("--seed", type=int, default=5000)
+    ap.add_argument("--ppo", action="store_true", help="time PPO rollouts instead of evaluation")
+    ap.add_argument("--rollouts", type=int, default=3, help="--ppo: timed rollouts per run")
+    ap.add_argument("--num-steps", type=int, default=16, help="--ppo: steps per env and rollout")
     args = ap.parse_args(argv)
+    if args.ppo:
+        return bench_ppo(args)
 
     import ray
     import torch
@@ -64,6 +74,52 @@ def main(argv=None) -> int:
           f"{times['1 worker'] - times['local']:+.2f} s, {(times['1 worker'] - times['local']) / args.episodes:+.3f} "
           f"s an episode; a shard's {args.episodes} episodes pickle to {size / 1e6:.2f} MB "
           f"({size / args.episodes / 1e3:.1f} kB an episode, observations left out)")
+    return 0
+
+
+def bench_ppo(args) -> int:
+    import ray
+    import torch
+
+    from agpnet_taichi.env import EnvConfig, GradingVectorEnv
+    from agpnet_taichi.policies.networks import PolicyNet, ValueNet
+    from agpnet_taichi.policies.ppo import PPOConfig, RolloutWorker
+    from agpnet_taichi.policies.workers import RolloutPool
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    env = EnvConfig()
+    config = PPOConfig(num_envs=8, num_steps=args.num_steps, total_steps=8 * args.num_steps, scenario=args.scenario,
+                       backend=args.backend, seed=args.seed)
+    policy, value = PolicyNet.for_config(env, norm="group"), ValueNet.for_config(env, norm="group")
+    print(f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}; PPO rollouts of 8 envs x {args.num_steps} steps "
+          f"on {args.scenario}, {args.backend}, {args.rollouts} timed")
+
+    def timed(collector) -> float:
+        collector.reset(args.seed)
+        generator = torch.Generator().manual_seed(args.seed)
+        collector.collect(args.num_steps, generator, 1)  # compiles
+        t = time.perf_counter()
+        for k in range(args.rollouts):
+            collector.collect(args.num_steps, generator, 2 + k)
+        collector.close()
+        return (time.perf_counter() - t) / args.rollouts
+
+    times = {"local": timed(RolloutWorker(GradingVectorEnv(8, args.scenario, env, backend=args.backend, arch="cpu",
+                                                           autoreset_mode="same_step"), policy, value))}
+    ray.init(num_cpus=2, include_dashboard=False, configure_logging=False, log_to_driver=False)
+    for workers in (1, 2):
+        times[f"{workers} worker{'s' * (workers > 1)}"] = timed(RolloutPool("auto", workers, config, env, policy,
+                                                                            value))
+    ray.shutdown()
+    size = len(pickle.dumps((policy.state_dict(), value.state_dict())))
+    steps = 8 * args.num_steps
+    print("| run | s a rollout | env steps/s |\n|---|---:|---:|")
+    for name, seconds in times.items():
+        print(f"| {name} | {seconds:.2f} | {steps / seconds:.1f} |")
+    print(f"2 workers / 1 worker: {times['1 worker'] / times['2 workers']:.2f}x; Ray overhead (1 worker - local): "
+          f"{times['1 worker'] - times['local']:+.2f} s a rollout; the weights each rollout sends pickle to "
+          f"{size / 1e6:.2f} MB")
     return 0
 
 
