@@ -20,20 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .progress import ProgressBar
-from .ray_cluster import check_address, connect, set_threads
-
-
-def shards(episodes: int, count: int) -> list[tuple[int, int]]:
-    """(first episode, episodes) of ``count`` contiguous shards of ``episodes`` episodes, as even as they go
-    (none empty: at most ``episodes`` shards)."""
-    count = max(1, min(count, episodes))
-    base, extra = divmod(episodes, count)
-    out, first = [], 0
-    for i in range(count):
-        n = base + (i < extra)
-        out.append((first, n))
-        first += n
-    return out
+from .ray_cluster import check_address, connect, set_threads, shards
 
 
 def _shard(policy: str, scenario: str, first: int, count: int, seed: int, recorded: frozenset, options: dict):
@@ -154,4 +141,4 @@ class Cluster:
         return {run.name: Path(ray.get(ref)) for run, ref in zip(runs, refs)}
 
 
-__all__ = ["Cluster", "run_cells", "shards"]
+__all__ = ["Cluster", "run_cells"]

@@ -68,4 +68,18 @@ def set_threads(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
-__all__ = ["ADDRESS", "CONNECT_TIMEOUT_S", "INSTALL_HINT", "check_address", "connect", "require_ray", "set_threads"]
+def shards(total: int, count: int) -> list[tuple[int, int]]:
+    """(first, size) of ``count`` contiguous shards of ``total`` items (episodes, envs), as even as they go and none
+    empty (at most ``total`` shards)."""
+    count = max(1, min(count, total))
+    base, extra = divmod(total, count)
+    out, first = [], 0
+    for i in range(count):
+        n = base + (i < extra)
+        out.append((first, n))
+        first += n
+    return out
+
+
+__all__ = ["ADDRESS", "CONNECT_TIMEOUT_S", "INSTALL_HINT", "check_address", "connect", "require_ray", "set_threads",
+           "shards"]

@@ -19,21 +19,10 @@ import warnings
 import numpy as np
 import torch
 
-from agpnet_taichi.ray_cluster import connect, set_threads
+from agpnet_taichi.ray_cluster import connect, set_threads, shards
 
 from .networks import PolicyNet, ValueNet
 from .ppo import Rollout, RolloutWorker
-
-
-def split(num_envs: int, workers: int) -> list[tuple[int, int]]:
-    """(first env, envs) of each worker's shard: contiguous, as even as they go."""
-    base, extra = divmod(num_envs, workers)
-    out, first = [], 0
-    for k in range(workers):
-        n = base + (k < extra)
-        out.append((first, n))
-        first += n
-    return out
 
 
 def _shard_seed(seed: int, iteration: int, k: int) -> int:
@@ -90,7 +79,7 @@ class RolloutPool:
         self.ray = connect(address)
         self.config, self.env_config, self.noise = ppo_config, env_config, noise
         self.policy_net, self.value_net = policy_net, value_net
-        self.shards = split(ppo_config.num_envs, workers)
+        self.shards = shards(ppo_config.num_envs, workers)
         self.actors = [self._start(k) for k in range(workers)]
         self.restarts = 0
         self.seed = ppo_config.seed
@@ -151,4 +140,4 @@ class RolloutPool:
             self.ray.kill(actor)
 
 
-__all__ = ["RolloutPool", "split"]
+__all__ = ["RolloutPool"]

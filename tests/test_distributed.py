@@ -10,11 +10,11 @@ import pytest
 from agpnet_taichi import reproduce
 from agpnet_taichi.cli import main
 from agpnet_taichi.dataset import write_dataset
-from agpnet_taichi.distributed import Cluster, shards
+from agpnet_taichi.distributed import Cluster
 from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.evaluate import evaluate, write_json
 from agpnet_taichi.policies.checkpoint import load_checkpoint
-from agpnet_taichi.ray_cluster import INSTALL_HINT, check_address, require_ray
+from agpnet_taichi.ray_cluster import INSTALL_HINT, check_address, require_ray, shards
 from agpnet_taichi.rollout import run_episodes
 
 CONFIG = EnvConfig(max_actions=6)
