@@ -70,11 +70,11 @@ def test_train_flags_are_the_train_config_fields(monkeypatch):
     flags) has one, with the field's default, and a parsed command line rebuilds the config field for field."""
     import dataclasses
 
-    from agpnet_taichi import cli
+    from agpnet_taichi.cli import train as train_command
     from agpnet_taichi.policies.train import TrainConfig
 
     seen = {}
-    monkeypatch.setattr(cli, "_train", lambda args: seen.setdefault("args", args) and 0)
+    monkeypatch.setattr(train_command, "run", lambda args: seen.setdefault("args", args) and 0)
     main(["train", "--algo", "rl", "--total-steps", "512", "--out", "runs/x", "--no-outside-mask", "--cl-pad", "1",
           "--lambda-sigma", "2.5", "--dataset", "a.npz", "b.npz"])
     args = seen["args"]

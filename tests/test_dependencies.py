@@ -109,3 +109,16 @@ def test_no_module_imports_another_modules_underscore_name():
                     borrowed += [f"{path.relative_to(ROOT)}:{node.lineno}: {a.name}" for a in node.names
                                  if a.name.startswith("_") and not a.name.startswith("__")]
     assert borrowed == []
+
+
+def test_the_wheel_lists_every_subpackage():
+    """A non-editable ``pip install .`` installs only the packages pyproject.toml lists: each folder of the package
+    with an ``__init__.py`` must be one of them, under its installed name."""
+    tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    dirs = {Path(d): name for name, d in tool["package-dir"].items()}
+    found = set()
+    for folder, name in dirs.items():
+        for init in (ROOT / folder).rglob("__init__.py"):
+            rel = init.parent.relative_to(ROOT / folder).parts
+            found.add(".".join((name, *rel)))
+    assert found - set(tool["packages"]) == set()
