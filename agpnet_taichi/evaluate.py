@@ -22,7 +22,8 @@ import numpy as np
 from scipy.stats import binomtest
 
 from .io import atomic_write, jsonable
-from .rollout import Episode, recorded_episodes, run_episodes
+from .episode import Episode
+from .rollout import recorded_episodes, run_episodes
 
 FORMAT = 2
 """Version of the JSON layout; bumped on any change to its keys or their meaning."""

@@ -220,7 +220,7 @@ class ExpertData:
     def ensure(self, backend: str, storage: str, arch: str, progress: bool = False) -> Path:
         """The dataset's path, collecting it first if it is absent (``collect_dataset``, atomic)."""
         if not self.path.is_file():
-            from .dataset import collect_dataset
+            from .collect import collect_dataset
 
             collect_dataset(self.actor, list(PAPER_SCENARIOS), self.episodes, seed=self.seed, config=self.config,
                             backend=backend, storage=storage, arch=arch, out=self.path, progress=progress,

@@ -18,7 +18,8 @@ from agpnet_taichi.env import EnvConfig, GradingEnv, GradingVectorEnv
 from agpnet_taichi.evaluate import (METRICS, Evaluation, evaluate, paired, paired_markdown, read_json, sign_test,
                                     to_markdown, write_csv, write_json)
 from agpnet_taichi.policies import make_policy
-from agpnet_taichi.rollout import Episode, run_episodes
+from agpnet_taichi.episode import Episode
+from agpnet_taichi.rollout import run_episodes
 
 CFG = EnvConfig(max_actions=2)
 LIGHT = dict(backend="light", arch="cpu")

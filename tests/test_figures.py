@@ -10,7 +10,7 @@ from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.figures import (LEGS_PER_ACTION, episode_animation, snapshot_figure, stage_ranges,
                                    trajectory_figure, write_episode_figures)
 from agpnet_taichi.observation import ObservationConfig
-from agpnet_taichi.rollout import Episode
+from agpnet_taichi.episode import Episode
 from agpnet_taichi.scenarios import ScenarioConfig
 
 PNG = b"\x89PNG\r\n\x1a\n"

@@ -11,18 +11,15 @@ RANK = {"kernels": 0, "sim": 1, "env": 2, "hardware": 3, "policies": 3, "experim
 each other."""
 LAYERS = {
     "sim": ("config", "piles", "legs", "backends", "sim", "observation"),  # the view both backends sample
-    "env": ("scenarios", "planner", "reward", "env", "uncertainty"),
-    "experiments": ("rollout", "evaluate", "dataset", "figures", "reproduce", "fidelity", "physics_suite", "demo",
+    "env": ("scenarios", "planner", "reward", "env", "uncertainty", "episode", "dataset"),
+    "experiments": ("rollout", "collect", "evaluate", "figures", "reproduce", "fidelity", "physics_suite", "demo",
                     "distributed"),
     "hardware": ("hardware", "perception"),
     "cli": ("cli",),
     "shared": ("io", "progress", "ray_cluster", "__version__"),
 }
-KNOWN_BREAKS = {
-    ("policies", "agpnet_taichi.dataset"):
-        "the learners read the expert dataset, whose format lives with its collection in the experiment layer",
-}
-"""Upward imports that remain, each with the reason; the layout issue moves them."""
+KNOWN_BREAKS: dict[tuple[str, str], str] = {}
+"""Upward imports allowed for now, each (layer, module) with the reason: none are left."""
 
 
 def layer(module: str) -> str | None:

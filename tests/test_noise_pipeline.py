@@ -11,7 +11,8 @@ import pytest
 
 from agpnet_taichi import reproduce
 from agpnet_taichi.cli import main
-from agpnet_taichi.dataset import collect_dataset, dataset_noise, load_dataset
+from agpnet_taichi.collect import collect_dataset
+from agpnet_taichi.dataset import dataset_noise, load_dataset
 from agpnet_taichi.env import EnvConfig, GradingEnv, GradingVectorEnv
 from agpnet_taichi.evaluate import Evaluation, evaluate, paired, read_json, to_markdown
 from agpnet_taichi.policies.checkpoint import load_checkpoint

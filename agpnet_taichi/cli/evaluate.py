@@ -66,7 +66,8 @@ def run_render(args) -> int:
 
 
 def run_collect(args) -> int:
-    from ..dataset import collect_dataset, load_dataset
+    from ..collect import collect_dataset
+    from ..dataset import load_dataset
 
     config = env_config(args)
     path = collect_dataset(args.policy, args.scenario, args.episodes, seed=args.seed, config=config,
