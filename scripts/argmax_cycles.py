@@ -14,7 +14,7 @@ import argparse
 
 import numpy as np
 
-from agpnet_taichi.rollout import run_episodes
+from agpnet_taichi.experiments.rollout import run_episodes
 from agpnet_taichi.scenarios import SCENARIOS
 
 

@@ -44,8 +44,8 @@ def main(argv=None) -> int:
     import ray
     import torch
 
-    from agpnet_taichi.distributed import run_cells
-    from agpnet_taichi.evaluate import evaluate
+    from agpnet_taichi.experiments.distributed import run_cells
+    from agpnet_taichi.experiments.evaluate import evaluate
 
     torch.set_num_threads(1)
     run = dict(policies=[args.policy], scenarios=[args.scenario], episodes=args.episodes, seed=args.seed,

@@ -119,7 +119,7 @@ def env_config_for(scale: str) -> EnvConfig:
 
 def build_dataset(folder: Path, config: EnvConfig, episodes: int, actions: int) -> Path:
     from agpnet_taichi.dataset import write_dataset
-    from agpnet_taichi.rollout import run_episodes
+    from agpnet_taichi.experiments.rollout import run_episodes
 
     cfg = dataclasses.replace(config, max_actions=actions)
     eps = run_episodes("snp", "random", episodes, seed=0, config=cfg, backend="light", arch="cpu")

@@ -17,7 +17,7 @@ from agpnet_taichi.policies import make_policy
 from agpnet_taichi.policies.bc import BCConfig, action_agreement, bc_loss, split_episodes, train_bc
 from agpnet_taichi.policies.checkpoint import NetworkPolicy, load_checkpoint, save_checkpoint
 from agpnet_taichi.policies.networks import PolicyNet, ValueNet
-from agpnet_taichi.rollout import run_episodes
+from agpnet_taichi.experiments.rollout import run_episodes
 
 CFG = EnvConfig(max_actions=8)
 """Short episodes: SnP's first actions, before the light backend's leftovers make it repeat itself."""

@@ -6,7 +6,7 @@ import pytest
 
 from agpnet_taichi.cli import main
 from agpnet_taichi.config import SimConfig
-from agpnet_taichi.demo import run_backend
+from agpnet_taichi.experiments.demo import run_backend
 
 PNG, GIF = b"\x89PNG\r\n\x1a\n", (b"GIF87a", b"GIF89a")
 FIGURES = ("snp_init_ep0_trajectory.png", "snp_init_ep0_snapshots.png", "snp_init_ep0.gif")

@@ -6,12 +6,12 @@ import pytest
 import torch
 
 from agpnet_taichi.cli import main
-from agpnet_taichi.collect import relabel
+from agpnet_taichi.experiments.collect import relabel
 from agpnet_taichi.dataset import concat_datasets, load_dataset, write_dataset
 from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.policies import SnPPolicy
 from agpnet_taichi.policies.checkpoint import load_checkpoint
-from agpnet_taichi.rollout import run_episodes
+from agpnet_taichi.experiments.rollout import run_episodes
 
 MAX_ACTIONS = 4
 CFG = EnvConfig(max_actions=MAX_ACTIONS)

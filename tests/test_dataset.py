@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from agpnet_taichi import dataset as ds_mod
-from agpnet_taichi.collect import collect_dataset
+from agpnet_taichi.experiments.collect import collect_dataset
 from agpnet_taichi.dataset import ARRAYS, load_dataset, write_dataset
 from agpnet_taichi.io import config_dict
 from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.observation import ObservationConfig
 from agpnet_taichi.episode import Episode
-from agpnet_taichi.rollout import run_episodes
+from agpnet_taichi.experiments.rollout import run_episodes
 
 
 def make_episode(rng, config: EnvConfig, length: int, seed: int, scenario: str = "random", policy: str = "snp",

@@ -1,4 +1,4 @@
-"""Evaluation on Ray (``agpnet_taichi.distributed``): the shards give the local run's episodes bit for bit,
+"""Evaluation on Ray (``agpnet_taichi.experiments.distributed``): the shards give the local run's episodes bit for bit,
 whatever their number; bad addresses and a missing Ray give clear errors before anything runs."""
 
 import json
@@ -7,15 +7,15 @@ import sys
 import numpy as np
 import pytest
 
-from agpnet_taichi import reproduce
+from agpnet_taichi.experiments import reproduce
 from agpnet_taichi.cli import main
 from agpnet_taichi.dataset import write_dataset
-from agpnet_taichi.distributed import Cluster
+from agpnet_taichi.experiments.distributed import Cluster
 from agpnet_taichi.env import EnvConfig
-from agpnet_taichi.evaluate import evaluate, write_json
+from agpnet_taichi.experiments.evaluate import evaluate, write_json
 from agpnet_taichi.policies.checkpoint import load_checkpoint
 from agpnet_taichi.ray_cluster import INSTALL_HINT, check_address, require_ray, shards
-from agpnet_taichi.rollout import run_episodes
+from agpnet_taichi.experiments.rollout import run_episodes
 
 CONFIG = EnvConfig(max_actions=6)
 EVAL = dict(policies=["snp", "random", "agpnet"], scenarios=["init", "edge"], episodes=5, seed=40, config=CONFIG,

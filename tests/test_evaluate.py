@@ -15,11 +15,11 @@ import pytest
 from agpnet_taichi import __version__
 from agpnet_taichi.cli import main
 from agpnet_taichi.env import EnvConfig, GradingEnv, GradingVectorEnv
-from agpnet_taichi.evaluate import (METRICS, Evaluation, evaluate, paired, paired_markdown, read_json, sign_test,
-                                    to_markdown, write_csv, write_json)
+from agpnet_taichi.experiments.evaluate import (METRICS, Evaluation, evaluate, paired, paired_markdown, read_json,
+                                                sign_test, to_markdown, write_csv, write_json)
 from agpnet_taichi.policies import make_policy
 from agpnet_taichi.episode import Episode
-from agpnet_taichi.rollout import run_episodes
+from agpnet_taichi.experiments.rollout import run_episodes
 
 CFG = EnvConfig(max_actions=2)
 LIGHT = dict(backend="light", arch="cpu")
@@ -401,7 +401,8 @@ def test_cli_paired(tmp_path, capsys):
 
 @pytest.fixture
 def fake_figures(monkeypatch):
-    """Stands in for ``agpnet_taichi.figures`` (another module's job): records the calls, writes one file."""
+    """Stands in for ``agpnet_taichi.experiments.figures`` (another module's job): records the calls, writes one
+    file."""
     calls = []
 
     def write_episode_figures(episode, config, out_dir, prefix):
@@ -411,7 +412,7 @@ def fake_figures(monkeypatch):
         path.write_text(str(episode.maps.shape))
         return [path]
 
-    monkeypatch.setitem(sys.modules, "agpnet_taichi.figures",
+    monkeypatch.setitem(sys.modules, "agpnet_taichi.experiments.figures",
                         types.SimpleNamespace(write_episode_figures=write_episode_figures))
     return calls
 
@@ -460,7 +461,7 @@ def test_cli_collect(tmp_path, capsys):
 def test_sampled_actions_are_seeded_recorded_and_not_pooled_with_the_argmax(tmp_path):
     """--sample: a network policy draws from its heads: the same seed gives the same episodes, another seed other
     ones, the argmax others again; the meta says so, and paired refuses to pool sampled with argmax files."""
-    from agpnet_taichi.evaluate import evaluate, paired
+    from agpnet_taichi.experiments.evaluate import evaluate, paired
 
     config = dataclasses.replace(EnvConfig(), max_actions=3)
     runs = {key: evaluate(["agpnet", "snp"], ["init"], 3, seed=seed, config=config, backend="light", sample=sample)

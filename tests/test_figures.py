@@ -7,7 +7,7 @@ from PIL import Image
 
 from agpnet_taichi.config import SimConfig
 from agpnet_taichi.env import EnvConfig
-from agpnet_taichi.figures import (LEGS_PER_ACTION, episode_animation, snapshot_figure, stage_ranges,
+from agpnet_taichi.experiments.figures import (LEGS_PER_ACTION, episode_animation, snapshot_figure, stage_ranges,
                                    trajectory_figure, write_episode_figures)
 from agpnet_taichi.observation import ObservationConfig
 from agpnet_taichi.episode import Episode

@@ -12,8 +12,7 @@ each other."""
 LAYERS = {
     "sim": ("config", "piles", "legs", "backends", "sim", "observation"),  # the view both backends sample
     "env": ("scenarios", "planner", "reward", "env", "uncertainty", "episode", "dataset"),
-    "experiments": ("rollout", "collect", "evaluate", "figures", "reproduce", "fidelity", "physics_suite", "demo",
-                    "distributed"),
+    "experiments": ("experiments",),
     "hardware": ("hardware", "perception"),
     "cli": ("cli",),
     "shared": ("io", "progress", "ray_cluster", "__version__"),

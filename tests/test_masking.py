@@ -305,7 +305,7 @@ def test_bc_loss_and_its_gradient_ignore_the_logits_of_masked_pixels():
 
 def _snp_dataset(path):
     from agpnet_taichi.dataset import write_dataset
-    from agpnet_taichi.rollout import run_episodes
+    from agpnet_taichi.experiments.rollout import run_episodes
 
     cfg = EnvConfig(max_actions=3)
     episodes = run_episodes("snp", "init", 2, seed=0, config=cfg, backend="light", arch="cpu")

@@ -1,4 +1,5 @@
-"""The physical validation suite (``agpnet_taichi.physics_suite``): its measuring function and its report."""
+"""The physical validation suite (``agpnet_taichi.experiments.physics_suite``): its measuring function and its
+report."""
 
 import json
 import math
@@ -6,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from agpnet_taichi.physics_suite import (
+from agpnet_taichi.experiments.physics_suite import (
     cone_slopes,
     flank_slope,
     physics_markdown,
@@ -99,7 +100,7 @@ def test_real_sandbox_pile_is_nearly_stable(reports):
 
 
 def test_sensitivity_sweep_runs_and_varies_only_its_parameter():
-    from agpnet_taichi.physics_suite import sensitivity_markdown, sensitivity_sweep
+    from agpnet_taichi.experiments.physics_suite import sensitivity_markdown, sensitivity_sweep
 
     sweep = sensitivity_sweep(episodes=1, arch="cpu", sweep={"blade_capacity": (1.25,)})
     (row,) = sweep["rows"]
@@ -114,7 +115,7 @@ def test_sensitivity_sweep_runs_and_varies_only_its_parameter():
 def test_sweep_cli_writes_its_table(tmp_path, capsys, monkeypatch):
     import json
 
-    import agpnet_taichi.physics_suite as suite
+    import agpnet_taichi.experiments.physics_suite as suite
     from agpnet_taichi.cli import main
 
     monkeypatch.setattr(suite, "SWEEP", {"repose_angle_deg": (28.0, 36.0)})  # two settings keep it short

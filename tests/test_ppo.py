@@ -20,7 +20,7 @@ from agpnet_taichi.env import EnvConfig, GradingVectorEnv
 from agpnet_taichi.observation import ObservationConfig
 from agpnet_taichi.policies.ppo import (NetPolicy, PPOConfig, gae, log_prob_entropy, ppo_losses,
                                         sample_actions, train_ppo)
-from agpnet_taichi.rollout import run_episodes
+from agpnet_taichi.experiments.rollout import run_episodes
 from agpnet_taichi.scenarios import ScenarioConfig
 
 TINY_SCENARIO = ScenarioConfig(rows=1, dump_rows=0, edge_graded_fraction=0.9)

@@ -11,12 +11,12 @@ from pathlib import Path
 import pytest
 from agpnet_taichi.policies.checkpoint import load_checkpoint
 
-from agpnet_taichi import reproduce
+from agpnet_taichi.experiments import reproduce
 from agpnet_taichi.cli import main
 from agpnet_taichi.dataset import write_dataset
 from agpnet_taichi.env import EnvConfig
-from agpnet_taichi.evaluate import evaluate, paired, read_json
-from agpnet_taichi.rollout import run_episodes
+from agpnet_taichi.experiments.evaluate import evaluate, paired, read_json
+from agpnet_taichi.experiments.rollout import run_episodes
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -100,7 +100,7 @@ def test_rerun_retrains_and_reevaluates_nothing(table, dataset, monkeypatch):
     def refuse(*args, **kw):
         raise AssertionError("evaluated again")
 
-    monkeypatch.setattr("agpnet_taichi.evaluate.evaluate", refuse)
+    monkeypatch.setattr("agpnet_taichi.experiments.evaluate.evaluate", refuse)
     report = _table(out, dataset)
     assert {f: (f.stat().st_mtime_ns, _sha(f)) for f in files} == before
     assert (out / "table1.json").read_text() == table_json

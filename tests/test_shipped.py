@@ -9,7 +9,7 @@ import pytest
 from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.policies import NAMES, SHIPPED, make_policy
 from agpnet_taichi.policies.checkpoint import load_checkpoint
-from agpnet_taichi.rollout import run_episodes
+from agpnet_taichi.experiments.rollout import run_episodes
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -7,7 +7,7 @@ from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.observation import ObservationConfig
 from agpnet_taichi.policies import POLICIES, SnPConfig, SnPPolicy, make_policy
 from agpnet_taichi.policies.snp import Geometry, detect_piles, rotate_point
-from agpnet_taichi.rollout import run_episodes
+from agpnet_taichi.experiments.rollout import run_episodes
 
 CFG = EnvConfig()
 EPISODES = 10

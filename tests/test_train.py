@@ -12,7 +12,7 @@ from agpnet_taichi.cli import main
 from agpnet_taichi.dataset import write_dataset
 from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.policies.checkpoint import load_checkpoint
-from agpnet_taichi.rollout import run_episodes
+from agpnet_taichi.experiments.rollout import run_episodes
 
 MAX_ACTIONS = 4
 CFG = EnvConfig(max_actions=MAX_ACTIONS)

@@ -8,8 +8,8 @@ from .options import positive_int
 
 
 def run_demo(args) -> int:
-    from ..demo import GRADING_SCENARIO, run_grading_demo
-    from ..evaluate import to_markdown
+    from ..experiments.demo import GRADING_SCENARIO, run_grading_demo
+    from ..experiments.evaluate import to_markdown
 
     demo = run_grading_demo(Path(args.out), episodes=args.episodes, seed=args.seed, backend=args.backend,
                             arch=args.arch, max_actions=args.max_actions, progress=True)
@@ -23,7 +23,7 @@ def run_demo(args) -> int:
 
 
 def run_pushes(args) -> int:
-    from ..demo import format_table, run_pushes
+    from ..experiments.demo import format_table, run_pushes
 
     results = run_pushes(Path(args.out), size=args.size, piles=args.piles, seed=args.seed, arch=args.arch)
     print(format_table(results))

@@ -8,10 +8,11 @@ from .options import PAPER, check_ray, env_config, noise, noise_flags, policy_ar
 
 
 def run_evaluate(args) -> int:
-    from ..evaluate import evaluate, to_markdown, write_csv, write_json
+    from ..experiments.evaluate import evaluate, to_markdown, write_csv, write_json
 
     if args.figures:
-        from ..figures import write_episode_figures  # before the episodes run: fail early where it is missing
+        # before the episodes run: fail early where it is missing
+        from ..experiments.figures import write_episode_figures
     config = env_config(args)
     check_ray(args)
     result = evaluate(args.policy, args.scenario, args.episodes, seed=args.seed, config=config, backend=args.backend,
@@ -33,7 +34,7 @@ def run_evaluate(args) -> int:
 
 
 def run_paired(args) -> int:
-    from ..evaluate import paired, paired_markdown, read_json
+    from ..experiments.evaluate import paired, paired_markdown, read_json
 
     evaluations = []
     for path in args.files:
@@ -50,8 +51,8 @@ def run_paired(args) -> int:
 
 
 def run_render(args) -> int:
-    from ..figures import write_episode_figures
-    from ..rollout import run_episodes
+    from ..experiments.figures import write_episode_figures
+    from ..experiments.rollout import run_episodes
 
     config = env_config(args)
     (episode,) = run_episodes(args.policy, args.scenario, 1, seed=args.seed, config=config, backend=args.backend,
@@ -66,7 +67,7 @@ def run_render(args) -> int:
 
 
 def run_collect(args) -> int:
-    from ..collect import collect_dataset
+    from ..experiments.collect import collect_dataset
     from ..dataset import load_dataset
 
     config = env_config(args)
@@ -82,7 +83,7 @@ def run_collect(args) -> int:
 
 def add(sub) -> None:
     """The parsers of this module's commands, on ``sub`` (``main``'s subparsers)."""
-    from ..evaluate import METRICS
+    from ..experiments.evaluate import METRICS
     from ..policies import NAMES, POLICIES
     from ..scenarios import SCENARIOS
 

@@ -14,7 +14,7 @@ def run(args) -> int:
     if out.exists() and not out.is_dir():
         args.parser.error(f"--out must be a folder (or not exist yet), got the file {args.out}")
     if args.physics:
-        from ..physics_suite import physics_json, physics_markdown, physics_report
+        from ..experiments.physics_suite import physics_json, physics_markdown, physics_report
 
         report = physics_report(arch=args.arch, shared=None if args.shared is None else Path(args.shared))
         text = physics_markdown(report)
@@ -28,7 +28,7 @@ def run(args) -> int:
     if args.sweep:
         import json
 
-        from ..physics_suite import sensitivity_markdown, sensitivity_sweep
+        from ..experiments.physics_suite import sensitivity_markdown, sensitivity_sweep
 
         sweep = sensitivity_sweep(episodes=args.episodes, scenario=args.scenario[0], seed=args.seed, arch=args.arch,
                                   config=config)
@@ -38,7 +38,7 @@ def run(args) -> int:
             path = atomic_write(out / name, lambda tmp, body=body: Path(tmp).write_text(body, encoding="utf-8"))
             print(f"wrote: {path}")
         return 0
-    from ..fidelity import fidelity_report, to_markdown, write_report
+    from ..experiments.fidelity import fidelity_report, to_markdown, write_report
 
     try:
         report = fidelity_report(args.policy, args.scenario, args.episodes, seed=args.seed, config=config,
@@ -74,7 +74,7 @@ def add(sub) -> None:
     fid.add_argument("--no-reverse", action="store_true",
                      help="skip replaying the light episodes' actions on taichi")
     fid.add_argument("--physics", action="store_true",
-                     help="run the physical validation suite (agpnet_taichi.physics_suite) instead; writes "
+                     help="run the physical validation suite (agpnet_taichi.experiments.physics_suite) instead; writes "
                           "physics.md and physics.json into --out")
     fid.add_argument("--shared", default=None, help="--physics: the shared data folder (default: the suite's)")
     fid.add_argument("--sweep", action="store_true",

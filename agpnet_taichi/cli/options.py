@@ -60,7 +60,7 @@ def check_ray(args) -> None:
 
 def evaluation_flags(parser, scenarios, episodes: int, per: str, seeds_note: str = "") -> None:
     """--scenario, --episodes and --seed-eval of the reproduce commands."""
-    from ..reproduce import SEED_EVAL
+    from ..experiments.reproduce import SEED_EVAL
     from ..scenarios import SCENARIOS
 
     parser.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=scenarios,

@@ -7,7 +7,7 @@ from .options import (PAPER, check_ray, config_flags, evaluation_flags, noise, n
 
 
 def run(args) -> int:
-    from .. import reproduce
+    from ..experiments import reproduce
 
     if args.reproduce == "noise":
         options = {f: getattr(args, f) for f in ("backend", "storage", "arch", "seed")}
@@ -44,7 +44,7 @@ def run(args) -> int:
     check_ray(args)
     cluster = None
     if args.ray is not None:
-        from ..distributed import Cluster
+        from ..experiments.distributed import Cluster
 
         cluster = Cluster(args.ray, args.workers, args.train_cpus)
     run = reproduce.run_table if args.reproduce == "table" else reproduce.run_ablations
@@ -62,7 +62,7 @@ def add(sub) -> None:
     from ..scenarios import SCENARIOS
     from ..sim import BACKENDS
 
-    from ..reproduce import BC_STEPS, RL_STEPS, TABLES
+    from ..experiments.reproduce import BC_STEPS, RL_STEPS, TABLES
 
     rep = sub.add_parser("reproduce", help="the paper's runs and tables end to end: train, evaluate, write Table I "
                                            "or the ablations")
@@ -102,8 +102,8 @@ def add(sub) -> None:
                             "only at the same thread count)")
         p.set_defaults(run=run, parser=p)
     from ..kernels import STORAGES
-    from ..reproduce import (DAGGER_EPISODES, EXPERT_EPISODES, FINETUNE_LR, FINETUNE_STEPS, NOISE, NOISE_EPISODES,
-                            NOISE_LEVELS)
+    from ..experiments.reproduce import (DAGGER_EPISODES, EXPERT_EPISODES, FINETUNE_LR, FINETUNE_STEPS, NOISE,
+                                         NOISE_EPISODES, NOISE_LEVELS)
 
     rep_noise = rep_sub.add_parser(
         "noise", help="the uncertainty study: SnP, the shipped policy and the shipped policy fine-tuned by DAgger "

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import SimConfig
-from .env import EnvConfig
-from .io import agg_figure, atomic_write
-from .planner import BLADE_DOWN, LEG_NAMES
-from .episode import Episode
+from ..config import SimConfig
+from ..env import EnvConfig
+from ..io import agg_figure, atomic_write
+from ..planner import BLADE_DOWN, LEG_NAMES
+from ..episode import Episode
 
 LEGS_PER_ACTION = len(LEG_NAMES)
 """``Episode.trajectory`` holds the start pose, then this many leg ends per action run (a failed action, which

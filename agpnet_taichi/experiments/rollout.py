@@ -19,8 +19,8 @@ from collections.abc import Collection
 
 import numpy as np
 
-from .episode import Episode
-from .progress import ProgressBar
+from ..episode import Episode
+from ..progress import ProgressBar
 
 
 POLICY_STREAM = 0x706F6C
@@ -79,10 +79,10 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
     zone are kept. ``progress`` shows a rich progress bar of finished episodes on stderr. ``noise``: a
     ``uncertainty.NoiseConfig`` (None: none) the episodes run under; ``record_true`` also keeps, step by step,
     the observation without the noise (``Episode.true_observations``)."""
-    from .env import EnvConfig, GradingVectorEnv
-    from .policies import NAMES, is_checkpoint_path, make_policy
-    from .scenarios import SCENARIOS
-    from .uncertainty import noise_of
+    from ..env import EnvConfig, GradingVectorEnv
+    from ..policies import NAMES, is_checkpoint_path, make_policy
+    from ..scenarios import SCENARIOS
+    from ..uncertainty import noise_of
 
     config = EnvConfig() if config is None else config
     if not isinstance(config, EnvConfig):

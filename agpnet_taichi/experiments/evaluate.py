@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import binomtest
 
-from .io import atomic_write, jsonable
-from .episode import Episode
+from ..io import atomic_write, jsonable
+from ..episode import Episode
 from .rollout import recorded_episodes, run_episodes
 
 FORMAT = 2
@@ -62,7 +62,7 @@ class Evaluation:
 def _names(value, known: Sequence[str], parameter: str, paths: bool = False) -> list[str]:
     """A name or a list of distinct names out of ``known`` (or, with ``paths``, checkpoint file paths), as a
     list."""
-    from .policies import is_checkpoint_path
+    from ..policies import is_checkpoint_path
 
     names = [value] if isinstance(value, str) else list(value) if isinstance(value, Sequence) else None
     if not names or len(set(names)) != len(names) or any(
@@ -75,9 +75,9 @@ def _names(value, known: Sequence[str], parameter: str, paths: bool = False) -> 
 def check_request(policies, scenarios, episodes, seed, config):
     """What a run of policies over seeded scenario episodes takes, checked: (policy names, scenario names,
     episodes, seed, EnvConfig), or a ValueError naming the parameter."""
-    from .env import EnvConfig
-    from .policies import NAMES
-    from .scenarios import SCENARIOS
+    from ..env import EnvConfig
+    from ..policies import NAMES
+    from ..scenarios import SCENARIOS
 
     policy_names = _names(policies, NAMES, "policies", paths=True)
     scenario_names = _names(scenarios, SCENARIOS, "scenarios")
@@ -111,9 +111,9 @@ def trained_noise(policy) -> dict | None:
     the env it stepped in, rl; of each dataset it cloned, bc), each a ``NoiseConfig.to_dict()``; None for the
     rule-based policies. A checkpoint written before noise settings were recorded was trained without noise (no
     command could add any then)."""
-    from .policies import POLICIES, SHIPPED
-    from .policies.checkpoint import load_checkpoint
-    from .uncertainty import NoiseConfig
+    from ..policies import POLICIES, SHIPPED
+    from ..policies.checkpoint import load_checkpoint
+    from ..uncertainty import NoiseConfig
 
     if policy in POLICIES:
         return None
@@ -127,7 +127,7 @@ def noise_meta(noise, trained: dict) -> dict:
     """The meta keys of an evaluation under ``noise`` of policies trained under ``trained`` ({policy: noise or
     None}): ``noise`` and ``trained_noise``, written only where some noise is involved (an evaluation without them
     ran, and its checkpoints were trained, without noise), so that files of clean evaluations stay as before."""
-    from .uncertainty import NoiseConfig, noise_of
+    from ..uncertainty import NoiseConfig, noise_of
 
     noise = noise_of(noise)
     involved = noise.active or any(
@@ -152,8 +152,8 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
     address of a Ray cluster ("auto": a local one) that runs each cell's episodes in ``workers`` shards
     (``distributed.run_cells``): the table and the values are the local run's, bit for bit; the episodes not
     recorded come back without their observations."""
-    from . import __version__
-    from .uncertainty import noise_of
+    from .. import __version__
+    from ..uncertainty import noise_of
 
     policy_names, scenario_names, episodes, seed, config = check_request(policies, scenarios, episodes, seed, config)
     noise = noise_of(noise)
@@ -208,7 +208,7 @@ def to_markdown(evaluation: Evaluation) -> str:
 
 def noise_note(meta: dict) -> str:
     """The caption's note on the noise (" Under noise: ...") where the evaluation ran under noise, else ""."""
-    from .uncertainty import NoiseConfig
+    from ..uncertainty import NoiseConfig
 
     noise = NoiseConfig.from_dict(meta.get("noise"))
     return f" Under noise: {noise.describe()}." if noise.active else ""
@@ -284,7 +284,7 @@ def paired(evaluations: Sequence[Evaluation], baseline: str, metric: str = "rewa
     The evaluations must share backend, storage and ``EnvConfig`` and hold per-episode values; a (scenario,
     seed) met twice is refused. They must also share the noise they ran under (``meta.noise``; none where absent).
     """
-    from .uncertainty import NoiseConfig
+    from ..uncertainty import NoiseConfig
 
     if metric not in METRICS:
         raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")

@@ -16,9 +16,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .config import SimConfig
-from .io import atomic_write
-from .sim import SoilSim
+from ..config import SimConfig
+from ..io import atomic_write
+from ..sim import SoilSim
 
 if TYPE_CHECKING:
     from .evaluate import Evaluation
@@ -144,7 +144,7 @@ def run_grading_demo(out_dir, episodes: int = 2, seed: int = 0, backend: str = "
     import dataclasses
 
     # figures (matplotlib) is imported before the episodes run: fail early where it is missing.
-    from .env import EnvConfig
+    from ..env import EnvConfig
     from .evaluate import evaluate
     from .figures import write_episode_figures
 

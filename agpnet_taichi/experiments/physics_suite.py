@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import SimConfig
+from ..config import SimConfig
 
 __all__ = [
     "cone_slopes",
@@ -112,7 +112,7 @@ def _check(name, backend, reference, measured, unit, tolerance, note="", applies
 
 
 def _sim(config: SimConfig, backend: str, arch: str):
-    from .sim import SoilSim
+    from ..sim import SoilSim
 
     return SoilSim(config, backend=backend, arch=arch if backend == "taichi" else "auto")
 
@@ -293,7 +293,7 @@ def _sandbox(cfg: SimConfig, backend: str, arch: str, shared: Path | None) -> li
     if path is None or not path.is_file():
         return [_check(name, backend, 0.0, None, "fraction", None, applies=False,
                        note=f"skipped: {'no shared folder given' if shared is None else f'{path} not found'}")]
-    from .perception import sandbox_height_map
+    from ..perception import sandbox_height_map
 
     cell = 0.01
     hmap = sandbox_height_map(np.load(path), cell_size=cell)
@@ -337,7 +337,7 @@ def physics_report(arch: str = "auto", shared: Path | None = None, backends=("ta
     ``arch``: where the Taichi kernels run; ``shared``: the shared folder holding ``data/real_sandbox`` (the
     sandbox check is skipped, with a reason, when it is None or the file is absent); ``config``: the soil and
     machine (default ``SimConfig.small_dozer()``). Deterministic: the same call gives the same report."""
-    from .sim import BACKENDS
+    from ..sim import BACKENDS
 
     cfg = SimConfig.small_dozer() if config is None else config
     if not isinstance(cfg, SimConfig):
@@ -435,7 +435,7 @@ def sensitivity_sweep(episodes: int = 2, scenario: str = "init", seed: int = 0, 
     (parameter, value) with the mean metrics over the episodes and the setting's actual value."""
     from dataclasses import replace
 
-    from .env import EnvConfig
+    from ..env import EnvConfig
     from .rollout import run_episodes
 
     base = EnvConfig() if config is None else config

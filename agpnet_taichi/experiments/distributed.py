@@ -19,8 +19,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from .progress import ProgressBar
-from .ray_cluster import check_address, connect, set_threads, shards
+from ..progress import ProgressBar
+from ..ray_cluster import check_address, connect, set_threads, shards
 
 
 def _shard(policy: str, scenario: str, first: int, count: int, seed: int, recorded: frozenset, options: dict):
