@@ -68,6 +68,13 @@ def set_threads(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
+def use_task_cpus() -> None:
+    """Inside a Ray task or actor: as many Taichi and torch threads as the CPUs Ray gave it (``set_threads``)."""
+    import ray
+
+    set_threads(max(1, int(ray.get_runtime_context().get_assigned_resources().get("CPU", 1))))
+
+
 def shards(total: int, count: int) -> list[tuple[int, int]]:
     """(first, size) of ``count`` contiguous shards of ``total`` items (episodes, envs), as even as they go and none
     empty (at most ``total`` shards)."""
@@ -82,4 +89,4 @@ def shards(total: int, count: int) -> list[tuple[int, int]]:
 
 
 __all__ = ["ADDRESS", "CONNECT_TIMEOUT_S", "INSTALL_HINT", "check_address", "connect", "require_ray", "set_threads",
-           "shards"]
+           "shards", "use_task_cpus"]

@@ -19,7 +19,7 @@ import warnings
 import numpy as np
 import torch
 
-from agpnet_taichi.ray_cluster import connect, set_threads, shards
+from agpnet_taichi.ray_cluster import connect, shards, use_task_cpus
 
 from .networks import PolicyNet, ValueNet
 from .ppo import Rollout, RolloutWorker
@@ -34,9 +34,8 @@ class _Shard:
     """A Ray actor's state: a ``RolloutWorker`` on envs first .. first + n - 1 of the batch, with copies of the
     nets."""
 
-    def __init__(self, ppo_config, env_config, first: int, n: int, policy_args: dict, value_args: dict, noise,
-                 threads: int):
-        set_threads(threads)
+    def __init__(self, ppo_config, env_config, first: int, n: int, policy_args: dict, value_args: dict, noise):
+        use_task_cpus()
         from agpnet_taichi.env import GradingVectorEnv
         from agpnet_taichi.scenarios import scenario_names
 
@@ -88,7 +87,7 @@ class RolloutPool:
         first, n = self.shards[k]
         actor = self.ray.remote(num_cpus=1)(_Shard)
         return actor.remote(self.config, self.env_config, first, n, self.policy_net.constructor_args(),
-                            self.value_net.constructor_args(), self.noise, 1)
+                            self.value_net.constructor_args(), self.noise)
 
     def reset(self, seed: int) -> None:
         self.seed = seed

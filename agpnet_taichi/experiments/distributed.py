@@ -20,18 +20,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..progress import ProgressBar
-from ..ray_cluster import check_address, connect, set_threads, shards
+from ..ray_cluster import check_address, connect, shards, use_task_cpus
 
 
 def _shard(policy: str, scenario: str, first: int, count: int, seed: int, recorded: frozenset, options: dict):
     """Episodes first .. first + count - 1 of one cell (reset seeds seed + k), on a simulator of this worker's
     own, with as many threads as the task holds CPUs. The episodes not recorded come back without their
     observations: they are the bulk of an episode, and the table needs none of them."""
-    import ray
-
     from .rollout import run_episodes
 
-    set_threads(max(1, int(ray.get_runtime_context().get_assigned_resources().get("CPU", 1))))
+    use_task_cpus()
     keep = {k - first for k in recorded if first <= k < first + count}
     episodes = run_episodes(policy, scenario, count, seed=seed + first, record_maps=keep, **options)
     return [ep if n in keep else dataclasses.replace(ep, observations=ep.observations[:0], true_observations=None)
@@ -71,20 +69,16 @@ def _wait(ray, refs: list, progress: bool, description: str) -> None:
 
 def _collect(data, backend: str, storage: str, arch: str) -> str:
     """Task: an expert dataset collected where it is absent (``reproduce.ExpertData.ensure``)."""
-    import ray
-
-    set_threads(max(1, int(ray.get_runtime_context().get_assigned_resources().get("CPU", 1))))
+    use_task_cpus()
     return str(data.ensure(backend, storage, arch))
 
 
 def _train(run, *after) -> str:
     """Task: a training run trained or resumed (``reproduce.train_run``) once the tasks ``after`` (its dataset, its
     warm start) are done, on as many threads as it holds CPUs."""
-    import ray
-
     from .reproduce import train_run
 
-    set_threads(max(1, int(ray.get_runtime_context().get_assigned_resources().get("CPU", 1))))
+    use_task_cpus()
     return str(train_run(run))
 
 
