@@ -12,10 +12,10 @@ from types import SimpleNamespace
 import taichi as ti
 
 from .particles import advance_pass, alloc_slot, deposit_pass, emit
-from .slippage import fill_pass
+from .slippage import NO_CHANGE, fill_pass, touch
 from .types import (BLADE, BLADE_COLUMNS, COL_ACTIVE, COL_ADVANCE, COL_CX, COL_CY, COL_FX, COL_FY, COL_REF_X, COL_REF_Y,
-                    GRIDS, LOAD, Counts, ParticleInts, Particles, PerEnvF, PerEnvI, PlanTables, PlanWindows, Table,
-                    Totals, Windows)
+                    GRIDS, LOAD, Counts, ParticleInts, Particles, PerEnvF, PerEnvI, PlanTables, PlanWindows, Spans,
+                    Stamps, Table, Totals, Windows)
 
 WALL_DEPTH = 1.5
 """Thickness of the blade wall behind the edge, in cells: enough to block 8-neighbour flow at any angle."""
@@ -73,16 +73,37 @@ def region_pass(blade: ti.template(), win: ti.template(), region: ti.template(),
 
 
 @ti.func
+def unmark_pass(wall: ti.template(), old: ti.template(), region: ti.template(), wh, stamp: ti.template(),
+                spans: ti.template(), last_sweep):
+    """Clear the marks of the last sub-step's blade region ``old`` outside this one's, each cleared mark a change
+    of sweep ``last_sweep`` for the slippage (``slippage.touch``): the mask is zero outside the blade region."""
+    for b, ii in ti.ndrange(wall.shape[0], wh):
+        i = old[b, 0] + ii
+        if i < old[b, 1]:
+            lo, hi = NO_CHANGE
+            row_in = region[b, 0] <= i < region[b, 1]
+            for j in range(old[b, 2], old[b, 3]):
+                if wall[b, i, j] != 0 and not (row_in and region[b, 2] <= j < region[b, 3]):
+                    wall[b, i, j] = ti.u8(0)
+                    lo, hi = ti.min(lo, j), ti.max(hi, j)
+            if lo <= hi:
+                touch(stamp, spans, b, i, lo, hi, last_sweep)
+
+
+@ti.func
 def cut_pass(h: ti.template(), target: ti.template(), wall: ti.template(), blade: ti.template(),
-             region: ti.template(), wh, dx, half_width, load_half_width, front_length, floor_q: ti.template()):
+             region: ti.template(), wh, dx, half_width, load_half_width, front_length, floor_q: ti.template(),
+             stamp: ti.template(), spans: ti.template(), last_sweep):
     """Mark the blade (BLADE) and the load it carries (LOAD), and move the soil above the edge in the swept
-    band (-advance, 0] one cell ahead. The marks are cleared over the same region at the sub-step's end, so the
-    mask is zero elsewhere."""
+    band (-advance, 0] one cell ahead; every mark or height that changes is a change of sweep ``last_sweep`` for
+    the slippage. The next sub-step's ``unmark_pass`` clears the marks left outside its region, and the leg's
+    ``unmark`` the last, so the mask is zero elsewhere."""
     nrow, ncol = h.shape[1], h.shape[2]
     for b, ii in ti.ndrange(h.shape[0], wh):
         i = region[b, 0] + ii
         if i < region[b, 1]:
             edge, d = edge_of(blade, b), blade[b, COL_ADVANCE]
+            lo, hi = NO_CHANGE
             for j in range(region[b, 2], region[b, 3]):
                 v, u = blade_frame(edge, i, j, dx)
                 on_blade = ti.abs(u) <= half_width
@@ -91,6 +112,7 @@ def cut_pass(h: ti.template(), target: ti.template(), wall: ti.template(), blade
                     mark = BLADE
                 elif ti.abs(u) <= load_half_width and 0 < v <= front_length:
                     mark = LOAD
+                changed = wall[b, i, j] != mark
                 wall[b, i, j] = ti.cast(mark, ti.u8)
                 if on_blade and -d < v <= 0:
                     edge_q = ti.max(target[b, i, j], floor_q[b])
@@ -106,6 +128,12 @@ def cut_pass(h: ti.template(), target: ti.template(), wall: ti.template(), blade
                         if not (ti.abs(tu) <= half_width and -d < tv <= 0):
                             h[b, i, j] = edge_q
                             ti.atomic_add(h[b, ti_, tj], here - edge_q)
+                            touch(stamp, spans, b, ti_, tj, tj, last_sweep)
+                            changed = True
+                if changed:
+                    lo, hi = ti.min(lo, j), ti.max(hi, j)
+            if lo <= hi:
+                touch(stamp, spans, b, i, lo, hi, last_sweep)
 
 
 @ti.func
@@ -113,10 +141,12 @@ def load_and_spill_pass(h: ti.template(), target: ti.template(), blade: ti.templ
                         dx, q, half_width, load_half_width, blade_q, front_length, floor_q: ti.template(),
                         cell_volume, capacity, empty_speed, loaded_speed, spill_speed, thr_axis,
                         parts: ti.template(), quanta: ti.template(), state: ti.template(), cursor: ti.template(),
-                        dt: ti.template(), elapsed: ti.template(), spilled: ti.template()):
+                        dt: ti.template(), elapsed: ti.template(), spilled: ti.template(), stamp: ti.template(),
+                        spans: ti.template(), last_sweep):
     """Per env, serially over its blade region (``region_pass``): the load ahead of the blade sets the forward
     speed and the sub-step's duration; soil leaves the load as particles: sideways past the blade's ends, and over
-    the top where the front strip stands above the blade."""
+    the top where the front strip stands above the blade; each cell that loses soil is a change of sweep
+    ``last_sweep`` for the slippage."""
     for b in range(h.shape[0]):
         dt[b] = 0.0
         if blade[b, COL_ACTIVE] > 0:
@@ -155,6 +185,7 @@ def load_and_spill_pass(h: ti.template(), target: ti.template(), blade: ti.templ
                                 emit(parts, quanta, state, b, slot, pos, vel, shed)
                                 h[b, i, j] -= shed
                                 spilled[b] += shed
+                                touch(stamp, spans, b, i, j, j, last_sweep)
                     if 0 < v <= FRONT_DEPTH * dx and ti.abs(u) <= half_width + 0.5 * dx:
                         top = ti.max(target[b, i, j], floor) + blade_q
                         extra = h[b, i, j] - top
@@ -168,11 +199,13 @@ def load_and_spill_pass(h: ti.template(), target: ti.template(), blade: ti.templ
                                 emit(parts, quanta, state, b, slot, pos, vel, extra)
                                 h[b, i, j] = top
                                 spilled[b] += extra
+                                touch(stamp, spans, b, i, j, j, last_sweep)
 
 
 @ti.func
 def carry_forward_pass(h: ti.template(), wall: ti.template(), blade: ti.template(), dx, half_width, length,
-                       thr_axis, thr_diag, cells: ti.template(), hull_x: ti.template(), hull_y: ti.template()):
+                       thr_axis, thr_diag, cells: ti.template(), hull_x: ti.template(), hull_y: ti.template(),
+                       stamp: ti.template(), spans: ti.template(), last_sweep):
     """The blade shoves its load forward: along lines parallel to the heading, one per cell of load width, from
     the blade out to ``length`` ahead, soil moves forward, and only forward, until no step is steeper than the
     repose angle, moving as little as it must.
@@ -186,7 +219,8 @@ def carry_forward_pass(h: ti.template(), wall: ti.template(), blade: ti.template
 
     Serial per env: lines cross the same cells when the blade is turned, so a fixed order keeps the result
     deterministic. ``cells``, ``hull_x``, ``hull_y`` are per-env scratch of at least ceil(length / dx) + 1; a
-    cell is stored as i << 16 | j (no integer division per cell; sites are under 2**15 cells a side)."""
+    cell is stored as i << 16 | j (no integer division per cell; sites are under 2**15 cells a side). Each cell
+    that changes is a change of sweep ``last_sweep`` for the slippage."""
     nrow, ncol = h.shape[1], h.shape[2]
     for b in range(h.shape[0]):
         if blade[b, COL_ACTIVE] > 0:
@@ -259,7 +293,10 @@ def carry_forward_pass(h: ti.template(), wall: ti.template(), blade: ti.template
                             r_floor += 1
                             r_rem -= run
                         q = r_floor - c_sum
-                        h[b, cell >> 16, cell & 0xFFFF] = ti.cast(q - q_prev, ti.i32)
+                        ci, cj, new = cell >> 16, cell & 0xFFFF, ti.cast(q - q_prev, ti.i32)
+                        if h[b, ci, cj] != new:
+                            h[b, ci, cj] = new
+                            touch(stamp, spans, b, ci, cj, cj, last_sweep)
                         q_prev = q
 
 
@@ -270,21 +307,27 @@ def build(storage: str) -> SimpleNamespace:
 
     @ti.kernel
     def push(h: g.i32, target: g.i32, wall: g.u8, tables: PlanTables, windows: PlanWindows, k: ti.i32, blade: Table,
-             win: Windows, region: Windows, wh: ti.i32, dx: ti.f32, half_width: ti.f32, load_half_width: ti.f32,
-             front_length: ti.f32, max_cut_q: ti.i32, thr_axis: ti.i32, thr_diag: ti.i32, floor_q: PerEnvI,
-             cells: ParticleInts, hull_x: ParticleInts, hull_y: Counts):
+             win: Windows, prev: Windows, region: Windows, old_region: Windows, wh: ti.i32, dx: ti.f32,
+             half_width: ti.f32, load_half_width: ti.f32, front_length: ti.f32, max_cut_q: ti.i32, thr_axis: ti.i32,
+             thr_diag: ti.i32, floor_q: PerEnvI, cells: ParticleInts, hull_x: ParticleInts, hull_y: Counts,
+             stamp: Stamps, spans: Spans, last_sweep: ti.i32):
         """A sub-step's first half: sub-step k's blade rows and windows taken from the leg's plan (on the device:
-        the slippage and ``spill`` read them from ``blade``, ``win`` and ``region``), the blade region, the edge
-        height, the cut, and the load carried forward."""
+        the slippage and ``spill`` read them from ``blade``, ``win`` and ``region``; the last sub-step's window
+        and region go to ``prev`` and ``old_region``), the blade region, the edge height, the marks, the cut, and
+        the load carried forward. Every height or mark that changes is a change of sweep ``last_sweep`` for the
+        slippage (``slippage.touch``)."""
         for b, c in ti.ndrange(blade.shape[0], BLADE_COLUMNS):
             blade[b, c] = tables[k, b, c]
             if c < 4:
-                win[b, c] = windows[k, b, c]
+                prev[b, c], win[b, c] = win[b, c], windows[k, b, c]
+                old_region[b, c] = region[b, c]
         region_pass(blade, win, region, dx, half_width, load_half_width, front_length)
+        unmark_pass(wall, old_region, region, wh, stamp, spans, last_sweep)
         edge_floor_pass(h, blade, dx, max_cut_q, floor_q)
-        cut_pass(h, target, wall, blade, region, wh, dx, half_width, load_half_width, front_length, floor_q)
+        cut_pass(h, target, wall, blade, region, wh, dx, half_width, load_half_width, front_length, floor_q, stamp,
+                 spans, last_sweep)
         carry_forward_pass(h, wall, blade, dx, load_half_width, front_length, thr_axis, thr_diag, cells, hull_x,
-                           hull_y)
+                           hull_y, stamp, spans, last_sweep)
 
     @ti.kernel
     def spill(h: g.i32, target: g.i32, wall: g.u8, blade: Table, region: Windows, wh: ti.i32, dx: ti.f32,
@@ -292,19 +335,24 @@ def build(storage: str) -> SimpleNamespace:
               thr_axis: ti.i32, cell_volume: ti.f32, capacity: ti.f32, empty_speed: ti.f32, loaded_speed: ti.f32,
               spill_speed: ti.f32, particle_dt: ti.f32, gravity: ti.f32, friction: ti.f32, parts: Particles,
               quanta: ParticleInts, state: ParticleInts, cursor: PerEnvI, floor_q: PerEnvI, dt: PerEnvF,
-              elapsed: PerEnvF, spilled: Totals, moving: PerEnvI):
+              elapsed: PerEnvF, spilled: Totals, moving: PerEnvI, stamp: Stamps, spans: Spans, last_sweep: ti.i32):
         """A sub-step's second half, after the slippage sweeps: load, speed and spill; the particles move and
-        land; the blade's mask is cleared (over the blade region, the only cells ``push`` marks)."""
+        land. The cells that lose soil to the spill and those the parcels land in are changes of sweep
+        ``last_sweep`` for the slippage. The blade's marks stay until the next ``push`` (or ``unmark``)."""
         for b in range(moving.shape[0]):
             moving[b] = 0
         load_and_spill_pass(h, target, blade, region, dx, q, half_width, load_half_width, blade_q, front_length,
                             floor_q, cell_volume, capacity, empty_speed, loaded_speed, spill_speed, thr_axis, parts,
-                            quanta, state, cursor, dt, elapsed, spilled)
+                            quanta, state, cursor, dt, elapsed, spilled, stamp, spans, last_sweep)
         advance_pass(h, wall, parts, quanta, state, dt, particle_dt, dx, q, gravity, friction)
-        deposit_pass(h, parts, quanta, state, dx, 0, moving)
+        deposit_pass(h, parts, quanta, state, dx, 0, moving, stamp, spans, last_sweep)
+
+    @ti.kernel
+    def unmark(wall: g.u8, region: Windows, wh: ti.i32):
+        """The leg's end: the last sub-step's marks cleared (over its blade region, the only cells left marked)."""
         fill_pass(wall, region, wh, 0)
 
-    return SimpleNamespace(push=push, spill=spill)
+    return SimpleNamespace(push=push, spill=spill, unmark=unmark)
 
 
 _ND = build("ndarray")

@@ -12,7 +12,9 @@ from types import SimpleNamespace
 
 import taichi as ti
 
-from .types import BLADE, FREE, GRIDS, MOVING, RESTING, ParticleInts, Particles, PerEnvF, PerEnvI, Table, Totals
+from .slippage import touch
+from .types import (BLADE, FREE, GRIDS, MOVING, RESTING, ParticleInts, Particles, PerEnvF, PerEnvI, Spans, Stamps,
+                    Table, Totals)
 
 
 @ti.func
@@ -103,14 +105,16 @@ def advance_pass(h: ti.template(), wall: ti.template(), parts: ti.template(), qu
 
 @ti.func
 def deposit_pass(h: ti.template(), parts: ti.template(), quanta: ti.template(), state: ti.template(), dx,
-                 everything, moving: ti.template()):
-    """Deposit RESTING parcels (all parcels if ``everything``) into the cell below; count those still moving."""
+                 everything, moving: ti.template(), stamp: ti.template(), spans: ti.template(), last_sweep):
+    """Deposit RESTING parcels (all parcels if ``everything``) into the cell below, each a change of sweep
+    ``last_sweep`` for the slippage (``slippage.touch``); count those still moving."""
     nrow, ncol = h.shape[1], h.shape[2]
     for b, k in ti.ndrange(parts.shape[0], parts.shape[1]):
         s = state[b, k]
         if s == RESTING or (s == MOVING and everything != 0):
             i, j = _cell(parts[b, k, 0], parts[b, k, 1], dx, nrow, ncol)
             ti.atomic_add(h[b, i, j], quanta[b, k])
+            touch(stamp, spans, b, i, j, j, last_sweep)
             quanta[b, k] = 0
             state[b, k] = FREE
         elif s == MOVING:
@@ -124,13 +128,14 @@ def build(storage: str) -> SimpleNamespace:
 
     @ti.kernel
     def steps(h: g.i32, wall: g.u8, parts: Particles, quanta: ParticleInts, state: ParticleInts, dt: PerEnvF,
-              dt_max: ti.f32, dx: ti.f32, q: ti.f32, g: ti.f32, mu: ti.f32, everything: ti.i32, moving: PerEnvI):
+              dt_max: ti.f32, dx: ti.f32, q: ti.f32, g: ti.f32, mu: ti.f32, everything: ti.i32, moving: PerEnvI,
+              stamp: Stamps, spans: Spans, last_sweep: ti.i32):
         """Advance every parcel by dt[b], deposit those at rest (all of them if ``everything``) and count in
         ``moving`` (zeroed here) those still moving."""
         for b in range(moving.shape[0]):
             moving[b] = 0
         advance_pass(h, wall, parts, quanta, state, dt, dt_max, dx, q, g, mu)
-        deposit_pass(h, parts, quanta, state, dx, everything, moving)
+        deposit_pass(h, parts, quanta, state, dx, everything, moving, stamp, spans, last_sweep)
 
     return SimpleNamespace(steps=steps)
 

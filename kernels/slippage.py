@@ -192,41 +192,87 @@ def _put_rate(src: ti.template(), wall: ti.template(), rate: ti.template(), shar
 
 
 @ti.func
-def rates_pass(src: ti.template(), wall: ti.template(), win: ti.template(), wh, ww, thr_axis, thr_diag,
-               rate: ti.template(), share: ti.template(), stamp: ti.template(), spans: ti.template(), since):
-    """Pass 1: the rate and the share of every cell of each row's awake span (``_awake_span``) of each env's
+def _moved_sides(win: ti.template(), prev: ti.template(), b):
+    """(top, bottom, left, right): how many rows and columns at each side of env b's window the first sweep after
+    the window moved from ``prev`` visits whole: the cells that entered, and RADIUS more, because the cells within
+    a cell of the old or the new border have another clamped neighbourhood (another rate) and the cells within a
+    cell of those another new height. Every row when the two windows do not overlap."""
+    i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
+    p0, p1, q0, q1 = prev[b, 0], prev[b, 1], prev[b, 2], prev[b, 3]
+    top = ti.select(p0 != i0, ti.max(p0, i0) - i0 + RADIUS, 0)
+    bottom = ti.select(p1 != i1, i1 - ti.min(p1, i1) + RADIUS, 0)
+    left = ti.select(q0 != j0, ti.max(q0, j0) - j0 + RADIUS, 0)
+    right = ti.select(q1 != j1, j1 - ti.min(q1, j1) + RADIUS, 0)
+    apart = p0 >= i1 or i0 >= p1 or q0 >= j1 or j0 >= q1
+    return ti.select(apart, i1 - i0, top), bottom, left, right
+
+
+@ti.func
+def _segments(stamp: ti.template(), spans: ti.template(), win: ti.template(), prev: ti.template(), b, i, i0, i1,
+              j0, jend, since, edges):
+    """The columns of row i that a sweep visits, as three ordered, disjoint ranges [j0, e0), [s1, e1), [s2, jend):
+    the row's awake span (``_awake_span``) and, where ``edges`` is set (a sub-step's first sweep, after its window
+    moved from ``prev``), the window's moved sides (``_moved_sides``)."""
+    ja, je = _awake_span(stamp, spans, b, i, j0, jend, since)
+    top, bottom, left, right = 0, 0, 0, 0
+    if edges != 0 and since != ALL_AWAKE:
+        top, bottom, left, right = _moved_sides(win, prev, b)
+    if i - i0 < top or i >= i1 - bottom:
+        ja, je = j0, jend
+    if ja >= je:
+        ja, je = j0, j0
+    e0 = ti.min(j0 + left, jend)
+    s1 = ti.max(ja, e0)
+    e1 = ti.max(s1, je)
+    return e0, s1, e1, ti.max(jend - right, e1)
+
+
+@ti.func
+def _put_rate(src: ti.template(), wall: ti.template(), rate: ti.template(), share: ti.template(), b, i, j,
+              nb: ti.template(), thr_axis, thr_diag):
+    rate[b, i, j], share[b, i, j] = _rate(src, wall, b, i, j, nb, thr_axis, thr_diag)
+
+
+@ti.func
+def rates_pass(src: ti.template(), wall: ti.template(), win: ti.template(), prev: ti.template(), wh, ww, thr_axis,
+               thr_diag, rate: ti.template(), share: ti.template(), stamp: ti.template(), spans: ti.template(), since,
+               edges):
+    """Pass 1: the rate and the share of every cell of each row's visited columns (``_segments``) of each env's
     window. The window's first and last rows and each row's first and last cells take the clamped path; the rest
-    of the span is a loop of its own, free of clamps and flags, which LLVM vectorizes."""
+    of a range is a loop of its own, free of clamps and flags, which LLVM vectorizes."""
     for b, ii in ti.ndrange(src.shape[0], wh):
         i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
         i = i0 + ii
         jend = ti.min(j0 + ww, j1)
         if i < i1:
-            ja, je = _awake_span(stamp, spans, b, i, j0, jend, since)
-            if ja < je:
-                if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
-                    if ja == j0:
-                        _put_rate(src, wall, rate, share, b, i, j0, _clamped(i, j0, i0, i1, j0, j1), thr_axis,
-                                  thr_diag)
-                    for j in range(ti.max(ja, j0 + 1), ti.min(je, jend - 1)):
-                        _put_rate(src, wall, rate, share, b, i, j, _interior(i, j), thr_axis, thr_diag)
-                    if je == jend:
-                        last = jend - 1
-                        _put_rate(src, wall, rate, share, b, i, last, _clamped(i, last, i0, i1, j0, j1), thr_axis,
-                                  thr_diag)
-                else:
-                    for j in range(ja, je):
-                        _put_rate(src, wall, rate, share, b, i, j, _clamped(i, j, i0, i1, j0, j1), thr_axis,
-                                  thr_diag)
+            e0, s1, e1, s2 = _segments(stamp, spans, win, prev, b, i, i0, i1, j0, jend, since, edges)
+            for seg in range(3):  # a loop, not three copies: the kernel's size sets Taichi's compile time
+                ja = ti.select(seg == 0, j0, ti.select(seg == 1, s1, s2))
+                je = ti.select(seg == 0, e0, ti.select(seg == 1, e1, jend))
+                if ja < je:
+                    if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
+                        if ja == j0:
+                            _put_rate(src, wall, rate, share, b, i, j0, _clamped(i, j0, i0, i1, j0, j1), thr_axis,
+                                      thr_diag)
+                        for j in range(ti.max(ja, j0 + 1), ti.min(je, jend - 1)):
+                            _put_rate(src, wall, rate, share, b, i, j, _interior(i, j), thr_axis, thr_diag)
+                        if je == jend:
+                            last = jend - 1
+                            _put_rate(src, wall, rate, share, b, i, last, _clamped(i, last, i0, i1, j0, j1),
+                                      thr_axis, thr_diag)
+                    else:
+                        for j in range(ja, je):
+                            _put_rate(src, wall, rate, share, b, i, j, _clamped(i, j, i0, i1, j0, j1), thr_axis,
+                                      thr_diag)
 
 
 @ti.func
 def apply_pass(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(),
-               share: ti.template(), win: ti.template(), wh, ww, thr_axis, thr_diag, moved: ti.template(), sweep,
-               stamp: ti.template(), spans: ti.template(), since, sweep_id):
-    """Pass 2: dst = src + inflows - outflows over each row's awake span of each env's window; adds the quanta
-    moved to moved[b, sweep], stamps the bands with a changed cell with ``sweep_id`` and records their first and
-    last changed column in ``spans[b, sweep_id & 1]`` (cleared first)."""
+               share: ti.template(), win: ti.template(), prev: ti.template(), wh, ww, thr_axis, thr_diag,
+               moved: ti.template(), sweep, stamp: ti.template(), spans: ti.template(), since, edges, sweep_id):
+    """Pass 2: dst = src + inflows - outflows over each row's visited columns (``_segments``) of each env's window;
+    adds the quanta moved to moved[b, sweep], stamps the bands with a changed cell with ``sweep_id`` and records
+    their first and last changed column in ``spans[b, sweep_id & 1]`` (cleared first)."""
     for b, band in ti.ndrange(src.shape[0], stamp.shape[1]):
         spans[b, sweep_id & 1, band, 0], spans[b, sweep_id & 1, band, 1] = NO_CHANGE
     for b, ii in ti.ndrange(src.shape[0], wh):
@@ -234,42 +280,45 @@ def apply_pass(src: ti.template(), dst: ti.template(), wall: ti.template(), rate
         i = i0 + ii
         jend = ti.min(j0 + ww, j1)
         if i < i1:
-            ja, je = _awake_span(stamp, spans, b, i, j0, jend, since)
+            e0, s1, e1, s2 = _segments(stamp, spans, win, prev, b, i, i0, i1, j0, jend, since, edges)
             out_row = ti.i64(0)
             lo, hi = NO_CHANGE
-            if ja < je:
-                if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
-                    if ja == j0:
-                        first, o = _apply(src, wall, rate, share, b, i, j0, _clamped(i, j0, i0, i1, j0, j1),
-                                          thr_axis, thr_diag)
-                        dst[b, i, j0] = first
-                        if first != src[b, i, j0]:
-                            lo, hi = j0, j0
-                        out_row += o
-                    for j in range(ti.max(ja, j0 + 1), ti.min(je, jend - 1)):
-                        mid, o2 = _apply(src, wall, rate, share, b, i, j, _interior(i, j), thr_axis, thr_diag)
-                        dst[b, i, j] = mid
-                        changed = mid != src[b, i, j]
-                        lo = ti.min(lo, ti.select(changed, j, NO_CHANGE[0]))
-                        hi = ti.max(hi, ti.select(changed, j, NO_CHANGE[1]))
-                        out_row += o2
-                    if je == jend:
-                        last = jend - 1
-                        end, o3 = _apply(src, wall, rate, share, b, i, last, _clamped(i, last, i0, i1, j0, j1),
-                                         thr_axis, thr_diag)
-                        dst[b, i, last] = end
-                        if end != src[b, i, last]:
-                            lo, hi = ti.min(lo, last), last
-                        out_row += o3
-                else:
-                    for j in range(ja, je):
-                        edge, o4 = _apply(src, wall, rate, share, b, i, j, _clamped(i, j, i0, i1, j0, j1),
-                                          thr_axis, thr_diag)
-                        dst[b, i, j] = edge
-                        changed = edge != src[b, i, j]
-                        lo = ti.min(lo, ti.select(changed, j, NO_CHANGE[0]))
-                        hi = ti.max(hi, ti.select(changed, j, NO_CHANGE[1]))
-                        out_row += o4
+            for seg in range(3):
+                ja = ti.select(seg == 0, j0, ti.select(seg == 1, s1, s2))
+                je = ti.select(seg == 0, e0, ti.select(seg == 1, e1, jend))
+                if ja < je:
+                    if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
+                        if ja == j0:
+                            first, o = _apply(src, wall, rate, share, b, i, j0, _clamped(i, j0, i0, i1, j0, j1),
+                                              thr_axis, thr_diag)
+                            dst[b, i, j0] = first
+                            if first != src[b, i, j0]:
+                                lo, hi = ti.min(lo, j0), ti.max(hi, j0)
+                            out_row += o
+                        for j in range(ti.max(ja, j0 + 1), ti.min(je, jend - 1)):
+                            mid, o2 = _apply(src, wall, rate, share, b, i, j, _interior(i, j), thr_axis, thr_diag)
+                            dst[b, i, j] = mid
+                            changed = mid != src[b, i, j]
+                            lo = ti.min(lo, ti.select(changed, j, NO_CHANGE[0]))
+                            hi = ti.max(hi, ti.select(changed, j, NO_CHANGE[1]))
+                            out_row += o2
+                        if je == jend:
+                            last = jend - 1
+                            end, o3 = _apply(src, wall, rate, share, b, i, last, _clamped(i, last, i0, i1, j0, j1),
+                                             thr_axis, thr_diag)
+                            dst[b, i, last] = end
+                            if end != src[b, i, last]:
+                                lo, hi = ti.min(lo, last), ti.max(hi, last)
+                            out_row += o3
+                    else:
+                        for j in range(ja, je):
+                            edge, o4 = _apply(src, wall, rate, share, b, i, j, _clamped(i, j, i0, i1, j0, j1),
+                                              thr_axis, thr_diag)
+                            dst[b, i, j] = edge
+                            changed = edge != src[b, i, j]
+                            lo = ti.min(lo, ti.select(changed, j, NO_CHANGE[0]))
+                            hi = ti.max(hi, ti.select(changed, j, NO_CHANGE[1]))
+                            out_row += o4
             if lo <= hi:  # the band's rows may all write its stamp: the same value
                 band = i // BAND_ROWS
                 stamp[b, band] = sweep_id
@@ -277,6 +326,17 @@ def apply_pass(src: ti.template(), dst: ti.template(), wall: ti.template(), rate
                 ti.atomic_max(spans[b, sweep_id & 1, band, 1], hi)
             if out_row != 0:
                 ti.atomic_add(moved[b, sweep], out_row)
+
+
+@ti.func
+def touch(stamp: ti.template(), spans: ti.template(), b, i, lo, hi, last_sweep):
+    """Record a change of columns [lo, hi] of row i of env b made between two sweeps (by the blade or a parcel)
+    as a change of the sweep numbered ``last_sweep``, so that the sweep that follows it visits their
+    neighbourhood."""
+    band = i // BAND_ROWS
+    stamp[b, band] = last_sweep
+    ti.atomic_min(spans[b, last_sweep & 1, band, 0], lo)
+    ti.atomic_max(spans[b, last_sweep & 1, band, 1], hi)
 
 
 @ti.func
@@ -296,30 +356,31 @@ def build(storage: str) -> SimpleNamespace:
     g = GRIDS[storage]
 
     @ti.kernel
-    def slip_rates(src: g.i32, wall: g.u8, win: Windows, wh: ti.i32, ww: ti.i32, thr_axis: ti.i32,
-                   thr_diag: ti.i32, rate: g.f32, share: g.i32, stamp: Stamps, spans: Spans, since: ti.i32):
-        rates_pass(src, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, since)
+    def slip_rates(src: g.i32, wall: g.u8, win: Windows, prev: Windows, wh: ti.i32, ww: ti.i32, thr_axis: ti.i32,
+                   thr_diag: ti.i32, rate: g.f32, share: g.i32, stamp: Stamps, spans: Spans, since: ti.i32,
+                   edges: ti.i32):
+        rates_pass(src, wall, win, prev, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, since, edges)
 
     @ti.kernel
-    def slip_apply(src: g.i32, dst: g.i32, wall: g.u8, rate: g.f32, share: g.i32, win: Windows, wh: ti.i32,
-                   ww: ti.i32, thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, sweep: ti.i32, stamp: Stamps,
-                   spans: Spans, since: ti.i32, sweep_id: ti.i32):
-        apply_pass(src, dst, wall, rate, share, win, wh, ww, thr_axis, thr_diag, moved, sweep, stamp, spans, since,
-                   sweep_id)
+    def slip_apply(src: g.i32, dst: g.i32, wall: g.u8, rate: g.f32, share: g.i32, win: Windows, prev: Windows,
+                   wh: ti.i32, ww: ti.i32, thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, sweep: ti.i32,
+                   stamp: Stamps, spans: Spans, since: ti.i32, edges: ti.i32, sweep_id: ti.i32):
+        apply_pass(src, dst, wall, rate, share, win, prev, wh, ww, thr_axis, thr_diag, moved, sweep, stamp, spans,
+                   since, edges, sweep_id)
 
     @ti.kernel
-    def slip_pair(h: g.i32, scratch: g.i32, wall: g.u8, rate: g.f32, share: g.i32, win: Windows, wh: ti.i32,
-                  ww: ti.i32, thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, first: ti.i32, stamp: Stamps,
-                  spans: Spans, since: ti.i32, sweep_id: ti.i32):
+    def slip_pair(h: g.i32, scratch: g.i32, wall: g.u8, rate: g.f32, share: g.i32, win: Windows, prev: Windows,
+                  wh: ti.i32, ww: ti.i32, thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, first: ti.i32,
+                  stamp: Stamps, spans: Spans, since: ti.i32, edges: ti.i32, sweep_id: ti.i32):
         """Two sweeps in one launch, h -> scratch -> h, numbered sweep_id and sweep_id + 1; their transfers are
-        counted in moved[b, first (+ 1)]. (More sweeps per kernel would save launches but Taichi's compile time
-        grows steeply with kernel size.)"""
-        rates_pass(h, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, since)
-        apply_pass(h, scratch, wall, rate, share, win, wh, ww, thr_axis, thr_diag, moved, first, stamp, spans, since,
-                   sweep_id)
-        rates_pass(scratch, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, sweep_id)
-        apply_pass(scratch, h, wall, rate, share, win, wh, ww, thr_axis, thr_diag, moved, first + 1, stamp, spans,
-                   sweep_id, sweep_id + 1)
+        counted in moved[b, first (+ 1)]; ``edges`` applies to the first (``_segments``). (More sweeps per kernel
+        would save launches but Taichi's compile time grows steeply with kernel size.)"""
+        rates_pass(h, wall, win, prev, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, since, edges)
+        apply_pass(h, scratch, wall, rate, share, win, prev, wh, ww, thr_axis, thr_diag, moved, first, stamp, spans,
+                   since, edges, sweep_id)
+        rates_pass(scratch, wall, win, prev, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, sweep_id, 0)
+        apply_pass(scratch, h, wall, rate, share, win, prev, wh, ww, thr_axis, thr_diag, moved, first + 1, stamp,
+                   spans, sweep_id, 0, sweep_id + 1)
 
     @ti.kernel
     def copy_window(src: g.i32, dst: g.i32, win: Windows, wh: ti.i32, ww: ti.i32):

@@ -50,3 +50,36 @@ def test_short_sequences_and_odd_counts_equal_the_plain_scheme(sweeps, monkeypat
             sim.settle(max_sweeps=sweeps)
         results.append(sim.heights())
     assert np.array_equal(*results)
+
+
+@pytest.mark.parametrize("storage", ["ndarray", "fields"])
+@pytest.mark.parametrize("sweeps", [8, 6, 3])
+def test_substeps_opening_on_changes_equal_sweeping_the_whole_window(storage, sweeps, monkeypatch):
+    """A leg's sub-steps after the first open with a sweep of the cells near the changes only (the blade's
+    regions, the parcels' landings, the last sweep's changes and the window's moved sides): diagonal, reversed
+    and short legs (envs whose leg ends early) and legs clipped by the site's border, with piles that spill,
+    give the heights, parcels and leg results of sweeping the whole window (an odd count always does)."""
+    from agpnet_taichi.backends import taichi_backend
+
+    cfg = SimConfig.small_dozer(shape=(72, 100), slip_sweeps_per_substep=sweeps)
+    legs = [([[0.6, 0.6, 0.6], [4.5, 1.8, np.pi], [2.5, 0.15, np.pi / 2]],
+             [[3.6, 2.7, 0.6], [1.0, 1.6, np.pi], [2.5, 1.2, np.pi / 2]]),
+            ([[3.6, 2.7, -2.2], [1.0, 1.6, -0.4], [2.5, 1.2, 0.1]],
+             [[1.2, 0.5, -2.2], [3.0, 0.3, -0.4], [4.9, 1.4, 0.1]])]
+    results = []
+    for opens_on_changes in (True, False):
+        monkeypatch.setattr(taichi_backend, "SUBSTEP_OPENS_ON_CHANGES", opens_on_changes)
+        sim = SoilSim(cfg, num_envs=3, backend="taichi", arch="cpu", storage=storage)
+        sim.deposit_piles([[2.0, 1.5], [3.2, 2.2], [2.5, 0.8], [1.2, 1.6]], np.eye(2) * 0.04,
+                          [0.03, 0.03, 0.02, 0.03])
+        sim.settle(max_sweeps=3000)
+        out = []
+        for start, end in legs:
+            r = sim.drive(start, end)
+            out += [r.duration, r.moved_volume, r.spilled_volume]
+        results.append((sim.heights(), sim._impl.particle_state(), out))
+    (h_new, p_new, r_new), (h_ref, p_ref, r_ref) = results
+    assert np.array_equal(h_new, h_ref)
+    assert all(np.array_equal(p_new[k], p_ref[k]) for k in p_ref)
+    assert all(np.array_equal(a, b) for a, b in zip(r_new, r_ref))
+    assert sum(np.sum(x) for x in r_ref[2::3]) > 0, "the legs must spill, so that parcels land between sweeps"

@@ -26,6 +26,10 @@ first; a dumped load's fly longer and take a few looks, not one per 4 launches."
 SUBSTEP_BLOCK = 32
 """The most sub-steps of a leg one launch sequence runs (one compute graph on ndarrays): K sub-steps take one
 block per set bit of K (37 = 32 + 4 + 1), so a leg costs a few host calls, not one per sub-step."""
+SUBSTEP_OPENS_ON_CHANGES = True
+"""A leg's sub-step after the first opens with a sweep of only the cells that may change: those near the last
+sweep's changes, near the blade's regions and the parcels' landings since, and at the window's moved sides
+(``kernels.slippage._segments``); False sweeps its whole window (the same result, for the tests to compare)."""
 PARTICLE_MAX_TIME = 60.0
 """Simulated seconds after which parcels still moving are deposited where they are."""
 
@@ -79,11 +83,13 @@ class TaichiBackend:
         self._plan: tuple[ti.Ndarray, ti.Ndarray] | None = None
         """A leg's plan on the device (``_upload``)."""
         self._blade_now, self._window_now = ti.ndarray(ti.f32, (b, 8)), ti.ndarray(ti.i32, (b, 4))
-        self._region_now = ti.ndarray(ti.i32, (b, 4))
-        """The sub-step's blade rows, windows and blade regions, written on the device by ``blade.push``."""
+        self._window_last, self._region_now = ti.ndarray(ti.i32, (b, 4)), ti.ndarray(ti.i32, (b, 4))
+        self._region_last = ti.ndarray(ti.i32, (b, 4))
+        """The sub-step's blade rows, windows and blade regions (and the last sub-step's), written on the device
+        by ``blade.push``."""
         self.full_window = np.tile(np.array([0, nrow, 0, ncol], np.int32), (b, 1))
         for arr in (self.h, self.scratch, self.target, self.before, self.aux, self.rate, self.share, self.parts,
-                    self.quanta, self.state, self.cursor):
+                    self.quanta, self.state, self.cursor, self._region_now):
             arr.fill(0)
         self.wall.from_numpy(np.zeros((b, nrow, ncol), np.uint8))  # fill() would warn of an i32 -> u8 cast
         self.thresholds = config.repose_thresholds()
@@ -99,7 +105,7 @@ class TaichiBackend:
         return {
             "h": self.h, "scratch": self.scratch, "target": self.target, "wall": self.wall, "rate": self.rate,
             "share": self.share, "counts": self._counts, "stamp": self._stamp, "spans": self._spans,
-            "blade": self._blade_now, "region": self._region_now, "floor": self._per_env_i["floor"],
+            "blade": self._blade_now, "region": self._region_now, "old_region": self._region_last, "edges_on": 1, "edges_off": 0, "floor": self._per_env_i["floor"],
             "line_cells": self._line_cells, "hull_x": self._hull_x, "hull_y": self._hull_y, "parts": self.parts,
             "quanta": self.quanta, "state": self.state, "cursor": self.cursor, "dt": self._per_env_f["dt"],
             "elapsed": self._per_env_f["elapsed"], "spilled": self._totals["spilled"],
@@ -219,37 +225,46 @@ class TaichiBackend:
             self._sequences[key] = runtime.Launches(steps(), graph=self.storage == "ndarray")
         return self._sequences[key]
 
-    def _sweep_steps(self, n: int) -> list:
-        """n Jacobi sweeps in the window named "window": in pairs (one kernel each) and a last single sweep."""
-        grids = ("h", "scratch", "wall", "rate", "share", "window", "wh", "ww", "thr_axis", "thr_diag", "counts")
-        steps = [(self.k.slip_pair, (*grids, f"slot{p}", "stamp", "spans", f"since{p}", f"sweep{p}"))
+    def _sweep_steps(self, n: int, suffix: str = "", edges: str = "edges_off") -> list:
+        """n Jacobi sweeps in the window named "window": in pairs (one kernel each) and a last single sweep, their
+        numbers named with ``suffix`` (``_sweep_values``); the first sweep's ``edges`` (``kernels.slippage.
+        _segments``: the sides of the window that moved from the one named "prev") is the value named ``edges``."""
+        grids = ("h", "scratch", "wall", "rate", "share", "window", "prev", "wh", "ww", "thr_axis", "thr_diag",
+                 "counts")
+        steps = [(self.k.slip_pair, (*grids, f"slot{p}", "stamp", "spans", f"since{p}{suffix}",
+                                     edges if p == 0 else "edges_off", f"sweep{p}{suffix}"))
                  for p in range(n // 2)]
         if n % 2:
-            steps += [(self.k.slip_rates, ("h", "wall", "window", "wh", "ww", "thr_axis", "thr_diag", "rate",
-                                           "share", "stamp", "spans", "since_last")),
-                      (self.k.slip_apply, (*grids, "slot_last", "stamp", "spans", "since_last", "sweep_last")),
+            since, opens = f"since_last{suffix}", edges if n == 1 else "edges_off"
+            steps += [(self.k.slip_rates, ("h", "wall", "window", "prev", "wh", "ww", "thr_axis", "thr_diag", "rate",
+                                           "share", "stamp", "spans", since, opens)),
+                      (self.k.slip_apply, (*grids, "slot_last", "stamp", "spans", since, opens,
+                                           f"sweep_last{suffix}")),
                       (self.k.copy_window, ("scratch", "h", "window", "wh", "ww"))]
         return steps
 
-    def _sweep_values(self, n: int, fresh: bool) -> dict:
-        """The sweep numbers of the next n sweeps (``_sweep_steps``'s arguments): sweep k's transfers are counted
-        in counts[:, k % SETTLE_CHUNK]. Only rows with a change nearby in the previous sweep are visited
-        (``kernels.slippage``); ``fresh`` (the heights, mask or window changed since the last sweep) visits the
-        whole window first. Sequences that start fresh may run again with the same numbers (a leg's sub-steps
-        do): a sweep reads only ``spans[since & 1]``, which the sweep numbered ``since`` cleared and wrote whole,
-        so an older stamp of that number adds no column. The sweep numbers start again (and the stamps are
-        cleared) long before they could overflow."""
-        if self._sweep_id > 2**30:
+    def _reserve(self, sweeps: int) -> None:
+        """Start the sweep numbers again (and clear the stamps) when the next ``sweeps`` would pass 2**30: long
+        before they could overflow, and only before a sequence that starts fresh (a settle or a leg), since a
+        sweep that is not fresh reads the stamps of the one before it."""
+        if self._sweep_id + sweeps > 2**30:
             self._stamp.fill(slippage.ALL_AWAKE)
-            self._sweep_id, fresh = 0, True
+            self._sweep_id = 0
+
+    def _sweep_values(self, n: int, fresh: bool, suffix: str = "") -> dict:
+        """The numbers of the next n sweeps (``_sweep_steps``'s arguments, named with ``suffix``): sweep k's
+        transfers are counted in counts[:, k % SETTLE_CHUNK]. Numbers only grow, and a sweep visits only the
+        cells near the changes of the sweep numbered one less (``kernels.slippage``); ``fresh`` (the heights, mask
+        or window changed in ways no stamp records) visits the whole window first."""
         s = self._sweep_id
         values = {}
         for p in range(n // 2):
-            values.update({f"slot{p}": 2 * p % SETTLE_CHUNK, f"since{p}": self._since(fresh and p == 0, s + 2 * p),
-                           f"sweep{p}": s + 2 * p})
+            values.update({f"slot{p}": 2 * p % SETTLE_CHUNK,
+                           f"since{p}{suffix}": self._since(fresh and p == 0, s + 2 * p), f"sweep{p}{suffix}": s + 2 * p})
         if n % 2:
-            values.update({"slot_last": (n - 1) % SETTLE_CHUNK, "since_last": self._since(fresh and n == 1, s + n - 1),
-                           "sweep_last": s + n - 1})
+            values.update({"slot_last": (n - 1) % SETTLE_CHUNK,
+                           f"since_last{suffix}": self._since(fresh and n == 1, s + n - 1),
+                           f"sweep_last{suffix}": s + n - 1})
         self._sweep_id += n
         return values
 
@@ -263,11 +278,12 @@ class TaichiBackend:
         wh, ww = _extent(window)
         self._settle_window.from_numpy(np.ascontiguousarray(window, np.int32))
         done = 0
+        self._reserve(max_sweeps)
         while done < max_sweeps:
             chunk = min(SETTLE_CHUNK, max_sweeps - done)
             self._counts.fill(0)
             sweeps = self._launches(("sweeps", chunk), lambda: self._sweep_steps(chunk))
-            sweeps.run({**self._args, "window": self._settle_window, "wh": wh, "ww": ww,
+            sweeps.run({**self._args, "window": self._settle_window, "prev": self._settle_window, "wh": wh, "ww": ww,
                         **self._sweep_values(chunk, fresh=done == 0)})
             moved = self._counts.to_numpy()[:, :chunk].any(axis=0)
             if not moved.all():
@@ -291,17 +307,18 @@ class TaichiBackend:
         self._per_env_f["dt"].fill(PARTICLE_CHECK_STEPS * c.particle_dt)
         budget, done = math.ceil(PARTICLE_MAX_TIME / (PARTICLE_CHECK_STEPS * c.particle_dt)), 0
         names = ("h", "wall", "parts", "quanta", "state", "dt", "particle_dt", "dx", "q", "gravity", "friction",
-                 "everything", "moving")
+                 "everything", "moving", "stamp", "spans", "mark")
         per_look, most = PARTICLE_LAUNCHES_PER_LOOK
         while done < budget:
             m = min(per_look, budget - done)
             per_look = min(2 * per_look, most)
-            self._launches(("particles", m), lambda: [(self.k.steps, names)] * m).run({**self._args,
-                                                                                        "everything": 0})
+            self._launches(("particles", m), lambda: [(self.k.steps, names)] * m).run({**self._args, "everything": 0,
+                                                                                        "mark": self._sweep_id - 1})
             done += m
             if not self._per_env_i["moving"].to_numpy().any():
                 return
-        self._launches(("particles", 1), lambda: [(self.k.steps, names)]).run({**self._args, "everything": 1})
+        self._launches(("particles", 1), lambda: [(self.k.steps, names)]).run({**self._args, "everything": 1,
+                                                                                "mark": self._sweep_id - 1})
 
     # ---- the blade ---------------------------------------------------------------------------------------
     def _upload(self, plan: LegPlan) -> tuple[ti.Ndarray, ti.Ndarray]:
@@ -329,30 +346,48 @@ class TaichiBackend:
         elapsed.fill(0)
         self.k.copy_window(self.h, self.before, plan.leg_window, *_extent(plan.leg_window))
         tables, windows = self._upload(plan)
-        n = c.slip_sweeps_per_substep
+        n, count = c.slip_sweeps_per_substep, plan.substeps.shape[0]
+        self._reserve(n * count)
         leg = {**self._args, "tables": tables, "windows": windows, "window": self._window_now,
-               "wh": plan.extent[0], "ww": plan.extent[1], **self._sweep_values(n, fresh=True)}
+               "prev": self._window_last, "wh": plan.extent[0], "ww": plan.extent[1]}
         first = 0
-        for size in substep_blocks(plan.substeps.shape[0]):
-            block = self._launches(("substeps", n, size), lambda: self._substep_steps(n, size))
-            block.run({**leg, **{f"k{j}": first + j for j in range(size)}})
+        for size in substep_blocks(count):
+            closes = first + size == count
+            block = self._launches(("substeps", n, size, closes), lambda: self._substep_steps(n, size, closes))
+            values = dict(leg)
+            for j in range(size):
+                # Sub-step k's first sweep visits the cells near the last sweep's changes and near those the
+                # blade and the parcels made since, recorded as changes of that sweep ("mark"), and the window's
+                # moved sides; the leg's first sub-step sweeps its whole window.
+                values[f"mark{j}"] = self._sweep_id - 1
+                values.update(self._sweep_values(n, fresh=first + j == 0 or not SUBSTEP_OPENS_ON_CHANGES,
+                                                 suffix=f"@{j}"))
+                values[f"k{j}"] = first + j
+            values[f"mark{size}"] = self._sweep_id - 1
+            block.run(values)
             first += size
         self.particles_to_rest()
         self.settle(c.settle_sweeps_after_leg, plan.leg_window)
         self.k.abs_change(self.h, self.before, plan.leg_window, *_extent(plan.leg_window), changed)
         return elapsed.to_numpy().astype(np.float64), changed.to_numpy() // 2, spilled.to_numpy()
 
-    def _substep_steps(self, n: int, size: int) -> list:
+    def _substep_steps(self, n: int, size: int, closes: bool) -> list:
         """``size`` sub-steps, the j-th of them sub-step number "kj" of the leg: each the blade's push (cut, carry,
-        walls), n slippage sweeps in its window, then the load's spill and the parcels' flight."""
-        push = ("h", "target", "wall", "tables", "windows", "k", "blade", "window", "region", "wh", "dx",
-                "half_width", "load_half_width", "load_length", "max_cut_q", "thr_axis", "thr_diag", "floor",
-                "line_cells", "hull_x", "hull_y")
+        walls), n slippage sweeps in its window, then the load's spill and the parcels' flight; the blade's last
+        marks cleared if the block ``closes`` the leg."""
+        push = ("h", "target", "wall", "tables", "windows", "k", "blade", "window", "prev", "region", "old_region",
+                "wh", "dx", "half_width", "load_half_width", "load_length", "max_cut_q", "thr_axis", "thr_diag",
+                "floor", "line_cells", "hull_x", "hull_y", "stamp", "spans", "mark_before")
         spill = ("h", "target", "wall", "blade", "region", "wh", "dx", "q", "half_width", "load_half_width",
                  "load_length", "blade_q", "thr_axis", "cell_volume", "capacity", "empty_speed", "loaded_speed",
                  "spill_speed", "particle_dt", "gravity", "friction", "parts", "quanta", "state", "cursor", "floor",
-                 "dt", "elapsed", "spilled", "moving")
-        sweeps = self._sweep_steps(n)
-        return [step for j in range(size) for step in
-                [(self.k.push, tuple(f"k{j}" if name == "k" else name for name in push)), *sweeps,
-                 (self.k.spill, spill)]]
+                 "dt", "elapsed", "spilled", "moving", "stamp", "spans", "mark_after")
+
+        def of(j: int, names: tuple) -> tuple:  # sub-step j's index, and the marks before and after its sweeps
+            own = {"k": f"k{j}", "mark_before": f"mark{j}", "mark_after": f"mark{j + 1}"}
+            return tuple(own.get(name, name) for name in names)
+
+        steps = [step for j in range(size) for step in
+                 [(self.k.push, of(j, push)), *self._sweep_steps(n, suffix=f"@{j}", edges="edges_on"),
+                  (self.k.spill, of(j, spill))]]
+        return steps + [(self.k.unmark, ("wall", "region", "wh"))] * closes
