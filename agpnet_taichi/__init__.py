@@ -1,7 +1,6 @@
 """agpnet-taichi: a Taichi soil simulator and learning toolkit for autonomous dozer grading (after AGPNet)."""
 
-from .config import BladeSpec, MachineSpec, SimConfig
-from .sim import BACKENDS, LegResult, SoilSim
+from .sim import BACKENDS, BladeSpec, LegResult, MachineSpec, SimConfig, SoilSim
 
 __version__ = "0.1.0"
 

@@ -1,7 +1,7 @@
 """Taichi kernels of the soil simulator, batched over B environments in one launch.
 
 This package knows nothing of the layers above it. State lives in arrays owned by the caller
-(``agpnet_taichi.backends.taichi_backend``); every kernel works on integer height quanta. ``kernel_set``
+(``agpnet_taichi.sim.backends.taichi_backend``); every kernel works on integer height quanta. ``kernel_set``
 gives the kernels for a storage of the (B, H, W) state arrays: "ndarray" or "fields" (see ``types.GRIDS``).
 """
 

@@ -1,7 +1,7 @@
 """The observation kernel: the ego-centric view of dH = H - H_des, rotated into each dozer's frame and
 down-sampled by 2^N, for B environments in one launch.
 
-The geometry is defined once, in ``agpnet_taichi.observation`` (see its docstring); this kernel only walks the
+The geometry is defined once, in ``agpnet_taichi.sim.observation`` (see its docstring); this kernel only walks the
 per-env sampling frame that ``sampling_frame`` computes there: int64 fixed point (``frac`` fractional bits) of
 the centre of view sample (0, 0) and of the steps of one row down and one column right, in site cells. Sample
 (a, b) reads cell (floor(y), floor(x)) of O + a D + b E, or is outside the site. One thread per output pixel

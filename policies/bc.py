@@ -180,7 +180,7 @@ def train_bc(dataset, config: BCConfig | None = None, net: PolicyNet | None = No
     ``train_episodes`` and ``holdout_episodes`` (indices into the episode table), ``chance`` (1 / P) and
     ``epochs``, one dict per epoch with ``train_loss`` and, with held-out episodes, ``holdout_loss`` and the
     agreement of the argmax actions with the expert's (``action_agreement``)."""
-    from agpnet_taichi.dataset import Dataset, load_dataset
+    from agpnet_taichi.env.dataset import Dataset, load_dataset
 
     config = BCConfig() if config is None else config
     if not isinstance(config, BCConfig):
@@ -188,7 +188,7 @@ def train_bc(dataset, config: BCConfig | None = None, net: PolicyNet | None = No
     if isinstance(dataset, (str, os.PathLike)):
         dataset = load_dataset(dataset)
     if not isinstance(dataset, Dataset):
-        raise ValueError(f"dataset must be a Dataset (agpnet_taichi.dataset.load_dataset) or the path of one, got "
+        raise ValueError(f"dataset must be a Dataset (agpnet_taichi.env.dataset.load_dataset) or the path of one, got "
                          f"{type(dataset).__name__}")
     env_config = dataset.env_config()
     obs_cfg = env_config.observation

@@ -30,10 +30,10 @@ import torch
 from torch import nn
 
 from ..env import EnvConfig, GradingVectorEnv
+from ..env.scenarios import scenario_names
 from ..kernels import STORAGES
 from ..progress import ProgressBar
-from ..scenarios import scenario_names
-from ..sim import ARCHS, BACKENDS
+from ..sim.soil_sim import ARCHS, BACKENDS
 from .networks import log_prob_entropy  # one masked categorical for the rollout, the update and the nets
 
 
@@ -102,7 +102,7 @@ class PPOConfig:
     storage: str = "ndarray"
     """The Taichi backend's height storage, one of ``kernels.STORAGES`` (``fields`` is faster on long runs)."""
     arch: str = "auto"
-    """The Taichi backend's architecture, one of ``sim.ARCHS``."""
+    """The Taichi backend's architecture, one of ``soil_sim.ARCHS``."""
 
     def __post_init__(self) -> None:
         for name, low, high in (("num_envs", 1, 4096), ("num_steps", 1, None), ("total_steps", 1, None),

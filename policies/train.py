@@ -33,11 +33,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from agpnet_taichi.env.scenarios import SCENARIOS
+from agpnet_taichi.env.uncertainty import NoiseConfig
 from agpnet_taichi.kernels import STORAGES
 from agpnet_taichi.progress import ProgressBar
-from agpnet_taichi.scenarios import SCENARIOS
-from agpnet_taichi.sim import ARCHS, BACKENDS
-from agpnet_taichi.uncertainty import NoiseConfig
+from agpnet_taichi.sim.soil_sim import ARCHS, BACKENDS
 
 from .curl import MAX_PAD, SCOPES
 from .networks import NORMS, VARIANTS, check_lambda_sigma
@@ -327,9 +327,9 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
         for path in config.datasets:
             if not Path(path).is_file():
                 raise ValueError(f"dataset {path}: no such file")
-        from agpnet_taichi.dataset import concat_datasets, load_dataset
+        from agpnet_taichi.env.dataset import concat_datasets, load_dataset
 
-        from agpnet_taichi.dataset import dataset_noise
+        from agpnet_taichi.env.dataset import dataset_noise
 
         loaded = [load_dataset(path) for path in config.datasets]
         noises = tuple(dataset_noise(d) for d in loaded)

@@ -37,7 +37,7 @@ class _Shard:
     def __init__(self, ppo_config, env_config, first: int, n: int, policy_args: dict, value_args: dict, noise):
         use_task_cpus()
         from agpnet_taichi.env import GradingVectorEnv
-        from agpnet_taichi.scenarios import scenario_names
+        from agpnet_taichi.env.scenarios import scenario_names
 
         names = scenario_names(ppo_config.scenario)
         turned = names[first % len(names):] + names[:first % len(names)]  # local env j plays global env first + j's

@@ -14,8 +14,8 @@ import argparse
 
 import numpy as np
 
+from agpnet_taichi.env.scenarios import SCENARIOS
 from agpnet_taichi.experiments.rollout import run_episodes
-from agpnet_taichi.scenarios import SCENARIOS
 
 
 def cycling(actions: list[np.ndarray], window: int, distinct: int) -> bool:

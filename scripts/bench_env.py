@@ -41,7 +41,7 @@ def working_actions(core) -> np.ndarray:
     """Per env: p 2 m ahead, s back at the episode's starting x, 0.5 m to the side towards the site's middle line,
     so that the machine zig-zags across the piles and stays in the site (no action fails, and the view's pixel
     rounding does not accumulate)."""
-    from agpnet_taichi.observation import world_to_pixel
+    from agpnet_taichi.sim.observation import world_to_pixel
 
     pose = core.believed_pose()
     f = np.column_stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])])
@@ -65,7 +65,7 @@ def measure(spec: dict) -> dict:
     import agpnet_taichi
     from agpnet_taichi import SimConfig
     from agpnet_taichi.env import EnvConfig, GradingVectorEnv
-    from agpnet_taichi.observation import ObservationConfig
+    from agpnet_taichi.sim.observation import ObservationConfig
 
     config = EnvConfig()
     if spec["paper"]:

@@ -39,12 +39,12 @@ from collections import defaultdict
 import numpy as np
 
 from agpnet_taichi import SimConfig, __version__
-from agpnet_taichi import env as env_mod
+from agpnet_taichi.env import grading as env_mod
 from agpnet_taichi.env import EnvConfig, GradingEnv
-from agpnet_taichi.observation import ObservationConfig
+from agpnet_taichi.env.scenarios import SCENARIOS, ScenarioConfig
 from agpnet_taichi.policies import SnPPolicy
 from agpnet_taichi.policies import snp as snp_mod
-from agpnet_taichi.scenarios import SCENARIOS, ScenarioConfig
+from agpnet_taichi.sim.observation import ObservationConfig
 
 SCALES = ("small", "paper")
 BACKENDS = ("light", "taichi")

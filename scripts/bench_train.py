@@ -39,8 +39,8 @@ import agpnet_taichi.policies.ppo as ppo_mod  # noqa: E402
 import agpnet_taichi.policies.train as train_mod  # noqa: E402
 from agpnet_taichi import SimConfig  # noqa: E402
 from agpnet_taichi.env import EnvConfig  # noqa: E402
-from agpnet_taichi.observation import ObservationConfig  # noqa: E402
-from agpnet_taichi.scenarios import ScenarioConfig  # noqa: E402
+from agpnet_taichi.sim.observation import ObservationConfig  # noqa: E402
+from agpnet_taichi.env.scenarios import ScenarioConfig  # noqa: E402
 from agpnet_taichi.policies.train import ALGOS, TrainConfig, is_rl, train  # noqa: E402
 
 
@@ -118,7 +118,7 @@ def env_config_for(scale: str) -> EnvConfig:
 
 
 def build_dataset(folder: Path, config: EnvConfig, episodes: int, actions: int) -> Path:
-    from agpnet_taichi.dataset import write_dataset
+    from agpnet_taichi.env.dataset import write_dataset
     from agpnet_taichi.experiments.rollout import run_episodes
 
     cfg = dataclasses.replace(config, max_actions=actions)

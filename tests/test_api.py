@@ -7,8 +7,8 @@ import pytest
 from agpnet_taichi.kernels import runtime
 
 from agpnet_taichi import BladeSpec, MachineSpec, SimConfig, SoilSim
-from agpnet_taichi.backends.light import PILE_AHEAD, pile_sigma
-from agpnet_taichi.piles import REACH_SIGMAS
+from agpnet_taichi.sim.backends.light import PILE_AHEAD, pile_sigma
+from agpnet_taichi.sim.piles import REACH_SIGMAS
 
 from .conftest import small_config
 

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from agpnet_taichi.cli import main
-from agpnet_taichi.dataset import load_dataset, write_dataset
+from agpnet_taichi.env.dataset import load_dataset, write_dataset
 from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.policies import make_policy
 from agpnet_taichi.policies.bc import BCConfig, action_agreement, bc_loss, split_episodes, train_bc

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from agpnet_taichi.cli import main
-from agpnet_taichi.config import SimConfig
 from agpnet_taichi.experiments.demo import run_backend
+from agpnet_taichi.sim.config import SimConfig
 
 PNG, GIF = b"\x89PNG\r\n\x1a\n", (b"GIF87a", b"GIF89a")
 FIGURES = ("snp_init_ep0_trajectory.png", "snp_init_ep0_snapshots.png", "snp_init_ep0.gif")

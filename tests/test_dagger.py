@@ -7,7 +7,7 @@ import torch
 
 from agpnet_taichi.cli import main
 from agpnet_taichi.experiments.collect import relabel
-from agpnet_taichi.dataset import concat_datasets, load_dataset, write_dataset
+from agpnet_taichi.env.dataset import concat_datasets, load_dataset, write_dataset
 from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.policies import SnPPolicy
 from agpnet_taichi.policies.checkpoint import load_checkpoint

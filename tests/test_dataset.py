@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agpnet_taichi import dataset as ds_mod
+from agpnet_taichi.env import dataset as ds_mod
 from agpnet_taichi.experiments.collect import collect_dataset
-from agpnet_taichi.dataset import ARRAYS, load_dataset, write_dataset
+from agpnet_taichi.env.dataset import ARRAYS, load_dataset, write_dataset
 from agpnet_taichi.io import config_dict
 from agpnet_taichi.env import EnvConfig
-from agpnet_taichi.observation import ObservationConfig
-from agpnet_taichi.episode import Episode
+from agpnet_taichi.sim.observation import ObservationConfig
+from agpnet_taichi.env.episode import Episode
 from agpnet_taichi.experiments.rollout import run_episodes
 
 

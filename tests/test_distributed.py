@@ -9,7 +9,7 @@ import pytest
 
 from agpnet_taichi.experiments import reproduce
 from agpnet_taichi.cli import main
-from agpnet_taichi.dataset import write_dataset
+from agpnet_taichi.env.dataset import write_dataset
 from agpnet_taichi.experiments.distributed import Cluster
 from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.experiments.evaluate import evaluate, write_json

@@ -7,8 +7,8 @@ from gymnasium.utils.env_checker import check_env
 
 import agpnet_taichi  # noqa: F401  (registers agpnet/Grading-v0)
 from agpnet_taichi.env import EnvConfig, GradingEnv
-from agpnet_taichi.observation import ObservationConfig
-from agpnet_taichi.scenarios import SCENARIOS
+from agpnet_taichi.env.scenarios import SCENARIOS
+from agpnet_taichi.sim.observation import ObservationConfig
 
 
 def small_env(scenario="random", **kw) -> GradingEnv:

@@ -18,7 +18,7 @@ from agpnet_taichi.env import EnvConfig, GradingEnv, GradingVectorEnv
 from agpnet_taichi.experiments.evaluate import (METRICS, Evaluation, evaluate, paired, paired_markdown, read_json,
                                                 sign_test, to_markdown, write_csv, write_json)
 from agpnet_taichi.policies import make_policy
-from agpnet_taichi.episode import Episode
+from agpnet_taichi.env.episode import Episode
 from agpnet_taichi.experiments.rollout import run_episodes
 
 CFG = EnvConfig(max_actions=2)
@@ -448,7 +448,7 @@ def test_cli_render_under_noise(tmp_path, capsys, fake_figures):
 
 
 def test_cli_collect(tmp_path, capsys):
-    from agpnet_taichi import dataset
+    from agpnet_taichi.env import dataset
 
     out = tmp_path / "snp.npz"
     assert main(["collect", "--policy", "snp", "--scenario", "init", "--episodes", "2", "--out", str(out),

@@ -8,9 +8,9 @@ import pytest
 
 from agpnet_taichi.cli import main
 from agpnet_taichi.env import EnvConfig
+from agpnet_taichi.env.scenarios import apply_scenario, make_scenario
 from agpnet_taichi.experiments.fidelity import compare_traces, rankings, replay_actions
 from agpnet_taichi.experiments.rollout import run_episodes
-from agpnet_taichi.scenarios import apply_scenario, make_scenario
 from agpnet_taichi.sim import SoilSim
 
 CONFIG = dataclasses.replace(EnvConfig(), max_actions=2)

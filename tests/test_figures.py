@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from agpnet_taichi.config import SimConfig
+from agpnet_taichi.sim.config import SimConfig
 from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.experiments.figures import (LEGS_PER_ACTION, episode_animation, snapshot_figure, stage_ranges,
                                    trajectory_figure, write_episode_figures)
-from agpnet_taichi.observation import ObservationConfig
-from agpnet_taichi.episode import Episode
-from agpnet_taichi.scenarios import ScenarioConfig
+from agpnet_taichi.sim.observation import ObservationConfig
+from agpnet_taichi.env.episode import Episode
+from agpnet_taichi.env.scenarios import ScenarioConfig
 
 PNG = b"\x89PNG\r\n\x1a\n"
 DPI = 30

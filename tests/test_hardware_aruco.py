@@ -18,7 +18,7 @@ import pytest
 
 from agpnet_taichi.hardware.aruco import (CalibrationError, CameraPose, FixedMarker, MarkerLayout, MarkerNotFound,
                                           calibrate, camera_matrix, locate_dozer, marker_corners, marker_image)
-from agpnet_taichi.perception import Intrinsics
+from agpnet_taichi.hardware.perception import Intrinsics
 
 SIZE = (1280, 960)  # (width, height) pixels
 INTRINSICS = Intrinsics(fx=800.0, fy=800.0, cx=639.5, cy=479.5)  # ~77 x 62 degrees

@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agpnet_taichi.config import SimConfig
 from agpnet_taichi.hardware.aruco import CameraPose
 from agpnet_taichi.hardware.depth import DepthFrameError, fill_holes, project_depth, rasterize, temporal_median
-from agpnet_taichi.perception import Intrinsics, sandbox_height_map
+from agpnet_taichi.hardware.perception import Intrinsics, sandbox_height_map
+from agpnet_taichi.sim.config import SimConfig
 
 KINECT = Intrinsics.kinect_v2()
 IMAGE = (424, 512)

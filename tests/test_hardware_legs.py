@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from agpnet_taichi.env import EnvConfig, GradingEnv
+from agpnet_taichi.env.planner import plan_action
 from agpnet_taichi.hardware.driver import (
     EStopLatched,
     HardwareError,
@@ -27,7 +28,6 @@ from agpnet_taichi.hardware.sim_dozer import (
     site_sandbox,
     step_dumps,
 )
-from agpnet_taichi.planner import plan_action
 from agpnet_taichi.sim import SoilSim
 from policies import SnPPolicy
 

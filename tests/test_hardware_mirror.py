@@ -13,8 +13,8 @@ from agpnet_taichi.hardware.legs import LegController, Tolerances
 from agpnet_taichi.hardware.mirror import run_episode
 from agpnet_taichi.hardware.session import SessionRecorder, load_session
 from agpnet_taichi.hardware.sim_dozer import SimDozer
-from agpnet_taichi.observation import ObservationConfig
-from agpnet_taichi.scenarios import ScenarioConfig
+from agpnet_taichi.sim.observation import ObservationConfig
+from agpnet_taichi.env.scenarios import ScenarioConfig
 from agpnet_taichi.sim import SoilSim
 
 

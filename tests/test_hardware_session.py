@@ -18,8 +18,8 @@ from agpnet_taichi.hardware.session import (
     load_session,
     save_session,
 )
-from agpnet_taichi.observation import ObservationConfig
-from agpnet_taichi.scenarios import ScenarioConfig
+from agpnet_taichi.sim.observation import ObservationConfig
+from agpnet_taichi.env.scenarios import ScenarioConfig
 
 PNG = b"\x89PNG\r\n\x1a\n"
 STEPS = 3

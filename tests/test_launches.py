@@ -7,10 +7,10 @@ import pytest
 import taichi as ti
 
 from agpnet_taichi import SimConfig, SoilSim
-from agpnet_taichi.backends.taichi_backend import TaichiBackend, substep_blocks
 from agpnet_taichi.env import EnvConfig, GradingVectorEnv
 from agpnet_taichi.kernels.runtime import Launches, count_launches, init
-from agpnet_taichi.observation import world_to_pixel
+from agpnet_taichi.sim.backends.taichi_backend import TaichiBackend, substep_blocks
+from agpnet_taichi.sim.observation import world_to_pixel
 
 CONFIG = EnvConfig(max_actions=50)
 

@@ -10,10 +10,10 @@ RANK = {"kernels": 0, "sim": 1, "env": 2, "hardware": 3, "policies": 3, "experim
 """A module may import its own layer and those ranked lower; hardware and policies rank alike and do not import
 each other."""
 LAYERS = {
-    "sim": ("config", "piles", "legs", "backends", "sim", "observation"),  # the view both backends sample
-    "env": ("scenarios", "planner", "reward", "env", "uncertainty", "episode", "dataset"),
+    "sim": ("sim",),
+    "env": ("env",),
     "experiments": ("experiments",),
-    "hardware": ("hardware", "perception"),
+    "hardware": ("hardware",),
     "cli": ("cli",),
     "shared": ("io", "progress", "ray_cluster", "__version__"),
 }

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from agpnet_taichi import SimConfig, SoilSim
-from agpnet_taichi.backends.light import PILE_AHEAD, forward_speed, pile_sigma
 from agpnet_taichi.env import EnvConfig, GradingEnv, GradingVectorEnv
-from agpnet_taichi.piles import REACH_SIGMAS, WEIGHT_SCALE
 from agpnet_taichi.policies import SnPPolicy
+from agpnet_taichi.sim.backends.light import PILE_AHEAD, forward_speed, pile_sigma
+from agpnet_taichi.sim.piles import REACH_SIGMAS, WEIGHT_SCALE
 
 CFG = SimConfig.small_dozer(shape=(128, 192))
 """The default env's site: 6.4 m x 9.6 m of 5 cm cells, the full-size blade (2.44 m)."""

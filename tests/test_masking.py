@@ -18,11 +18,11 @@ from torch import nn
 
 from agpnet_taichi import SimConfig
 from agpnet_taichi.env import EnvConfig
-from agpnet_taichi.observation import ObservationConfig
+from agpnet_taichi.env.scenarios import ScenarioConfig
 from agpnet_taichi.policies import ppo
 from agpnet_taichi.policies.bc import bc_loss
 from agpnet_taichi.policies.networks import PolicyNet, ValueNet, entropy, log_prob
-from agpnet_taichi.scenarios import ScenarioConfig
+from agpnet_taichi.sim.observation import ObservationConfig
 
 SMALL = EnvConfig(sim=SimConfig.small_dozer(shape=(64, 96)),
                   scenario=ScenarioConfig(rows=1, dump_rows=0, edge_graded_fraction=0.9),
@@ -304,7 +304,7 @@ def test_bc_loss_and_its_gradient_ignore_the_logits_of_masked_pixels():
 
 
 def _snp_dataset(path):
-    from agpnet_taichi.dataset import write_dataset
+    from agpnet_taichi.env.dataset import write_dataset
     from agpnet_taichi.experiments.rollout import run_episodes
 
     cfg = EnvConfig(max_actions=3)

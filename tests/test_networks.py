@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from agpnet_taichi.env import EnvConfig
-from agpnet_taichi.observation import ObservationConfig, world_to_pixel
 from agpnet_taichi.policies.networks import (MASKED_LOGIT, VARIANTS, GaussianPrior, PolicyNet, ValueNet, dozer_pixels,
                                              entropy, log_prob, mask_outside, mode, parameter_count, sample)
+from agpnet_taichi.sim.observation import ObservationConfig, world_to_pixel
 
 CFG = EnvConfig()
 OBS = CFG.observation.shape  # (2, 24, 24)
@@ -160,7 +160,7 @@ def test_outside_mask_gives_pixels_at_least_half_outside_probability_zero():
 def test_outside_mask_takes_out_every_pixel_whose_centre_the_env_fails():
     # 400 random poses on the default site (any yaw, the view often over the edge): the env fails an action whose
     # pixel centre lies outside (env.GradingCore.step); every such pixel is masked, and few possible ones are
-    from agpnet_taichi.observation import observe_numpy, pixel_centres
+    from agpnet_taichi.sim.observation import observe_numpy, pixel_centres
 
     o, sim = CFG.observation, CFG.sim
     (rows, cols), (width, height) = sim.shape, sim.extent

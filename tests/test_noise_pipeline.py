@@ -12,13 +12,13 @@ import pytest
 from agpnet_taichi.experiments import reproduce
 from agpnet_taichi.cli import main
 from agpnet_taichi.experiments.collect import collect_dataset
-from agpnet_taichi.dataset import dataset_noise, load_dataset
+from agpnet_taichi.env.dataset import dataset_noise, load_dataset
 from agpnet_taichi.env import EnvConfig, GradingEnv, GradingVectorEnv
 from agpnet_taichi.experiments.evaluate import Evaluation, evaluate, paired, read_json, to_markdown
 from agpnet_taichi.policies.checkpoint import load_checkpoint
 from agpnet_taichi.experiments.rollout import run_episodes
-from agpnet_taichi.uncertainty import (NO_NOISE, HeightNoise, NoiseConfig, PoseNoise, VectorHeightNoise,
-                                       VectorPoseNoise)
+from agpnet_taichi.env.uncertainty import (NO_NOISE, HeightNoise, NoiseConfig, PoseNoise, VectorHeightNoise,
+                                           VectorPoseNoise)
 
 MAX_ACTIONS = 4
 CFG = EnvConfig(max_actions=MAX_ACTIONS)

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from agpnet_taichi import SimConfig, SoilSim
-from agpnet_taichi.observation import (FRAC_BITS, ObservationConfig, pixel_centres, sampling_frame, view_to_world,
-                                       world_to_pixel)
+from agpnet_taichi.sim.observation import (FRAC_BITS, ObservationConfig, pixel_centres, sampling_frame, view_to_world,
+                                           world_to_pixel)
 
 SITE = SimConfig(shape=(300, 300), cell_size=0.05)
 """15 m x 15 m at 5 cm cells: room for the default 128 x 128 view (6.4 m) anywhere near the middle."""
@@ -54,7 +54,7 @@ def test_taichi_matches_numpy(rng, obs):
 def test_aligned_views_sum_exactly_as_sampled(rng, obs):
     """The integral-image path (views along the site's axes) gives the per-sample path's integers exactly, with
     much of the view outside the site, on cell borders and at the four headings."""
-    from agpnet_taichi.observation import _aligned_block_sums, _sampled_block_sums
+    from agpnet_taichi.sim.observation import _aligned_block_sums, _sampled_block_sums
 
     site = SimConfig(shape=(60, 90), cell_size=0.05)
     poses = np.array([[x, y, yaw] for yaw in (0.0, math.pi / 2, math.pi, -math.pi / 2)

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from agpnet_taichi.perception import (
+from agpnet_taichi.hardware.perception import (
     HeightMap,
     Intrinsics,
     Plane,

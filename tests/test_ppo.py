@@ -17,11 +17,11 @@ from torch import nn
 
 from agpnet_taichi import SimConfig
 from agpnet_taichi.env import EnvConfig, GradingVectorEnv
-from agpnet_taichi.observation import ObservationConfig
+from agpnet_taichi.sim.observation import ObservationConfig
 from agpnet_taichi.policies.ppo import (NetPolicy, PPOConfig, gae, log_prob_entropy, ppo_losses,
                                         sample_actions, train_ppo)
 from agpnet_taichi.experiments.rollout import run_episodes
-from agpnet_taichi.scenarios import ScenarioConfig
+from agpnet_taichi.env.scenarios import ScenarioConfig
 
 TINY_SCENARIO = ScenarioConfig(rows=1, dump_rows=0, edge_graded_fraction=0.9)
 """What a 64 x 96-cell site (3.2 m x 4.8 m) holds: one row of piles, no dumper, the Edge platform at 90 %."""

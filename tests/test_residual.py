@@ -10,8 +10,8 @@ from agpnet_taichi.policies.snp import SnPPolicy
 
 from agpnet_taichi import SimConfig
 from agpnet_taichi.env import EnvConfig, GradingVectorEnv
-from agpnet_taichi.observation import ObservationConfig
-from agpnet_taichi.scenarios import ScenarioConfig
+from agpnet_taichi.sim.observation import ObservationConfig
+from agpnet_taichi.env.scenarios import ScenarioConfig
 
 TINY = EnvConfig(sim=SimConfig.small_dozer(shape=(64, 96)),
                  scenario=ScenarioConfig(rows=1, dump_rows=0, edge_graded_fraction=0.9),

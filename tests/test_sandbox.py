@@ -21,7 +21,7 @@ if not all(f.is_file() for f in FRAMES):
                 "data/real_sandbox/*.npy is absent", allow_module_level=True)
 
 from agpnet_taichi import MachineSpec, SimConfig, SoilSim
-from agpnet_taichi.perception import sandbox_height_map
+from agpnet_taichi.hardware.perception import sandbox_height_map
 
 CELL = 0.01
 FLAT_ROI = (110, 375, 110, 445)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from agpnet_taichi import SimConfig, SoilSim
-from agpnet_taichi.scenarios import (
+from agpnet_taichi.env.scenarios import (
     SCENARIOS,
     Dump,
     ScenarioConfig,

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from agpnet_taichi.env import EnvConfig
-from agpnet_taichi.observation import ObservationConfig
+from agpnet_taichi.sim.observation import ObservationConfig
 from agpnet_taichi.policies import POLICIES, SnPConfig, SnPPolicy, make_policy
 from agpnet_taichi.policies.snp import Geometry, detect_piles, rotate_point
 from agpnet_taichi.experiments.rollout import run_episodes

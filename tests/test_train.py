@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from agpnet_taichi.cli import main
-from agpnet_taichi.dataset import write_dataset
+from agpnet_taichi.env.dataset import write_dataset
 from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.policies.checkpoint import load_checkpoint
 from agpnet_taichi.experiments.rollout import run_episodes

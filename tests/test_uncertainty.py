@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from agpnet_taichi.env import EnvConfig, GradingEnv, GradingVectorEnv
-from agpnet_taichi.uncertainty import HeightNoise, PoseNoise, VectorHeightNoise, VectorPoseNoise
+from agpnet_taichi.env.uncertainty import HeightNoise, PoseNoise, VectorHeightNoise, VectorPoseNoise
 
 
 def env():

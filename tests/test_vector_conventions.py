@@ -12,8 +12,8 @@ from gymnasium.wrappers.vector import NormalizeReward, RecordEpisodeStatistics
 
 from agpnet_taichi import SimConfig
 from agpnet_taichi.env import EnvConfig, GradingEnv, GradingVectorEnv
-from agpnet_taichi.observation import ObservationConfig
-from agpnet_taichi.scenarios import ScenarioConfig
+from agpnet_taichi.env.scenarios import ScenarioConfig
+from agpnet_taichi.sim.observation import ObservationConfig
 
 TINY = EnvConfig(sim=SimConfig.small_dozer(shape=(64, 128)), scenario=ScenarioConfig(rows=1, dump_every=2),
                  observation=ObservationConfig(view=(64, 64)), max_actions=3)

@@ -68,7 +68,7 @@ def run_render(args) -> int:
 
 def run_collect(args) -> int:
     from ..experiments.collect import collect_dataset
-    from ..dataset import load_dataset
+    from ..env.dataset import load_dataset
 
     config = env_config(args)
     path = collect_dataset(args.policy, args.scenario, args.episodes, seed=args.seed, config=config,
@@ -83,9 +83,9 @@ def run_collect(args) -> int:
 
 def add(sub) -> None:
     """The parsers of this module's commands, on ``sub`` (``main``'s subparsers)."""
+    from ..env.scenarios import SCENARIOS
     from ..experiments.evaluate import METRICS
     from ..policies import NAMES, POLICIES
-    from ..scenarios import SCENARIOS
 
     ev = sub.add_parser("evaluate", help="every policy on every scenario over the same seeded episodes; print the "
                                          "table, write JSON, CSV and figures")

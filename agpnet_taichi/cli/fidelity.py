@@ -53,9 +53,9 @@ def run(args) -> int:
 
 def add(sub) -> None:
     """The parsers of this module's commands, on ``sub`` (``main``'s subparsers)."""
+    from ..env.scenarios import SCENARIOS
     from ..kernels.runtime import ARCHS
     from ..policies import NAMES
-    from ..scenarios import SCENARIOS
 
     fid = sub.add_parser("fidelity", help="the Taichi simulator against the light one: the same seeded actions "
                                           "replayed on both (height RMSE, volume left, time per action per step), "

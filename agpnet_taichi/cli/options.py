@@ -21,7 +21,7 @@ def noise(args, default=None):
     """The ``NoiseConfig`` of ``--pose-noise`` and ``--height-noise`` (each level already checked by
     ``noise_level``; here the hole rate's range), or ``default`` where neither was given (None: no noise); a bad
     value stops with the parser's error, naming the flag, before anything runs."""
-    from ..uncertainty import NO_NOISE, NoiseConfig
+    from ..env.uncertainty import NO_NOISE, NoiseConfig
 
     pose, height = getattr(args, "pose_noise", None), getattr(args, "height_noise", None)
     if pose is None and height is None:
@@ -60,8 +60,8 @@ def check_ray(args) -> None:
 
 def evaluation_flags(parser, scenarios, episodes: int, per: str, seeds_note: str = "") -> None:
     """--scenario, --episodes and --seed-eval of the reproduce commands."""
+    from ..env.scenarios import SCENARIOS
     from ..experiments.reproduce import SEED_EVAL
-    from ..scenarios import SCENARIOS
 
     parser.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=scenarios,
                         help=f"evaluation scenarios (default {' '.join(scenarios)})")

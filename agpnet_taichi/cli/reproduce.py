@@ -59,7 +59,7 @@ def add(sub) -> None:
     """The parsers of this module's commands, on ``sub`` (``main``'s subparsers)."""
     from ..kernels.runtime import ARCHS
     from ..policies.train import TrainConfig
-    from ..scenarios import SCENARIOS
+    from ..env.scenarios import SCENARIOS
     from ..sim import BACKENDS
 
     from ..experiments.reproduce import BC_STEPS, RL_STEPS, TABLES

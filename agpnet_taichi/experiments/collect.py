@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..dataset import write_dataset
 from ..env import EnvConfig
-from ..episode import Episode
+from ..env.dataset import write_dataset
+from ..env.episode import Episode
 
 
 def relabel(episodes: Sequence[Episode], labeller, name: str) -> list[Episode]:
@@ -51,8 +51,8 @@ def collect_dataset(policy, scenarios, episodes: int, seed: int = 0, config: Env
     noise (without noise the two are the same); ``meta["user"]["collect"]["label_view"]`` is then "true"."""
     from ..policies import make_policy
     from .rollout import run_episodes
-    from ..scenarios import SCENARIOS
-    from ..uncertainty import noise_of
+    from ..env.scenarios import SCENARIOS
+    from ..env.uncertainty import noise_of
 
     names = [scenarios] if isinstance(scenarios, str) else list(scenarios) if isinstance(scenarios, Sequence) else None
     if not names or any(s not in SCENARIOS for s in names) or len(set(names)) != len(names):

@@ -16,9 +16,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..config import SimConfig
 from ..io import atomic_write
 from ..sim import SoilSim
+from ..sim.config import SimConfig
 
 if TYPE_CHECKING:
     from .evaluate import Evaluation

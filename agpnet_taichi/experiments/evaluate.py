@@ -22,7 +22,7 @@ import numpy as np
 from scipy.stats import binomtest
 
 from ..io import atomic_write, jsonable
-from ..episode import Episode
+from ..env.episode import Episode
 from .rollout import recorded_episodes, run_episodes
 
 FORMAT = 2
@@ -76,8 +76,8 @@ def check_request(policies, scenarios, episodes, seed, config):
     """What a run of policies over seeded scenario episodes takes, checked: (policy names, scenario names,
     episodes, seed, EnvConfig), or a ValueError naming the parameter."""
     from ..env import EnvConfig
+    from ..env.scenarios import SCENARIOS
     from ..policies import NAMES
-    from ..scenarios import SCENARIOS
 
     policy_names = _names(policies, NAMES, "policies", paths=True)
     scenario_names = _names(scenarios, SCENARIOS, "scenarios")
@@ -111,9 +111,9 @@ def trained_noise(policy) -> dict | None:
     the env it stepped in, rl; of each dataset it cloned, bc), each a ``NoiseConfig.to_dict()``; None for the
     rule-based policies. A checkpoint written before noise settings were recorded was trained without noise (no
     command could add any then)."""
+    from ..env.uncertainty import NoiseConfig
     from ..policies import POLICIES, SHIPPED
     from ..policies.checkpoint import load_checkpoint
-    from ..uncertainty import NoiseConfig
 
     if policy in POLICIES:
         return None
@@ -127,7 +127,7 @@ def noise_meta(noise, trained: dict) -> dict:
     """The meta keys of an evaluation under ``noise`` of policies trained under ``trained`` ({policy: noise or
     None}): ``noise`` and ``trained_noise``, written only where some noise is involved (an evaluation without them
     ran, and its checkpoints were trained, without noise), so that files of clean evaluations stay as before."""
-    from ..uncertainty import NoiseConfig, noise_of
+    from ..env.uncertainty import NoiseConfig, noise_of
 
     noise = noise_of(noise)
     involved = noise.active or any(
@@ -153,7 +153,7 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
     (``distributed.run_cells``): the table and the values are the local run's, bit for bit; the episodes not
     recorded come back without their observations."""
     from .. import __version__
-    from ..uncertainty import noise_of
+    from ..env.uncertainty import noise_of
 
     policy_names, scenario_names, episodes, seed, config = check_request(policies, scenarios, episodes, seed, config)
     noise = noise_of(noise)
@@ -208,7 +208,7 @@ def to_markdown(evaluation: Evaluation) -> str:
 
 def noise_note(meta: dict) -> str:
     """The caption's note on the noise (" Under noise: ...") where the evaluation ran under noise, else ""."""
-    from ..uncertainty import NoiseConfig
+    from ..env.uncertainty import NoiseConfig
 
     noise = NoiseConfig.from_dict(meta.get("noise"))
     return f" Under noise: {noise.describe()}." if noise.active else ""
@@ -284,7 +284,7 @@ def paired(evaluations: Sequence[Evaluation], baseline: str, metric: str = "rewa
     The evaluations must share backend, storage and ``EnvConfig`` and hold per-episode values; a (scenario,
     seed) met twice is refused. They must also share the noise they ran under (``meta.noise``; none where absent).
     """
-    from ..uncertainty import NoiseConfig
+    from ..env.uncertainty import NoiseConfig
 
     if metric not in METRICS:
         raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")

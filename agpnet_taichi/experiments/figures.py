@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import SimConfig
+from ..sim.config import SimConfig
 from ..env import EnvConfig
 from ..io import agg_figure, atomic_write
-from ..planner import BLADE_DOWN, LEG_NAMES
-from ..episode import Episode
+from ..env.planner import BLADE_DOWN, LEG_NAMES
+from ..env.episode import Episode
 
 LEGS_PER_ACTION = len(LEG_NAMES)
 """``Episode.trajectory`` holds the start pose, then this many leg ends per action run (a failed action, which
@@ -31,7 +31,7 @@ FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
 ANIMATION_SUFFIXES = (".gif", ".mp4")
 CMAP = "BrBG_r"
 """Diverging, centred on 0: brown where soil lies above the target (to push), blue-green below (to fill), as
-``env.render_site`` draws it."""
+``grading.render_site`` draws it."""
 ZONE_COLOUR, PATH_COLOUR, PUSH_COLOUR = "tab:green", "tab:red", "black"
 DOZER_COLOUR, PAST_COLOUR = "gold", "0.45"
 
@@ -110,7 +110,7 @@ def _cut(t: int, trajectory: np.ndarray) -> int:
 
 
 def _dozer(pose: np.ndarray, sim: SimConfig) -> np.ndarray:
-    """The dozer's triangle (3, 2), as ``env.render_site`` draws it: the tip at the blade, the base across the
+    """The dozer's triangle (3, 2), as ``grading.render_site`` draws it: the tip at the blade, the base across the
     blade's width half a machine length behind the reference point."""
     m = sim.machine
     f = np.array([math.cos(pose[2]), math.sin(pose[2])])

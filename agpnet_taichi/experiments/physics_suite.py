@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import SimConfig
+from ..sim.config import SimConfig
 
 __all__ = [
     "cone_slopes",
@@ -293,7 +293,7 @@ def _sandbox(cfg: SimConfig, backend: str, arch: str, shared: Path | None) -> li
     if path is None or not path.is_file():
         return [_check(name, backend, 0.0, None, "fraction", None, applies=False,
                        note=f"skipped: {'no shared folder given' if shared is None else f'{path} not found'}")]
-    from ..perception import sandbox_height_map
+    from ..hardware.perception import sandbox_height_map
 
     cell = 0.01
     hmap = sandbox_height_map(np.load(path), cell_size=cell)

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..env.uncertainty import NO_NOISE, NoiseConfig, noise_of
 from ..io import atomic_write
-from ..uncertainty import NO_NOISE, NoiseConfig, noise_of
 
 PAPER_SCENARIOS = ("init", "continuous", "edge")
 """The scenarios of the paper's tables, and of the expert dataset collected here."""
@@ -168,7 +168,7 @@ class ExpertData:
     def seeds(self) -> dict[str, set[int]]:
         """The reset seeds of the dataset's episodes, per scenario (known before it is collected)."""
         if self.path.is_file():
-            from ..dataset import load_dataset
+            from ..env.dataset import load_dataset
 
             data = load_dataset(self.path)
             out: dict[str, set[int]] = {}
@@ -181,7 +181,7 @@ class ExpertData:
     def check(self) -> None:
         """Refuse a file that exists but was collected under another config or (for a collected one) with other
         settings; writes nothing."""
-        from ..dataset import load_dataset
+        from ..env.dataset import load_dataset
         from ..io import config_dict, config_difference
 
         if self.path.exists() and not self.path.is_file():
@@ -200,7 +200,7 @@ class ExpertData:
             raise ValueError(f"dataset {self.path} ran under another EnvConfig than the runs train and are evaluated "
                              f"on ({diff}); collect it with the same settings (e.g. --max-actions)")
         if self.episodes is not None:
-            from ..dataset import dataset_noise
+            from ..env.dataset import dataset_noise
 
             collect = data.user_meta.get("collect", {})
             got = (data.policy, data.scenarios, collect.get("seed"), collect.get("episodes_per_scenario"))
@@ -509,7 +509,7 @@ def _sim_settings(options: dict) -> tuple[str, str, str]:
 
 def _check_common(out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options):
     out = _check_out(out)
-    from ..scenarios import SCENARIOS
+    from ..env.scenarios import SCENARIOS
 
     scenarios = _check_names(scenarios, SCENARIOS, "scenarios")
     episodes = _check_int(episodes, "episodes", 1)
@@ -918,10 +918,10 @@ def plan_noise(out, noise: NoiseConfig = NOISE, levels=NOISE_LEVELS, scenarios=P
     steps from the shipped net's weights on the aggregate; ``options``: the fine-tuning's ``seed``, ``lr`` (default ``FINETUNE_LR``), ``batch_size``,
     ``holdout``, ``checkpoint_every`` and the simulator's ``backend``, ``storage``, ``arch``."""
     from ..env import EnvConfig
+    from ..env.scenarios import SCENARIOS
     from ..policies import SHIPPED, shipped_net
     from ..policies.checkpoint import load_checkpoint
     from ..policies.train import TrainConfig
-    from ..scenarios import SCENARIOS
 
     out = _check_out(out)
     scenarios = _check_names(scenarios, SCENARIOS, "scenarios")

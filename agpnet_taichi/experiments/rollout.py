@@ -19,7 +19,7 @@ from collections.abc import Collection
 
 import numpy as np
 
-from ..episode import Episode
+from ..env.episode import Episode
 from ..progress import ProgressBar
 
 
@@ -80,9 +80,9 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
     ``uncertainty.NoiseConfig`` (None: none) the episodes run under; ``record_true`` also keeps, step by step,
     the observation without the noise (``Episode.true_observations``)."""
     from ..env import EnvConfig, GradingVectorEnv
+    from ..env.scenarios import SCENARIOS
+    from ..env.uncertainty import noise_of
     from ..policies import NAMES, is_checkpoint_path, make_policy
-    from ..scenarios import SCENARIOS
-    from ..uncertainty import noise_of
 
     config = EnvConfig() if config is None else config
     if not isinstance(config, EnvConfig):

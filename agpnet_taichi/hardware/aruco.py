@@ -34,7 +34,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from ..perception import Intrinsics
+from .perception import Intrinsics
 
 __all__ = [
     "CalibrationError",

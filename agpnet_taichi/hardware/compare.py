@@ -180,8 +180,8 @@ def _step_legs(session: Session, step: int, face_yaw: float) -> list[tuple[np.nd
     action = session.actions[step]
     if legs or action[0] < 0:
         return legs
-    from ..observation import pixel_centres
-    from ..planner import plan_action
+    from ..env.planner import plan_action
+    from ..sim.observation import pixel_centres
 
     before = np.flatnonzero(session.pose_after <= step)
     if before.size == 0:

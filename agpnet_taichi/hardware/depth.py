@@ -33,9 +33,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..config import SimConfig
-from ..perception import Intrinsics, check_roi, depth_to_points, fill_from_nearest, plane_axes, sand_points
+from ..sim.config import SimConfig
 from .aruco import CameraPose
+from .perception import Intrinsics, check_roi, depth_to_points, fill_from_nearest, plane_axes, sand_points
 
 __all__ = [
     "DepthFrameError",

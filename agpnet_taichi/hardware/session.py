@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..config import SimConfig
+from ..sim.config import SimConfig
 from ..io import config_dict, config_difference, config_from_dict
 from ..io import jsonable
 from ..env import EnvConfig

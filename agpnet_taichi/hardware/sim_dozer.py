@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from ..planner import plan_action
+from ..env.planner import plan_action
 from .driver import DozerDriver, EStopLatched, Limits, Sandbox
 from .protocol import VELOCITY_SCALE
 
@@ -40,7 +40,7 @@ def action_legs(env, action, index: int = 0) -> list[tuple[str, np.ndarray, np.n
     Computed exactly as the step does: p and s are the action's pixel centres at the believed pose, the legs
     start from the true pose, and a failed action (p or s outside the site) is run as the step runs it: p and
     s at the machine, so that only the last leg (turn to the piles) may move it."""
-    from ..observation import pixel_centres
+    from ..sim.observation import pixel_centres
 
     core = env_core(env)
     if not (isinstance(index, (int, np.integer)) and 0 <= index < core.num_envs):

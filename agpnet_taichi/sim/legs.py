@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..kernels.types import (BLADE_COLUMNS, COL_ACTIVE, COL_ADVANCE, COL_CX, COL_CY, COL_FX, COL_FY, COL_REF_X,
+                             COL_REF_Y)
 from .config import SimConfig
-from .kernels.types import (BLADE_COLUMNS, COL_ACTIVE, COL_ADVANCE, COL_CX, COL_CY, COL_FX, COL_FY, COL_REF_X,
-                            COL_REF_Y)
 
 SIDE_MARGIN_CELLS = 3
 

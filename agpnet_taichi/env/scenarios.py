@@ -51,8 +51,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .config import SimConfig
-from .piles import REACH_SIGMAS
+from ..sim.config import SimConfig
+from ..sim.piles import REACH_SIGMAS
 
 SCENARIOS = ("random", "init", "continuous", "edge")
 

@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...kernels.types import COL_ACTIVE, COL_ADVANCE, COL_CX, COL_CY, COL_FX, COL_FY
 from ..config import SimConfig
-from ..kernels.types import COL_ACTIVE, COL_ADVANCE, COL_CX, COL_CY, COL_FX, COL_FY
 from ..legs import LegPlan
 from ..piles import REACH_SIGMAS, WEIGHT_SCALE, Stamp
 

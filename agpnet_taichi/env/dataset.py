@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
-from .env import EnvConfig
-from .io import atomic_write, config_difference, config_dict, config_from_dict, jsonable, read_npz
+from .. import __version__
+from ..io import atomic_write, config_difference, config_dict, config_from_dict, jsonable, read_npz
 from .episode import Episode
+from .grading import EnvConfig
 
 FORMAT = "agpnet-dataset"
 FORMAT_VERSION = 1

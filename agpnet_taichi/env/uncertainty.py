@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from .env import GradingEnv, GradingVectorEnv
+from .grading import GradingEnv, GradingVectorEnv
 
 POSE_TAG, HEIGHT_TAG = 1, 2
 """The wrappers' tags in their generators' seed sequences."""

@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..kernels import STORAGES
+from ..kernels.runtime import ARCHS
 from .config import SimConfig
-from .kernels import STORAGES
-from .kernels.runtime import ARCHS
 from .legs import plan_leg
 from .piles import pile_stamps
 
@@ -268,7 +268,7 @@ class SoilSim:
         float32 (B, *config.shape) (of environments ``envs`` only, K distinct indices, when given: poses (3,) or
         (K, 3), the result (K, *config.shape)), channel 0 the mean of clip((H - H_des) / dh_range, -1, 1) per down-sampled
         pixel, channel 1 the fraction of it outside the site. ``config`` is an ``ObservationConfig`` (default
-        when None); the geometry is documented in ``agpnet_taichi.observation``."""
+        when None); the geometry is documented in ``agpnet_taichi.sim.observation``."""
         from .observation import ObservationConfig
 
         config = ObservationConfig() if config is None else config

@@ -1,12 +1,12 @@
 """``GradingEnv``: the grading MDP of the paper's section III as a Gymnasium environment.
 
 - Observation: the ego-centric view of dH = H - H_des around the dozer, rotated into its frame and down-sampled
-  (``agpnet_taichi.observation``): float32 (2, m / 2^N, n / 2^N); channel 0 is dH / dh_range clipped to
+  (``agpnet_taichi.sim.observation``): float32 (2, m / 2^N, n / 2^N); channel 0 is dH / dh_range clipped to
   [-1, 1], channel 1 the share of the pixel outside the site.
 - Action: ``MultiDiscrete([P, P])``, two pixels of the view: p, where the push ends, and s, where the next one
-  starts. The planner (``agpnet_taichi.planner``) runs them as six legs on the soil simulator.
+  starts. The planner (``agpnet_taichi.env.planner``) runs them as six legs on the soil simulator.
 - Reward: the paper's R = l_v f_v - l_t f_t + l_h f_h + l_d 1[done] - l_f 1[failed], less l_u at a truncation
-  before the task is done (``agpnet_taichi.reward``).
+  before the task is done (``agpnet_taichi.env.reward``).
 - Termination: done when the volume above the target is at most ``reward.done_fraction`` of the soil to grade
   (``to_grade``: the volume above the target at the start plus what the dumper has dropped) and the dumper has
   dropped all its loads; failed when p or s lies outside the site (the action is not run). Truncation: at
@@ -27,12 +27,12 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
-from .config import SimConfig
-from .observation import ObservationConfig, pixel_centres
+from ..sim import SoilSim
+from ..sim.config import SimConfig
+from ..sim.observation import ObservationConfig, pixel_centres
 from .planner import plan_action
 from .reward import RewardConfig
 from .scenarios import ScenarioConfig, apply_scenarios, make_scenario, scenario_names
-from .sim import SoilSim
 
 
 DEFAULT_SITE = (128, 192)
