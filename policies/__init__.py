@@ -17,8 +17,8 @@ POLICIES = ("snp", "random", "greedy")
 """The rule-based policies."""
 SHIPPED = {name: Path(__file__).with_name(f"{name}.pt") for name in ("agpnet", "rl_init", "rl_mix")}
 """The trained policies that ship with the package, by name, checkpoints made for ``EnvConfig()``: ``agpnet`` (BC
-with DAgger, docs/agpnet_policy.md), ``rl_init`` (PPO from scratch on Init on the light backend, docs/rl_init.md)
-and ``rl_mix`` (rl_init fine-tuned by PPO on Edge, Init and Continuous together, docs/rl_init.md: the one that
+with DAgger, docs/learning_results.md), ``rl_init`` (PPO from scratch on Init on the light backend, docs/learning_results.md)
+and ``rl_mix`` (rl_init fine-tuned by PPO on Edge, Init and Continuous together, docs/learning_results.md: the one that
 beats SnP in all three)."""
 NAMES = POLICIES + tuple(SHIPPED)
 """Every policy name ``make_policy`` knows."""

@@ -5,7 +5,7 @@ a dict of plain types (str, int, float, bool, None, lists, dicts) and the state 
 one runs no pickled code. It holds the network's class and constructor arguments (the net is rebuilt, then its
 weights loaded), the ``EnvConfig`` it was made for (``io.config_dict``), and a SHA-256 of the state dict,
 since a zip member of torch's format can be damaged without torch noticing. The layout is in
-``docs/learners.md``.
+``docs/training.md``.
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ recomputes are over the valid pixels only, as sb3-contrib's MaskablePPO does.
 - ``train_ppo``: rollouts on one ``GradingVectorEnv`` (SAME_STEP autoreset), GAE, minibatch epochs with Adam,
   optionally plus the behaviour-cloning loss (the paper's RL+BC: L = L_PPO + l_b L_BC).
 
-See docs/ppo.md for the algorithm as implemented, the settings, the metrics and the measured speed.
+See docs/training.md for the algorithm as implemented, the settings, the metrics and the measured speed.
 """
 
 from __future__ import annotations
@@ -340,7 +340,7 @@ def train_ppo(config: PPOConfig, env_config: EnvConfig | None, policy_net: nn.Mo
               extra_loss: Callable[[int, torch.Tensor], dict | None] | None = None, extra_params=(),
               after_step: Callable[[], None] | None = None, workers=None) -> list[dict]:
     """Train ``policy_net`` and ``value_net`` in place with PPO on ``config.scenario`` under ``env_config``
-    (``EnvConfig()`` for None); returns the metrics of every update (docs/ppo.md), also passed to
+    (``EnvConfig()`` for None); returns the metrics of every update (docs/training.md), also passed to
     ``log(step, metrics)`` as they come, ``step`` being the env steps taken so far.
 
     ``expert_data``, (observations (N, C, rows, cols), actions (N, 2)) as in ``dataset.Dataset``, adds

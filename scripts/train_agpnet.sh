@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The shipped policy (policies/agpnet.pt): BC on SnP's episodes, DAgger rounds (the BC policy acts, SnP labels
 # its states), and the evaluation against SnP on held-out seeds. Every step is an agpnet command; see
-# docs/agpnet_policy.md for what each produced. Usage: scripts/train_agpnet.sh [WORK_DIR] [ROUNDS] [SEED]
+# docs/learning_results.md for what each produced. Usage: scripts/train_agpnet.sh [WORK_DIR] [ROUNDS] [SEED]
 # SEED trains the last round's net (default 1: of seeds 0-2, the best on both evaluation seed sets); the earlier
 # rounds use seed 0. The shipped net was trained on one torch thread.
 set -euo pipefail

@@ -2,7 +2,7 @@
 # The hybrids from one BC start, on the lightweight backend: SnP's episodes, a group-norm BC policy cloned from
 # them (the start), rl+bc, rl+bc+cl and rl+bc with l_b = 0.1 fine-tuned from it at the train defaults, then
 # all of them, SnP and the shipped policies on held-out seeds of the three scenarios on both backends, and the
-# argmax-cycle count. See docs/hybrids.md for what each produced.
+# argmax-cycle count. See docs/learning_results.md for what each produced.
 # Usage: scripts/train_hybrids.sh [WORK_DIR] [RL_STEPS] [SEED]
 set -euo pipefail
 work=${1:-runs/hybrids}

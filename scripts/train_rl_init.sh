@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The RL-from-scratch policy (policies/rl_init.pt): PPO (--algo rl) at the train defaults on Init, on the
 # lightweight backend, then its evaluation on held-out seeds on both backends, and the learning curve.
-# See docs/rl_init.md for what each produced. Usage: scripts/train_rl_init.sh [WORK_DIR] [STEPS] [SEED]
+# See docs/learning_results.md for what each produced. Usage: scripts/train_rl_init.sh [WORK_DIR] [STEPS] [SEED]
 set -euo pipefail
 work=${1:-runs/rl_init}
 steps=${2:-150016}
@@ -16,7 +16,7 @@ for backend in light taichi; do
     agpnet evaluate --policy "$work/checkpoint.pt" snp random --scenario init --episodes 50 --seed 5000 \
         --backend "$backend" --json "$work/eval_$backend.json"
 done
-# rl_mix (policies/rl_mix.pt): the policy above fine-tuned on Edge, Init and Continuous together (docs/rl_init.md),
+# rl_mix (policies/rl_mix.pt): the policy above fine-tuned on Edge, Init and Continuous together (docs/learning_results.md),
 # then the goal check on fresh Taichi seeds against SnP.
 mix=${work%/*}/rl_mix
 resume=$([ -f "$mix/training_state.pt" ] && echo --resume || true)

@@ -1,4 +1,4 @@
-"""The shipped policy, ``agpnet`` (policies/agpnet.pt, docs/agpnet_policy.md): it loads by name, matches only on the
+"""The shipped policy, ``agpnet`` (policies/agpnet.pt, docs/learning_results.md): it loads by name, matches only on the
 observation, keeps to the site, and grades Init sites on the Taichi backend."""
 
 import dataclasses
@@ -53,9 +53,9 @@ def test_agpnet_grades_init_sites_on_taichi():
 
 
 def test_rl_init_is_ppo_from_scratch_and_grades_init():
-    """``rl_init``: PPO from scratch on Init (docs/rl_init.md), a PolicyNet for the default config, strictly (it
+    """``rl_init``: PPO from scratch on Init (docs/learning_results.md), a PolicyNet for the default config, strictly (it
     was trained with the end penalty); by its argmax and drawing from its heads alike it finishes Init sites on the
-    light backend (3 of 3 here; 50 of 50 held-out episodes each in docs/rl_init.md), where random finishes none."""
+    light backend (3 of 3 here; 50 of 50 held-out episodes each in docs/learning_results.md), where random finishes none."""
     net, meta = load_checkpoint(SHIPPED["rl_init"], EnvConfig())
     assert meta["user"]["algo"] == "rl" and net.norm == "group"
     assert SHIPPED["rl_init"].stat().st_size < 4 * 2**20
@@ -66,9 +66,9 @@ def test_rl_init_is_ppo_from_scratch_and_grades_init():
 
 
 def test_rl_mix_is_rl_init_fine_tuned_on_the_three_scenarios():
-    """``rl_mix``: rl_init fine-tuned by PPO on Edge, Init and Continuous at once (docs/rl_init.md), strictly for
+    """``rl_mix``: rl_init fine-tuned by PPO on Edge, Init and Continuous at once (docs/learning_results.md), strictly for
     the default config; by its argmax it finishes the light backend's sites of every paper scenario (3 of 3 each
-    here; 150 of 150 held-out Taichi episodes each in docs/rl_init.md)."""
+    here; 150 of 150 held-out Taichi episodes each in docs/learning_results.md)."""
     net, meta = load_checkpoint(SHIPPED["rl_mix"], EnvConfig())
     train = meta["user"]["train"]
     assert meta["user"]["algo"] == "rl" and net.norm == "group"

@@ -1,7 +1,7 @@
 """The two demos of the command line.
 
 - ``agpnet demo`` (``run_grading_demo``), the README's main job: the SnP expert, the shipped learned policy
-  (``agpnet``, docs/agpnet_policy.md) and the random policy for comparison, grading a few seeded Init sites
+  (``agpnet``, docs/learning_results.md) and the random policy for comparison, grading a few seeded Init sites
   through ``evaluate.evaluate``; the metrics table, and the figures of SnP's episode 0.
 - ``agpnet pushes`` (``run_pushes``), the soil core alone: seeded Gaussian piles pushed by three blade legs in
   both backends, a PNG of the height maps before and after, and the mass error.
