@@ -348,9 +348,10 @@ def build(storage: str) -> SimpleNamespace:
         deposit_pass(h, parts, quanta, state, dx, 0, moving, stamp, spans, last_sweep)
 
     @ti.kernel
-    def unmark(wall: g.u8, region: Windows, wh: ti.i32):
-        """The leg's end: the last sub-step's marks cleared (over its blade region, the only cells left marked)."""
-        fill_pass(wall, region, wh, 0)
+    def unmark(wall: g.u8, region: Windows, wh: ti.i32, closes: ti.i32):
+        """Where the block ``closes`` the leg: the last sub-step's marks cleared (over its blade region, the only
+        cells left marked). A flag, not a kernel of its own, so that every block of a size is one launch sequence."""
+        fill_pass(wall, region, wh * closes, 0)  # no rows unless it closes: the loop stays a parallel one
 
     return SimpleNamespace(push=push, spill=spill, unmark=unmark)
 

@@ -42,8 +42,9 @@ def test_a_batch_launches_as_many_kernels_as_one_env():
 def test_a_leg_costs_one_host_call_per_block_of_sub_steps_on_ndarrays(storage, monkeypatch):
     """A leg's K sub-steps (push, which takes the sub-step's rows from the leg's plan on the device, four
     slip_pair kernels of two sweeps each, and spill) run in blocks (``substep_blocks``: 41 = 32 + 8 + 1),
-    one compute graph each on ndarrays, and one launch a kernel on fields; the leg's fixed part is the plan
-    upload, the parcels' flight and the settle after it."""
+    each with the kernel that clears the blade's marks where the block closes the leg: one compute graph each on
+    ndarrays, and one launch a kernel on fields; the leg's fixed part is the plan upload, the parcels' flight and
+    the settle after it."""
     substeps = []
     drive = TaichiBackend.drive
     monkeypatch.setattr(TaichiBackend, "drive", lambda self, plan: substeps.append(plan.substeps.shape[0])
@@ -58,7 +59,7 @@ def test_a_leg_costs_one_host_call_per_block_of_sub_steps_on_ndarrays(storage, m
         counts.append(n[0])
     short, long = substeps[1:]
     assert long - short == round(1.0 / sim.config.cell_size)
-    per_leg = (lambda k: len(substep_blocks(k))) if storage == "ndarray" else (lambda k: 6 * k)
+    per_leg = (lambda k: len(substep_blocks(k))) if storage == "ndarray" else (lambda k: 6 * k + len(substep_blocks(k)))
     assert counts[1] - counts[0] == per_leg(long) - per_leg(short)
     if storage == "ndarray":
         assert counts[1] <= 30, f"a {long}-sub-step leg took {counts[1]} host calls"

@@ -59,7 +59,7 @@ def test_substeps_opening_on_changes_equal_sweeping_the_whole_window(storage, sw
     regions, the parcels' landings, the last sweep's changes and the window's moved sides): diagonal, reversed
     and short legs (envs whose leg ends early) and legs clipped by the site's border, with piles that spill,
     give the heights, parcels and leg results of sweeping the whole window (an odd count always does)."""
-    from agpnet_taichi.backends import taichi_backend
+    from agpnet_taichi.sim.backends import taichi_backend
 
     cfg = SimConfig.small_dozer(shape=(72, 100), slip_sweeps_per_substep=sweeps)
     legs = [([[0.6, 0.6, 0.6], [4.5, 1.8, np.pi], [2.5, 0.15, np.pi / 2]],

@@ -352,9 +352,8 @@ class TaichiBackend:
                "prev": self._window_last, "wh": plan.extent[0], "ww": plan.extent[1]}
         first = 0
         for size in substep_blocks(count):
-            closes = first + size == count
-            block = self._launches(("substeps", n, size, closes), lambda: self._substep_steps(n, size, closes))
-            values = dict(leg)
+            block = self._launches(("substeps", n, size), lambda: self._substep_steps(n, size))
+            values = {**leg, "closes": int(first + size == count)}
             for j in range(size):
                 # Sub-step k's first sweep visits the cells near the last sweep's changes and near those the
                 # blade and the parcels made since, recorded as changes of that sweep ("mark"), and the window's
@@ -371,10 +370,10 @@ class TaichiBackend:
         self.k.abs_change(self.h, self.before, plan.leg_window, *_extent(plan.leg_window), changed)
         return elapsed.to_numpy().astype(np.float64), changed.to_numpy() // 2, spilled.to_numpy()
 
-    def _substep_steps(self, n: int, size: int, closes: bool) -> list:
+    def _substep_steps(self, n: int, size: int) -> list:
         """``size`` sub-steps, the j-th of them sub-step number "kj" of the leg: each the blade's push (cut, carry,
         walls), n slippage sweeps in its window, then the load's spill and the parcels' flight; the blade's last
-        marks cleared if the block ``closes`` the leg."""
+        marks cleared if the block "closes" the leg."""
         push = ("h", "target", "wall", "tables", "windows", "k", "blade", "window", "prev", "region", "old_region",
                 "wh", "dx", "half_width", "load_half_width", "load_length", "max_cut_q", "thr_axis", "thr_diag",
                 "floor", "line_cells", "hull_x", "hull_y", "stamp", "spans", "mark_before")
@@ -387,7 +386,6 @@ class TaichiBackend:
             own = {"k": f"k{j}", "mark_before": f"mark{j}", "mark_after": f"mark{j + 1}"}
             return tuple(own.get(name, name) for name in names)
 
-        steps = [step for j in range(size) for step in
-                 [(self.k.push, of(j, push)), *self._sweep_steps(n, suffix=f"@{j}", edges="edges_on"),
-                  (self.k.spill, of(j, spill))]]
-        return steps + [(self.k.unmark, ("wall", "region", "wh"))] * closes
+        return [step for j in range(size) for step in
+                [(self.k.push, of(j, push)), *self._sweep_steps(n, suffix=f"@{j}", edges="edges_on"),
+                 (self.k.spill, of(j, spill))]] + [(self.k.unmark, ("wall", "region", "wh", "closes"))]
