@@ -234,6 +234,18 @@ def _put_rate(src: ti.template(), wall: ti.template(), rate: ti.template(), shar
 
 
 @ti.func
+def _put_height(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(),
+                share: ti.template(), b, i, j, nb: ti.template(), thr_axis, thr_diag, lo, hi, out):
+    """dst[b, i, j] = the cell's new height (``_apply``); returns the row's first and last changed column and its
+    quanta out, updated with this cell's."""
+    new, moved = _apply(src, wall, rate, share, b, i, j, nb, thr_axis, thr_diag)
+    dst[b, i, j] = new
+    changed = new != src[b, i, j]
+    return ti.min(lo, ti.select(changed, j, NO_CHANGE[0])), ti.max(hi, ti.select(changed, j, NO_CHANGE[1])), \
+        out + moved
+
+
+@ti.func
 def rates_pass(src: ti.template(), wall: ti.template(), win: ti.template(), prev: ti.template(), wh, ww, thr_axis,
                thr_diag, rate: ti.template(), share: ti.template(), stamp: ti.template(), spans: ti.template(), since,
                edges):
@@ -289,36 +301,22 @@ def apply_pass(src: ti.template(), dst: ti.template(), wall: ti.template(), rate
                 if ja < je:
                     if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
                         if ja == j0:
-                            first, o = _apply(src, wall, rate, share, b, i, j0, _clamped(i, j0, i0, i1, j0, j1),
-                                              thr_axis, thr_diag)
-                            dst[b, i, j0] = first
-                            if first != src[b, i, j0]:
-                                lo, hi = ti.min(lo, j0), ti.max(hi, j0)
-                            out_row += o
+                            lo, hi, out_row = _put_height(src, dst, wall, rate, share, b, i, j0,
+                                                          _clamped(i, j0, i0, i1, j0, j1), thr_axis, thr_diag, lo, hi,
+                                                          out_row)
                         for j in range(ti.max(ja, j0 + 1), ti.min(je, jend - 1)):
-                            mid, o2 = _apply(src, wall, rate, share, b, i, j, _interior(i, j), thr_axis, thr_diag)
-                            dst[b, i, j] = mid
-                            changed = mid != src[b, i, j]
-                            lo = ti.min(lo, ti.select(changed, j, NO_CHANGE[0]))
-                            hi = ti.max(hi, ti.select(changed, j, NO_CHANGE[1]))
-                            out_row += o2
+                            lo, hi, out_row = _put_height(src, dst, wall, rate, share, b, i, j, _interior(i, j),
+                                                          thr_axis, thr_diag, lo, hi, out_row)
                         if je == jend:
                             last = jend - 1
-                            end, o3 = _apply(src, wall, rate, share, b, i, last, _clamped(i, last, i0, i1, j0, j1),
-                                             thr_axis, thr_diag)
-                            dst[b, i, last] = end
-                            if end != src[b, i, last]:
-                                lo, hi = ti.min(lo, last), ti.max(hi, last)
-                            out_row += o3
+                            lo, hi, out_row = _put_height(src, dst, wall, rate, share, b, i, last,
+                                                          _clamped(i, last, i0, i1, j0, j1), thr_axis, thr_diag, lo,
+                                                          hi, out_row)
                     else:
                         for j in range(ja, je):
-                            edge, o4 = _apply(src, wall, rate, share, b, i, j, _clamped(i, j, i0, i1, j0, j1),
-                                              thr_axis, thr_diag)
-                            dst[b, i, j] = edge
-                            changed = edge != src[b, i, j]
-                            lo = ti.min(lo, ti.select(changed, j, NO_CHANGE[0]))
-                            hi = ti.max(hi, ti.select(changed, j, NO_CHANGE[1]))
-                            out_row += o4
+                            lo, hi, out_row = _put_height(src, dst, wall, rate, share, b, i, j,
+                                                          _clamped(i, j, i0, i1, j0, j1), thr_axis, thr_diag, lo, hi,
+                                                          out_row)
             if lo <= hi:  # the band's rows may all write its stamp: the same value
                 band = i // BAND_ROWS
                 stamp[b, band] = sweep_id

@@ -21,6 +21,7 @@ baseline's are counted the same way). The load average is printed before every m
 from __future__ import annotations
 
 import argparse
+import importlib
 import importlib.util
 import json
 import os
@@ -41,7 +42,7 @@ def working_actions(core) -> np.ndarray:
     """Per env: p 2 m ahead, s back at the episode's starting x, 0.5 m to the side towards the site's middle line,
     so that the machine zig-zags across the piles and stays in the site (no action fails, and the view's pixel
     rounding does not accumulate)."""
-    from agpnet_taichi.sim.observation import world_to_pixel
+    world_to_pixel = _observation().world_to_pixel
 
     pose = core.believed_pose()
     f = np.column_stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])])
@@ -50,6 +51,15 @@ def working_actions(core) -> np.ndarray:
     targets = np.stack([pose[:, :2] + 2.0 * f, np.column_stack([start_x, pose[:, 1] + side])], axis=1)
     px = world_to_pixel(pose, targets, core.config.observation, core.config.sim.cell_size)
     return np.where(px < 0, 0, px)
+
+
+def _observation():
+    """The view's module of the code measured: ``agpnet_taichi.sim.observation``, or ``agpnet_taichi.observation``
+    in a baseline from before the sim package."""
+    try:
+        return importlib.import_module("agpnet_taichi.sim.observation")
+    except ModuleNotFoundError:
+        return importlib.import_module("agpnet_taichi.observation")
 
 
 def _launch_counter():
@@ -65,7 +75,7 @@ def measure(spec: dict) -> dict:
     import agpnet_taichi
     from agpnet_taichi import SimConfig
     from agpnet_taichi.env import EnvConfig, GradingVectorEnv
-    from agpnet_taichi.sim.observation import ObservationConfig
+    ObservationConfig = _observation().ObservationConfig
 
     config = EnvConfig()
     if spec["paper"]:
