@@ -14,8 +14,10 @@ import taichi as ti
 from .particles import advance_pass, alloc_slot, deposit_pass, emit
 from .slippage import NO_CHANGE, fill_pass, touch
 from .types import (BLADE, BLADE_COLUMNS, COL_ACTIVE, COL_ADVANCE, COL_CX, COL_CY, COL_FX, COL_FY, COL_REF_X, COL_REF_Y,
-                    GRIDS, LOAD, Counts, ParticleInts, Particles, PerEnvF, PerEnvI, PlanTables, PlanWindows, Spans,
-                    Stamps, Table, Totals, Windows)
+                    GRIDS, I_BLADE_Q, I_MAX_CUT_Q, I_THR_AXIS, I_THR_DIAG, LOAD, R_CAPACITY, R_CELL_VOLUME, R_DX,
+                    R_EMPTY_SPEED, R_FRICTION, R_GRAVITY, R_HALF_WIDTH, R_LOAD_HALF_WIDTH, R_LOAD_LENGTH,
+                    R_LOADED_SPEED, R_PARTICLE_DT, R_QUANTUM, R_SPILL_SPEED, Counts, Ints, ParticleInts, Particles,
+                    PerEnvF, PerEnvI, PlanTables, PlanWindows, Reals, Spans, Stamps, Table, Totals, Windows)
 
 WALL_DEPTH = 1.5
 """Thickness of the blade wall behind the edge, in cells: enough to block 8-neighbour flow at any angle."""
@@ -307,15 +309,17 @@ def build(storage: str) -> SimpleNamespace:
 
     @ti.kernel
     def push(h: g.i32, target: g.i32, wall: g.u8, tables: PlanTables, windows: PlanWindows, k: ti.i32, blade: Table,
-             win: Windows, prev: Windows, region: Windows, old_region: Windows, wh: ti.i32, dx: ti.f32,
-             half_width: ti.f32, load_half_width: ti.f32, front_length: ti.f32, max_cut_q: ti.i32, thr_axis: ti.i32,
-             thr_diag: ti.i32, floor_q: PerEnvI, cells: ParticleInts, hull_x: ParticleInts, hull_y: Counts,
-             stamp: Stamps, spans: Spans, last_sweep: ti.i32):
+             win: Windows, prev: Windows, region: Windows, old_region: Windows, wh: ti.i32, reals: Reals, ints: Ints,
+             floor_q: PerEnvI, cells: ParticleInts, hull_x: ParticleInts, hull_y: Counts, stamp: Stamps, spans: Spans,
+             last_sweep: ti.i32):
         """A sub-step's first half: sub-step k's blade rows and windows taken from the leg's plan (on the device:
         the slippage and ``spill`` read them from ``blade``, ``win`` and ``region``; the last sub-step's window
         and region go to ``prev`` and ``old_region``), the blade region, the edge height, the marks, the cut, and
         the load carried forward. Every height or mark that changes is a change of sweep ``last_sweep`` for the
         slippage (``slippage.touch``)."""
+        dx, half_width, load_half_width = reals[R_DX], reals[R_HALF_WIDTH], reals[R_LOAD_HALF_WIDTH]
+        front_length, max_cut_q = reals[R_LOAD_LENGTH], ints[I_MAX_CUT_Q]
+        thr_axis, thr_diag = ints[I_THR_AXIS], ints[I_THR_DIAG]
         for b, c in ti.ndrange(blade.shape[0], BLADE_COLUMNS):
             blade[b, c] = tables[k, b, c]
             if c < 4:
@@ -330,15 +334,19 @@ def build(storage: str) -> SimpleNamespace:
                            hull_y, stamp, spans, last_sweep)
 
     @ti.kernel
-    def spill(h: g.i32, target: g.i32, wall: g.u8, blade: Table, region: Windows, wh: ti.i32, dx: ti.f32,
-              q: ti.f32, half_width: ti.f32, load_half_width: ti.f32, front_length: ti.f32, blade_q: ti.i32,
-              thr_axis: ti.i32, cell_volume: ti.f32, capacity: ti.f32, empty_speed: ti.f32, loaded_speed: ti.f32,
-              spill_speed: ti.f32, particle_dt: ti.f32, gravity: ti.f32, friction: ti.f32, parts: Particles,
-              quanta: ParticleInts, state: ParticleInts, cursor: PerEnvI, floor_q: PerEnvI, dt: PerEnvF,
-              elapsed: PerEnvF, spilled: Totals, moving: PerEnvI, stamp: Stamps, spans: Spans, last_sweep: ti.i32):
+    def spill(h: g.i32, target: g.i32, wall: g.u8, blade: Table, region: Windows, wh: ti.i32, reals: Reals,
+              ints: Ints, parts: Particles, quanta: ParticleInts, state: ParticleInts, cursor: PerEnvI,
+              floor_q: PerEnvI, dt: PerEnvF, elapsed: PerEnvF, spilled: Totals, moving: PerEnvI, stamp: Stamps,
+              spans: Spans, last_sweep: ti.i32):
         """A sub-step's second half, after the slippage sweeps: load, speed and spill; the particles move and
         land. The cells that lose soil to the spill and those the parcels land in are changes of sweep
         ``last_sweep`` for the slippage. The blade's marks stay until the next ``push`` (or ``unmark``)."""
+        dx, q, half_width = reals[R_DX], reals[R_QUANTUM], reals[R_HALF_WIDTH]
+        load_half_width = reals[R_LOAD_HALF_WIDTH]
+        front_length, cell_volume, capacity = reals[R_LOAD_LENGTH], reals[R_CELL_VOLUME], reals[R_CAPACITY]
+        empty_speed, loaded_speed, spill_speed = reals[R_EMPTY_SPEED], reals[R_LOADED_SPEED], reals[R_SPILL_SPEED]
+        particle_dt, gravity, friction = reals[R_PARTICLE_DT], reals[R_GRAVITY], reals[R_FRICTION]
+        blade_q, thr_axis = ints[I_BLADE_Q], ints[I_THR_AXIS]
         for b in range(moving.shape[0]):
             moving[b] = 0
         load_and_spill_pass(h, target, blade, region, dx, q, half_width, load_half_width, blade_q, front_length,

@@ -13,8 +13,8 @@ from types import SimpleNamespace
 import taichi as ti
 
 from .slippage import touch
-from .types import (BLADE, FREE, GRIDS, MOVING, RESTING, ParticleInts, Particles, PerEnvF, PerEnvI, Spans, Stamps,
-                    Table, Totals)
+from .types import (BLADE, FREE, GRIDS, MOVING, R_DX, R_FRICTION, R_GRAVITY, R_PARTICLE_DT, R_QUANTUM, RESTING,
+                    ParticleInts, Particles, PerEnvF, PerEnvI, Reals, Spans, Stamps, Table, Totals)
 
 
 @ti.func
@@ -128,13 +128,15 @@ def build(storage: str) -> SimpleNamespace:
 
     @ti.kernel
     def steps(h: g.i32, wall: g.u8, parts: Particles, quanta: ParticleInts, state: ParticleInts, dt: PerEnvF,
-              dt_max: ti.f32, dx: ti.f32, q: ti.f32, g: ti.f32, mu: ti.f32, everything: ti.i32, moving: PerEnvI,
-              stamp: Stamps, spans: Spans, last_sweep: ti.i32):
+              reals: Reals, everything: ti.i32, moving: PerEnvI, stamp: Stamps, spans: Spans, last_sweep: ti.i32):
         """Advance every parcel by dt[b], deposit those at rest (all of them if ``everything``) and count in
-        ``moving`` (zeroed here) those still moving."""
+        ``moving`` (zeroed here) those still moving; the time step, cell size, quantum, gravity and friction from
+        ``reals`` (``types.Reals``)."""
+        dt_max, dx, q = reals[R_PARTICLE_DT], reals[R_DX], reals[R_QUANTUM]
+        gravity, friction = reals[R_GRAVITY], reals[R_FRICTION]
         for b in range(moving.shape[0]):
             moving[b] = 0
-        advance_pass(h, wall, parts, quanta, state, dt, dt_max, dx, q, g, mu)
+        advance_pass(h, wall, parts, quanta, state, dt, dt_max, dx, q, gravity, friction)
         deposit_pass(h, parts, quanta, state, dx, everything, moving, stamp, spans, last_sweep)
 
     return SimpleNamespace(steps=steps)

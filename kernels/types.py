@@ -36,6 +36,22 @@ Particles = ti.types.ndarray(dtype=ti.f32, ndim=3)
 ParticleInts = ti.types.ndarray(dtype=ti.i32, ndim=2)
 """(B, N) per-particle integers: quanta carried, or state."""
 
+Reals = ti.types.ndarray(dtype=ti.f32, ndim=1)
+"""The soil's and the machine's real constants that the blade and particle kernels read, at the offsets below
+(``TaichiBackend`` fills them once): named, where 13 positional scalars were."""
+(R_DX, R_QUANTUM, R_HALF_WIDTH, R_LOAD_HALF_WIDTH, R_LOAD_LENGTH, R_CELL_VOLUME, R_CAPACITY, R_EMPTY_SPEED,
+ R_LOADED_SPEED, R_SPILL_SPEED, R_PARTICLE_DT, R_GRAVITY, R_FRICTION) = range(13)
+"""Cell size (m), height quantum (m), blade half width (m), load half width (m), load length (m), a quantum's
+volume (m^3), the blade's J1265 capacity (m^3), empty and loaded forward speed (m/s), the spill's sideways speed
+(m/s), the particle time step (s), gravity (m/s^2), the parcels' friction coefficient."""
+REALS = 13
+Ints = ti.types.ndarray(dtype=ti.i32, ndim=1)
+"""The integer constants, at the offsets below."""
+I_THR_AXIS, I_THR_DIAG, I_MAX_CUT_Q, I_BLADE_Q = range(4)
+"""The stable height difference along an axis and a diagonal, the machine's cut depth and the blade's height, in
+quanta."""
+INTS = 4
+
 # Columns of the blade table (``Table``; a leg's rows are ``legs.LegPlan.substeps``).
 COL_CX, COL_CY = 0, 1
 """The blade's centre (m)."""

@@ -9,7 +9,7 @@ from collections.abc import Callable
 import numpy as np
 import taichi as ti
 
-from agpnet_taichi.kernels import kernel_set, runtime, slippage
+from agpnet_taichi.kernels import kernel_set, runtime, slippage, types
 
 from ..config import SimConfig
 from ..legs import LegPlan
@@ -99,24 +99,35 @@ class TaichiBackend:
         self._args = self._named_args()
 
     def _named_args(self) -> dict:
-        """The arguments the launch sequences share, by name: the state arrays and the constants."""
+        """The arguments the launch sequences share, by name: the state arrays and the constants (the blade's and
+        the particles' packed in ``reals`` and ``ints`` at the offsets ``kernels.types`` names)."""
         c, m = self.config, self.config.machine
         ta, td = self.thresholds
+        reals = np.zeros(types.REALS, np.float32)
+        for offset, value in ((types.R_DX, c.cell_size), (types.R_QUANTUM, c.quantum),
+                              (types.R_HALF_WIDTH, m.blade.width / 2), (types.R_LOAD_HALF_WIDTH, c.load_half_width),
+                              (types.R_LOAD_LENGTH, c.load_length), (types.R_CELL_VOLUME, c.quantum_volume),
+                              (types.R_CAPACITY, m.blade.j1265_capacity), (types.R_EMPTY_SPEED, m.forward_speed),
+                              (types.R_LOADED_SPEED, m.loaded_speed), (types.R_SPILL_SPEED, c.spill_speed),
+                              (types.R_PARTICLE_DT, c.particle_dt), (types.R_GRAVITY, c.gravity),
+                              (types.R_FRICTION, c.friction)):
+            reals[offset] = value
+        ints = np.zeros(types.INTS, np.int32)
+        for offset, value in ((types.I_THR_AXIS, ta), (types.I_THR_DIAG, td), (types.I_MAX_CUT_Q,
+                              c.quanta(m.max_cut_depth)), (types.I_BLADE_Q, c.quanta(m.blade.height))):
+            ints[offset] = value
+        self._reals, self._ints = ti.ndarray(ti.f32, reals.shape), ti.ndarray(ti.i32, ints.shape)
+        self._reals.from_numpy(reals)
+        self._ints.from_numpy(ints)
         return {
             "h": self.h, "scratch": self.scratch, "target": self.target, "wall": self.wall, "rate": self.rate,
             "share": self.share, "counts": self._counts, "stamp": self._stamp, "spans": self._spans,
-            "blade": self._blade_now, "region": self._region_now, "old_region": self._region_last, "edges_on": 1, "edges_off": 0, "floor": self._per_env_i["floor"],
-            "line_cells": self._line_cells, "hull_x": self._hull_x, "hull_y": self._hull_y, "parts": self.parts,
-            "quanta": self.quanta, "state": self.state, "cursor": self.cursor, "dt": self._per_env_f["dt"],
-            "elapsed": self._per_env_f["elapsed"], "spilled": self._totals["spilled"],
-            "moving": self._per_env_i["moving"],
-            "thr_axis": int(ta), "thr_diag": int(td), "dx": float(c.cell_size), "q": float(c.quantum),
-            "half_width": float(m.blade.width / 2), "load_half_width": float(c.load_half_width),
-            "load_length": float(c.load_length), "max_cut_q": int(c.quanta(m.max_cut_depth)),
-            "blade_q": int(c.quanta(m.blade.height)), "cell_volume": float(c.quantum_volume),
-            "capacity": float(m.blade.j1265_capacity), "empty_speed": float(m.forward_speed),
-            "loaded_speed": float(m.loaded_speed), "spill_speed": float(c.spill_speed),
-            "particle_dt": float(c.particle_dt), "gravity": float(c.gravity), "friction": float(c.friction)}
+            "blade": self._blade_now, "region": self._region_now, "old_region": self._region_last,
+            "floor": self._per_env_i["floor"], "line_cells": self._line_cells, "hull_x": self._hull_x,
+            "hull_y": self._hull_y, "parts": self.parts, "quanta": self.quanta, "state": self.state,
+            "cursor": self.cursor, "dt": self._per_env_f["dt"], "elapsed": self._per_env_f["elapsed"],
+            "spilled": self._totals["spilled"], "moving": self._per_env_i["moving"], "reals": self._reals,
+            "ints": self._ints, "thr_axis": int(ta), "thr_diag": int(td), "edges_on": 1, "edges_off": 0}
 
     def _grids(self, storage: str, shape: tuple[int, int, int], dtypes: dict) -> dict:
         """The (B, H, W) state arrays: ndarrays, or fields in an SNode tree of their own that is freed with
@@ -259,8 +270,8 @@ class TaichiBackend:
         s = self._sweep_id
         values = {}
         for p in range(n // 2):
-            values.update({f"slot{p}": 2 * p % SETTLE_CHUNK,
-                           f"since{p}{suffix}": self._since(fresh and p == 0, s + 2 * p), f"sweep{p}{suffix}": s + 2 * p})
+            values.update({f"slot{p}": 2 * p % SETTLE_CHUNK, f"sweep{p}{suffix}": s + 2 * p,
+                           f"since{p}{suffix}": self._since(fresh and p == 0, s + 2 * p)})
         if n % 2:
             values.update({"slot_last": (n - 1) % SETTLE_CHUNK,
                            f"since_last{suffix}": self._since(fresh and n == 1, s + n - 1),
@@ -306,8 +317,8 @@ class TaichiBackend:
         c = self.config
         self._per_env_f["dt"].fill(PARTICLE_CHECK_STEPS * c.particle_dt)
         budget, done = math.ceil(PARTICLE_MAX_TIME / (PARTICLE_CHECK_STEPS * c.particle_dt)), 0
-        names = ("h", "wall", "parts", "quanta", "state", "dt", "particle_dt", "dx", "q", "gravity", "friction",
-                 "everything", "moving", "stamp", "spans", "mark")
+        names = ("h", "wall", "parts", "quanta", "state", "dt", "reals", "everything", "moving", "stamp", "spans",
+                 "mark")
         per_look, most = PARTICLE_LAUNCHES_PER_LOOK
         while done < budget:
             m = min(per_look, budget - done)
@@ -375,12 +386,9 @@ class TaichiBackend:
         walls), n slippage sweeps in its window, then the load's spill and the parcels' flight; the blade's last
         marks cleared if the block "closes" the leg."""
         push = ("h", "target", "wall", "tables", "windows", "k", "blade", "window", "prev", "region", "old_region",
-                "wh", "dx", "half_width", "load_half_width", "load_length", "max_cut_q", "thr_axis", "thr_diag",
-                "floor", "line_cells", "hull_x", "hull_y", "stamp", "spans", "mark_before")
-        spill = ("h", "target", "wall", "blade", "region", "wh", "dx", "q", "half_width", "load_half_width",
-                 "load_length", "blade_q", "thr_axis", "cell_volume", "capacity", "empty_speed", "loaded_speed",
-                 "spill_speed", "particle_dt", "gravity", "friction", "parts", "quanta", "state", "cursor", "floor",
-                 "dt", "elapsed", "spilled", "moving", "stamp", "spans", "mark_after")
+                "wh", "reals", "ints", "floor", "line_cells", "hull_x", "hull_y", "stamp", "spans", "mark_before")
+        spill = ("h", "target", "wall", "blade", "region", "wh", "reals", "ints", "parts", "quanta", "state", "cursor",
+                 "floor", "dt", "elapsed", "spilled", "moving", "stamp", "spans", "mark_after")
 
         def of(j: int, names: tuple) -> tuple:  # sub-step j's index, and the marks before and after its sweeps
             own = {"k": f"k{j}", "mark_before": f"mark{j}", "mark_after": f"mark{j + 1}"}
