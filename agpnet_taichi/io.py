@@ -195,6 +195,7 @@ def config_difference(stored, expected, path: str = "") -> str | None:
 def agg_figure(size: tuple[float, float], dpi: float):
     """A Matplotlib figure on its own Agg canvas: no pyplot state, nothing to close. Matplotlib is imported here,
     lazily: only the commands that draw need it loaded."""
+    # matplotlib loads on first use: the light paths and `agpnet --help` do without it
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
 
 class ProgressBar:
     """A rich progress bar of ``total`` steps (episodes, epochs, updates) on stderr, or nothing when ``show`` is
-    false; the context gives ``advance()``. rich is imported only when shown."""
+    false; the context gives ``advance()``."""
 
     def __init__(self, show: bool, description: str, total: int):
         self.show, self.description, self.total = bool(show), description, total
@@ -14,10 +17,6 @@ class ProgressBar:
     def __enter__(self):
         if not self.show:
             return lambda: None
-        from rich.console import Console
-        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                                   TimeRemainingColumn)
-
         self._progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                                   TimeElapsedColumn(), TimeRemainingColumn(), console=Console(stderr=True))
         self._progress.__enter__()

@@ -21,7 +21,7 @@ CONNECT_TIMEOUT_S = 10.0
 def require_ray():
     """The ray module, or a RuntimeError that says how to install it."""
     try:
-        import ray
+        import ray  # the optional extra: imported only when asked for, to say how to install it if missing
     except ImportError as err:
         raise RuntimeError(f"--ray needs Ray, an optional extra of agpnet-taichi: {INSTALL_HINT}") from err
     return ray
@@ -70,7 +70,7 @@ def set_threads(threads: int) -> None:
 
 def use_task_cpus() -> None:
     """Inside a Ray task or actor: as many Taichi and torch threads as the CPUs Ray gave it (``set_threads``)."""
-    import ray
+    import ray  # the optional extra, here inside a Ray task, where it is installed
 
     set_threads(max(1, int(ray.get_runtime_context().get_assigned_resources().get("CPU", 1))))
 

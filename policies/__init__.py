@@ -10,6 +10,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from agpnet_taichi.io import config_dict, config_difference
+
 from .baselines import GreedyPolicy, RandomPolicy
 from .snp import SnPConfig, SnPPolicy
 
@@ -34,9 +36,7 @@ def shipped_net(name: str, env_config):
     """The ``PolicyNet`` of the shipped policy ``name``. A network depends on the observation alone, so only the
     observation config must match ``env_config``'s (the episode limit, the reward and the scenarios may
     differ; a checkpoint path, by contrast, must match the whole config)."""
-    from agpnet_taichi.io import config_dict, config_difference
-
-    from .checkpoint import load_checkpoint
+    from .checkpoint import load_checkpoint  # loads torch: on first use, as the module docstring says
 
     net, meta = load_checkpoint(SHIPPED[name])
     diff = config_difference(meta["config"]["observation"], config_dict(env_config)["observation"], "observation")
@@ -60,7 +60,7 @@ def make_policy(name, env_config, seed: int = 0, sample: bool = False):
     if name == "greedy":
         return GreedyPolicy(env_config)
     if name in SHIPPED or is_checkpoint_path(name):
-        from .checkpoint import NetworkPolicy
+        from .checkpoint import NetworkPolicy  # loads torch: on first use, as the module docstring says
         if name in SHIPPED:
             return NetworkPolicy(shipped_net(name, env_config), name, sample=sample, seed=seed)
         return NetworkPolicy.from_checkpoint(name, env_config, sample=sample, seed=seed)

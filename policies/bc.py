@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from agpnet_taichi.env.dataset import Dataset, load_dataset
 from agpnet_taichi.progress import ProgressBar
 
 from .networks import VARIANTS, PolicyNet, check_lambda_sigma, mode
@@ -180,8 +181,6 @@ def train_bc(dataset, config: BCConfig | None = None, net: PolicyNet | None = No
     ``train_episodes`` and ``holdout_episodes`` (indices into the episode table), ``chance`` (1 / P) and
     ``epochs``, one dict per epoch with ``train_loss`` and, with held-out episodes, ``holdout_loss`` and the
     agreement of the argmax actions with the expert's (``action_agreement``)."""
-    from agpnet_taichi.env.dataset import Dataset, load_dataset
-
     config = BCConfig() if config is None else config
     if not isinstance(config, BCConfig):
         raise ValueError(f"config must be a BCConfig or None, got {type(config).__name__}")

@@ -20,6 +20,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from agpnet_taichi import __version__
+from agpnet_taichi.env import EnvConfig
+from agpnet_taichi.io import atomic_write, check_format, config_difference, config_dict, jsonable
+
 from .networks import NETWORKS, PolicyNet, mask_outside, mode, sample
 
 FORMAT = "agpnet-checkpoint"
@@ -48,11 +52,6 @@ def save_checkpoint(path, net: nn.Module, meta: dict | None = None, *, config) -
     """Write ``net`` (a ``PolicyNet`` or ``ValueNet``), made for environments built with ``config`` (an
     ``EnvConfig``), to ``path`` atomically; ``meta`` (JSON-like plain types: training settings, history) is
     stored under ``"user"``. Returns the path."""
-    from agpnet_taichi import __version__
-    from agpnet_taichi.io import config_dict
-    from agpnet_taichi.io import jsonable
-    from agpnet_taichi.io import atomic_write
-
     if not isinstance(path, (str, os.PathLike)) or Path(path).is_dir():
         raise ValueError(f"path must be a file path (str or os.PathLike, not a folder), got {path!r}")
     name = type(net).__name__
@@ -87,10 +86,6 @@ def load_checkpoint(path, config=None) -> tuple[nn.Module, dict]:
     ``EnvConfig``), refuse a network made for another config, naming the first field that differs. Returns
     the net and the header: every entry but ``state_dict`` (``meta["user"]`` is what ``save_checkpoint`` was
     given). Every problem is a ValueError naming the file."""
-    from agpnet_taichi.io import config_dict, config_difference
-    from agpnet_taichi.io import check_format
-    from agpnet_taichi.env import EnvConfig
-
     if config is not None and not isinstance(config, EnvConfig):
         raise ValueError(f"config must be an EnvConfig or None, got {type(config).__name__}")
     if not isinstance(path, (str, os.PathLike)):

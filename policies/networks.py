@@ -34,6 +34,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from agpnet_taichi.sim.observation import ObservationConfig
+
 VARIANTS = ("yolo", "resnet")
 """Encoder variants: YOLO-lite-like and ResNet18-like."""
 NORMS = ("batch", "group")
@@ -259,7 +261,6 @@ class PolicyNet(nn.Module):
         if not (_is_int(hidden) and 1 <= hidden <= 65536):
             raise ValueError(f"hidden must be an integer in [1, 65536], got {hidden!r}")
         if dozer is None:
-            from agpnet_taichi.sim.observation import ObservationConfig
             dozer = (ObservationConfig().dozer_row * shape[1], shape[2] / 2)
         self.prior = GaussianPrior(shape[1:], dozer, lam)
         self.obs_shape, self.pixels, self.variant, self.norm = shape, int(pixels), variant, norm

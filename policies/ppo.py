@@ -392,7 +392,7 @@ def train_ppo(config: PPOConfig, env_config: EnvConfig | None, policy_net: nn.Mo
             raise ValueError("expert_data must be given when bc_coef > 0 (the RL+BC loss needs the expert's "
                              "observations and actions)")
         expert = _check_expert(expert_data, obs_shape, pixels)
-        from .bc import bc_loss  # only RL+BC needs it
+        from .bc import bc_loss  # only RL+BC needs it; here, as the local bc_loss is None without BC
 
     deterministic = (torch.are_deterministic_algorithms_enabled(),
                      torch.is_deterministic_algorithms_warn_only_enabled())

@@ -102,7 +102,7 @@ def soil_map(obs: np.ndarray, geometry: Geometry) -> tuple[np.ndarray, np.ndarra
 def detect_piles(obs: np.ndarray, geometry: Geometry, config: SnPConfig) -> tuple[np.ndarray, int]:
     """Label image (rows, cols) int32 of the piles (0 none, 1..n) and n: threshold on dH, closing, connected
     components, small components dropped."""
-    import cv2
+    import cv2  # loads on first use: `import agpnet_taichi.policies` (SnP, the parsers) goes without it
 
     dh, inside = soil_map(obs, geometry)
     mask = ((dh > config.threshold) & inside).astype(np.uint8)

@@ -33,14 +33,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from agpnet_taichi.env import EnvConfig
+from agpnet_taichi.env.dataset import concat_datasets, dataset_noise, load_dataset
 from agpnet_taichi.env.scenarios import SCENARIOS
 from agpnet_taichi.env.uncertainty import NoiseConfig
+from agpnet_taichi.io import atomic_write, config_dict, config_difference, jsonable
 from agpnet_taichi.kernels import STORAGES
 from agpnet_taichi.progress import ProgressBar
 from agpnet_taichi.sim.soil_sim import ARCHS, BACKENDS
 
-from .curl import MAX_PAD, SCOPES
-from .networks import NORMS, VARIANTS, check_lambda_sigma
+from .bc import BCLoop, action_agreement, predict_holdout, split_episodes
+from .checkpoint import load_checkpoint, save_checkpoint
+from .curl import CURL, MAX_PAD, SCOPES, HeightMapAugment
+from .networks import NORMS, OUTSIDE_CHANNEL, VARIANTS, PolicyNet, ValueNet, allowed_pixels, check_lambda_sigma
+from .ppo import PPOConfig, train_ppo
+from .residual import ResidualReward
+from .snp import SnPPolicy
+from .workers import RolloutPool
 
 ALGOS = ("bc", "bc+cl", "rl", "rl+bc", "rl+bc+cl", "rl+bc+cl+res", "rl+bc+res", "rl+cl", "rl+res")
 STATE_FORMAT = "agpnet-training-state"
@@ -174,8 +183,6 @@ def total_updates(config: TrainConfig) -> int:
 
 
 def _env_config(config: TrainConfig, dataset):
-    from agpnet_taichi.env import EnvConfig
-
     env_config = dataset.env_config() if dataset is not None else EnvConfig()
     if config.max_actions is not None:
         env_config = dataclasses.replace(env_config, max_actions=config.max_actions)
@@ -183,8 +190,6 @@ def _env_config(config: TrainConfig, dataset):
 
 
 def _ppo_config(config: TrainConfig):
-    from .ppo import PPOConfig
-
     return PPOConfig(num_envs=config.num_envs, num_steps=config.num_steps, total_steps=config.total_steps,
                      lr=2.5e-4 if config.lr is None else config.lr, num_minibatches=config.num_minibatches,
                      update_epochs=config.update_epochs, seed=config.seed,
@@ -204,9 +209,6 @@ def stored_config(stored) -> dict:
 
 def full_config(config: TrainConfig, env_config) -> dict:
     """What ``config.json`` holds: the train config, the env config and (rl) the PPO config."""
-    from agpnet_taichi.io import config_dict
-    from agpnet_taichi.io import jsonable
-
     out = {"format": "agpnet-train-config", "train": dataclasses.asdict(config), "env": config_dict(env_config)}
     if is_rl(config.algo):
         out["ppo"] = dataclasses.asdict(_ppo_config(config))
@@ -327,10 +329,6 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
         for path in config.datasets:
             if not Path(path).is_file():
                 raise ValueError(f"dataset {path}: no such file")
-        from agpnet_taichi.env.dataset import concat_datasets, load_dataset
-
-        from agpnet_taichi.env.dataset import dataset_noise
-
         loaded = [load_dataset(path) for path in config.datasets]
         noises = tuple(dataset_noise(d) for d in loaded)
         dataset = concat_datasets(loaded)
@@ -354,8 +352,6 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
     if resume:
         if not stored_path.is_file() or not (out / STATE_FILE).is_file():
             raise ValueError(f"--resume: {out} holds no run to resume ({CONFIG_FILE} and {STATE_FILE} needed)")
-        from agpnet_taichi.io import config_difference
-
         stored = stored_config(json.loads(stored_path.read_text()))
         diff = config_difference(stored, full)
         if diff:
@@ -374,8 +370,6 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
 def _check_labels_allowed(dataset, paths) -> None:
     """Refuse expert labels on pixels the outside mask gives probability 0: each would cost about -MASKED_LOGIT
     in the BC loss and swamp it."""
-    from .networks import OUTSIDE_CHANNEL, allowed_pixels
-
     obs = dataset.observations
     if obs.ndim != 4 or obs.shape[1] <= OUTSIDE_CHANNEL:
         return  # PolicyNet refuses the mask for such observations, naming the channel
@@ -391,9 +385,6 @@ def _check_labels_allowed(dataset, paths) -> None:
 
 def _init_weights(config: TrainConfig, env_config) -> dict:
     """The state dict of the ``init`` checkpoint, checked against the policy this run builds."""
-    from .checkpoint import load_checkpoint
-    from .networks import PolicyNet
-
     if not isinstance(config.init, (str, os.PathLike)):
         raise ValueError(f"init must be None or the path of a policy checkpoint, got {config.init!r}")
     net, _ = load_checkpoint(config.init, config=env_config)
@@ -408,8 +399,6 @@ def _init_weights(config: TrainConfig, env_config) -> dict:
 
 
 def _build_nets(config: TrainConfig, env_config):
-    from .networks import PolicyNet, ValueNet
-
     torch.manual_seed(config.seed)
     rl, norm = is_rl(config.algo), config.norm_used
     policy = PolicyNet.for_config(env_config, config.policy_net, config.lambda_sigma, norm=norm,
@@ -419,8 +408,6 @@ def _build_nets(config: TrainConfig, env_config):
     value = ValueNet.for_config(env_config, config.value_net, norm=norm) if rl else None
     curl = None
     if "cl" in parts(config.algo):  # built here, from the seeded global RNG, before any state is restored
-        from .curl import CURL, HeightMapAugment
-
         cl = config.cl_settings
         curl = CURL(policy.encoder, momentum=cl["momentum"], scope=cl["scope"],
                     augment=HeightMapAugment(pad=cl["pad"], height_noise=cl["height_noise"], seed=config.seed))
@@ -431,6 +418,7 @@ class _Run:
     """The run folder's writers: TensorBoard, checkpoints, training state."""
 
     def __init__(self, prep: Prepared, policy, value, purge_step: int | None, curl=None):
+        # tensorboard loads on first use: the parsers import this module (TrainConfig)
         from torch.utils.tensorboard import SummaryWriter
 
         self.prep, self.out = prep, Path(prep.config.out)
@@ -443,10 +431,6 @@ class _Run:
                 self.writer.add_scalar(key, float(value), step)
 
     def save(self, update: int, algo_state: dict) -> None:
-        from agpnet_taichi.io import atomic_write
-
-        from .checkpoint import save_checkpoint
-
         cfg, total = self.prep.config, total_updates(self.prep.config)
         meta = {"algo": cfg.algo, "update": update, "total_updates": total, "complete": update >= total,
                 "train": self.prep.full["train"],
@@ -478,8 +462,6 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = False, sto
     prep = prepared if prepared is not None and prepared.config == config else check_config(config, resume)
     if stop_after is not None and not (_int(stop_after) and stop_after >= 1):
         raise ValueError(f"stop_after must be None or an integer >= 1, got {stop_after!r}")
-    from agpnet_taichi.io import atomic_write
-
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     if not resume:
@@ -520,8 +502,6 @@ def _step_of(config: TrainConfig, update: int) -> int:
 
 def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, stop_after: int | None,
               ray: str = "auto") -> dict:
-    from .ppo import train_ppo
-
     config, every, total = prep.config, prep.config.checkpoint_every, total_updates(prep.config)
     expert = (prep.dataset.observations, prep.dataset.actions) if "bc" in parts(config.algo) else None
     last: dict = {}
@@ -546,9 +526,6 @@ def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
 
         hooks = {"extra_loss": extra_loss, "extra_params": curl.own_parameters(), "after_step": curl.update_key}
     if "res" in parts(config.algo):
-        from .residual import ResidualReward
-        from .snp import SnPPolicy
-
         class Recording(ResidualReward):
             """The residual reward, summing the env's and the expert's rewards of its steps for the charts."""
 
@@ -576,8 +553,6 @@ def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
         hooks["wrap_env"] = config.noise.wrap_vector
     pool = None
     if config.workers is not None:  # the workers wrap their own envs with the noise
-        from .workers import RolloutPool
-
         pool = RolloutPool(ray, config.workers, prep.ppo_config, prep.env_config, run.policy, run.value,
                            config.noise)
         hooks["workers"] = pool
@@ -605,8 +580,6 @@ def _train_rl(prep: Prepared, run: _Run, state: dict | None, progress: bool, sto
 
 
 def _train_bc(prep: Prepared, run: _Run, state: dict | None, progress: bool, stop_after: int | None) -> dict:
-    from .bc import BCLoop, action_agreement, predict_holdout, split_episodes
-
     config, data, net = prep.config, prep.dataset, run.policy
     total, every = total_updates(config), config.checkpoint_every
     lr = 1e-3 if config.lr is None else config.lr

@@ -19,6 +19,8 @@ import warnings
 import numpy as np
 import torch
 
+from agpnet_taichi.env import GradingVectorEnv
+from agpnet_taichi.env.scenarios import scenario_names
 from agpnet_taichi.ray_cluster import connect, shards, use_task_cpus
 
 from .networks import PolicyNet, ValueNet
@@ -36,9 +38,6 @@ class _Shard:
 
     def __init__(self, ppo_config, env_config, first: int, n: int, policy_args: dict, value_args: dict, noise):
         use_task_cpus()
-        from agpnet_taichi.env import GradingVectorEnv
-        from agpnet_taichi.env.scenarios import scenario_names
-
         names = scenario_names(ppo_config.scenario)
         turned = names[first % len(names):] + names[:first % len(names)]  # local env j plays global env first + j's
         envs = GradingVectorEnv(n, turned, env_config, backend=ppo_config.backend, arch=ppo_config.arch,

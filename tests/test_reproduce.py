@@ -101,6 +101,7 @@ def test_rerun_retrains_and_reevaluates_nothing(table, dataset, monkeypatch):
         raise AssertionError("evaluated again")
 
     monkeypatch.setattr("agpnet_taichi.experiments.evaluate.evaluate", refuse)
+    monkeypatch.setattr(reproduce, "evaluate", refuse)  # reproduce imports it at its top
     report = _table(out, dataset)
     assert {f: (f.stat().st_mtime_ns, _sha(f)) for f in files} == before
     assert (out / "table1.json").read_text() == table_json

@@ -4,10 +4,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .. import __version__
+from ..kernels import runtime
+from ..kernels.runtime import ARCHS
+from ..sim import BACKENDS
 from .options import positive_int
 
 
 def run_demo(args) -> int:
+    # command code, imported when the command runs (the cli's pattern: no command code at a module's top)
     from ..experiments.demo import GRADING_SCENARIO, run_grading_demo
     from ..experiments.evaluate import to_markdown
 
@@ -23,6 +28,7 @@ def run_demo(args) -> int:
 
 
 def run_pushes(args) -> int:
+    # command code, imported when the command runs (the cli's pattern: no command code at a module's top)
     from ..experiments.demo import format_table, run_pushes
 
     results = run_pushes(Path(args.out), size=args.size, piles=args.piles, seed=args.seed, arch=args.arch)
@@ -32,18 +38,12 @@ def run_pushes(args) -> int:
 
 
 def run_info(args) -> int:
-    from .. import __version__
-    from ..kernels import runtime
-
     print(f"agpnet-taichi {__version__}; Taichi arch for arch={args.arch!r}: {runtime.resolve_arch(args.arch)}")
     return 0
 
 
 def add(sub) -> None:
     """The parsers of this module's commands, on ``sub`` (``main``'s subparsers)."""
-    from ..kernels.runtime import ARCHS
-    from ..sim import BACKENDS
-
     demo = sub.add_parser("demo", help="SnP (and the random policy) grading seeded Init sites: print the metrics "
                                        "table, write the figures of SnP's episode 0")
     demo.add_argument("--out", default="agpnet_demo", help="folder for the figures (default: agpnet_demo/)")

@@ -4,10 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..env.dataset import load_dataset
+from ..env.scenarios import SCENARIOS
+from ..policies import NAMES, POLICIES
 from .options import PAPER, check_ray, env_config, noise, noise_flags, policy_arg, positive_int, ray_flags, run_options
 
 
 def run_evaluate(args) -> int:
+    # command code, imported when the command runs (the cli's pattern: no command code at a module's top)
     from ..experiments.evaluate import evaluate, to_markdown, write_csv, write_json
 
     if args.figures:
@@ -34,6 +38,7 @@ def run_evaluate(args) -> int:
 
 
 def run_paired(args) -> int:
+    # command code, imported when the command runs (the cli's pattern: no command code at a module's top)
     from ..experiments.evaluate import paired, paired_markdown, read_json
 
     evaluations = []
@@ -51,6 +56,7 @@ def run_paired(args) -> int:
 
 
 def run_render(args) -> int:
+    # command code, imported when the command runs (the cli's pattern: no command code at a module's top)
     from ..experiments.figures import write_episode_figures
     from ..experiments.rollout import run_episodes
 
@@ -67,8 +73,8 @@ def run_render(args) -> int:
 
 
 def run_collect(args) -> int:
+    # command code, imported when the command runs (the cli's pattern: no command code at a module's top)
     from ..experiments.collect import collect_dataset
-    from ..env.dataset import load_dataset
 
     config = env_config(args)
     path = collect_dataset(args.policy, args.scenario, args.episodes, seed=args.seed, config=config,
@@ -83,9 +89,8 @@ def run_collect(args) -> int:
 
 def add(sub) -> None:
     """The parsers of this module's commands, on ``sub`` (``main``'s subparsers)."""
-    from ..env.scenarios import SCENARIOS
+    # command code, imported when main builds the parsers (the cli's pattern: no command code at a module's top)
     from ..experiments.evaluate import METRICS
-    from ..policies import NAMES, POLICIES
 
     ev = sub.add_parser("evaluate", help="every policy on every scenario over the same seeded episodes; print the "
                                          "table, write JSON, CSV and figures")

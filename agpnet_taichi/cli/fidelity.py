@@ -2,18 +2,22 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
+from ..env.scenarios import SCENARIOS
+from ..io import atomic_write
+from ..kernels.runtime import ARCHS
+from ..policies import NAMES
 from .options import PAPER, env_config, policy_arg, positive_int
 
 
 def run(args) -> int:
-    from ..io import atomic_write
-
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         args.parser.error(f"--out must be a folder (or not exist yet), got the file {args.out}")
     if args.physics:
+        # command code, imported when (and as far as) the command runs (the cli's pattern)
         from ..experiments.physics_suite import physics_json, physics_markdown, physics_report
 
         report = physics_report(arch=args.arch, shared=None if args.shared is None else Path(args.shared))
@@ -26,8 +30,7 @@ def run(args) -> int:
         return 0
     config = env_config(args)
     if args.sweep:
-        import json
-
+        # command code, as above
         from ..experiments.physics_suite import sensitivity_markdown, sensitivity_sweep
 
         sweep = sensitivity_sweep(episodes=args.episodes, scenario=args.scenario[0], seed=args.seed, arch=args.arch,
@@ -38,6 +41,7 @@ def run(args) -> int:
             path = atomic_write(out / name, lambda tmp, body=body: Path(tmp).write_text(body, encoding="utf-8"))
             print(f"wrote: {path}")
         return 0
+    # command code, as above (experiments.fidelity loads cv2 through the hardware package)
     from ..experiments.fidelity import fidelity_report, to_markdown, write_report
 
     try:
@@ -53,10 +57,6 @@ def run(args) -> int:
 
 def add(sub) -> None:
     """The parsers of this module's commands, on ``sub`` (``main``'s subparsers)."""
-    from ..env.scenarios import SCENARIOS
-    from ..kernels.runtime import ARCHS
-    from ..policies import NAMES
-
     fid = sub.add_parser("fidelity", help="the Taichi simulator against the light one: the same seeded actions "
                                           "replayed on both (height RMSE, volume left, time per action per step), "
                                           "each policy's metrics on each and whether their ranking changes; "

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..kernels.runtime import ARCHS
+from ..sim import BACKENDS
 
 
 def run(args) -> int:
+    # command code (the hardware package loads cv2), imported when the command runs (the cli's pattern)
     from ..hardware.compare import compare_session, to_markdown, write_report
 
     if Path(args.out).exists() and not Path(args.out).is_dir():
@@ -23,9 +26,6 @@ def run(args) -> int:
 
 def add(sub) -> None:
     """The parsers of this module's commands, on ``sub`` (``main``'s subparsers)."""
-    from ..kernels.runtime import ARCHS
-    from ..sim import BACKENDS
-
     cmp = sub.add_parser("compare", help="replay a prototype session in the simulator from its first measured height "
                                          "map; print height RMSE, MAE, bias, p95, volume, graded IoU and Chamfer per "
                                          "step and backend, write compare.json and compare.png (Fig. 1)")

@@ -4,6 +4,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
+
+from ..env import EnvConfig
+from ..env.scenarios import SCENARIOS
+from ..env.uncertainty import NO_NOISE, NoiseConfig
+from ..kernels import STORAGES
+from ..kernels.runtime import ARCHS
+from ..policies import NAMES, is_checkpoint_path
+from ..ray_cluster import connect
+from ..sim import BACKENDS
 
 PAPER = ["init", "continuous", "edge"]
 """The paper's scenarios: the default of the commands that take several."""
@@ -11,8 +21,6 @@ PAPER = ["init", "continuous", "edge"]
 
 def env_config(args):
     """The default ``EnvConfig``, with ``--max-actions`` where given."""
-    from ..env import EnvConfig
-
     config = EnvConfig()
     return config if args.max_actions is None else dataclasses.replace(config, max_actions=args.max_actions)
 
@@ -21,8 +29,6 @@ def noise(args, default=None):
     """The ``NoiseConfig`` of ``--pose-noise`` and ``--height-noise`` (each level already checked by
     ``noise_level``; here the hole rate's range), or ``default`` where neither was given (None: no noise); a bad
     value stops with the parser's error, naming the flag, before anything runs."""
-    from ..env.uncertainty import NO_NOISE, NoiseConfig
-
     pose, height = getattr(args, "pose_noise", None), getattr(args, "height_noise", None)
     if pose is None and height is None:
         return NO_NOISE if default is None else default
@@ -46,8 +52,6 @@ def ray_flags(parser, what: str) -> None:
 def check_ray(args) -> None:
     """--workers only with --ray; --ray's address, Ray itself and the cluster joined (``ray_cluster.connect``), or
     the parser's error, before anything runs."""
-    from ..ray_cluster import connect
-
     if args.ray is None:
         if args.workers is not None:
             args.parser.error("--workers needs --ray")
@@ -60,7 +64,7 @@ def check_ray(args) -> None:
 
 def evaluation_flags(parser, scenarios, episodes: int, per: str, seeds_note: str = "") -> None:
     """--scenario, --episodes and --seed-eval of the reproduce commands."""
-    from ..env.scenarios import SCENARIOS
+    # command code, imported when main builds the parsers (the cli's pattern: no command code at a module's top)
     from ..experiments.reproduce import SEED_EVAL
 
     parser.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=scenarios,
@@ -80,8 +84,6 @@ def positive_int(text: str) -> int:
 
 def noise_level(text: str) -> float:
     """A noise level: a finite number >= 0 (argparse names the flag in its error)."""
-    import math
-
     try:
         value = float(text)
     except ValueError:
@@ -128,8 +130,6 @@ def config_flags(parser, cls, names) -> None:
 
 def policy_arg(text: str) -> str:
     """A policy name or the path of a checkpoint file (``make_policy`` reads the checkpoint itself)."""
-    from ..policies import NAMES, is_checkpoint_path
-
     if text not in NAMES and not is_checkpoint_path(text):
         raise argparse.ArgumentTypeError(f"must be one of {NAMES} or the path of a checkpoint file, got {text!r}")
     return text
@@ -137,10 +137,6 @@ def policy_arg(text: str) -> str:
 
 def run_options(parser, num_envs: bool = True) -> None:
     """The simulator options the evaluate, render and collect commands share."""
-    from ..kernels import STORAGES
-    from ..kernels.runtime import ARCHS
-    from ..sim import BACKENDS
-
     parser.add_argument("--backend", choices=BACKENDS, default="taichi", help="soil simulator (default taichi)")
     parser.add_argument("--storage", choices=STORAGES, default="ndarray", help="height grids (default ndarray)")
     parser.add_argument("--arch", choices=ARCHS, default="auto")

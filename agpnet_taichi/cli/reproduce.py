@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+from ..env.scenarios import SCENARIOS
+from ..kernels import STORAGES
+from ..kernels.runtime import ARCHS
+from ..sim import BACKENDS
 from .options import (PAPER, check_ray, config_flags, evaluation_flags, noise, noise_flags, noise_level, positive_int,
                       ray_flags)
 
 
 def run(args) -> int:
+    # command code, imported when the command runs (the cli's pattern: no command code at a module's top)
     from ..experiments import reproduce
+    from ..experiments.distributed import Cluster
 
     if args.reproduce == "noise":
         options = {f: getattr(args, f) for f in ("backend", "storage", "arch", "seed")}
@@ -44,8 +50,6 @@ def run(args) -> int:
     check_ray(args)
     cluster = None
     if args.ray is not None:
-        from ..experiments.distributed import Cluster
-
         cluster = Cluster(args.ray, args.workers, args.train_cpus)
     run = reproduce.run_table if args.reproduce == "table" else reproduce.run_ablations
     report = run(plan, progress=True, cluster=cluster)
@@ -57,12 +61,10 @@ def run(args) -> int:
 
 def add(sub) -> None:
     """The parsers of this module's commands, on ``sub`` (``main``'s subparsers)."""
-    from ..kernels.runtime import ARCHS
+    # command code (policies.train loads torch), imported when main builds the parsers (the cli's pattern)
+    from ..experiments.reproduce import (BC_STEPS, DAGGER_EPISODES, EXPERT_EPISODES, FINETUNE_LR, FINETUNE_STEPS, NOISE,
+                                         NOISE_EPISODES, NOISE_LEVELS, RL_STEPS, TABLES)
     from ..policies.train import TrainConfig
-    from ..env.scenarios import SCENARIOS
-    from ..sim import BACKENDS
-
-    from ..experiments.reproduce import BC_STEPS, RL_STEPS, TABLES
 
     rep = sub.add_parser("reproduce", help="the paper's runs and tables end to end: train, evaluate, write Table I "
                                            "or the ablations")
@@ -101,10 +103,6 @@ def add(sub) -> None:
                             "this machine's torch threads, as a local run; the checkpoints equal the local ones "
                             "only at the same thread count)")
         p.set_defaults(run=run, parser=p)
-    from ..kernels import STORAGES
-    from ..experiments.reproduce import (DAGGER_EPISODES, EXPERT_EPISODES, FINETUNE_LR, FINETUNE_STEPS, NOISE,
-                                         NOISE_EPISODES, NOISE_LEVELS)
-
     rep_noise = rep_sub.add_parser(
         "noise", help="the uncertainty study: SnP, the shipped policy and the shipped policy fine-tuned by DAgger "
                       "under noise, each evaluated with and without it; writes noise.md/.json/.csv and noise.png "

@@ -5,10 +5,12 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+from ..ray_cluster import connect
 from .options import config_flags, noise, noise_flags, positive_int
 
 
 def run(args) -> int:
+    # command code (policies.train loads torch), imported when the command runs (the cli's pattern)
     from ..policies.train import TrainConfig, check_config, train
 
     fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name != "noise"}
@@ -23,8 +25,6 @@ def run(args) -> int:
     if args.ray is not None and config.workers is None:
         args.parser.error("--ray needs --workers")
     if config.workers is not None:
-        from ..ray_cluster import connect
-
         try:
             connect(args.ray or "auto")
         except (ValueError, RuntimeError) as err:
@@ -39,6 +39,7 @@ def run(args) -> int:
 
 def add(sub) -> None:
     """The parsers of this module's commands, on ``sub`` (``main``'s subparsers)."""
+    # command code (policies.train loads torch), imported when main builds the parsers (the cli's pattern)
     from ..policies.train import TrainConfig
 
     tr = sub.add_parser("train", help="train a learner (bc, rl, their hybrids) into a run folder: TensorBoard logs, "

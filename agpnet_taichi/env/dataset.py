@@ -30,6 +30,7 @@ from .. import __version__
 from ..io import atomic_write, config_difference, config_dict, config_from_dict, jsonable, read_npz
 from .episode import Episode
 from .grading import EnvConfig
+from .uncertainty import NoiseConfig
 
 FORMAT = "agpnet-dataset"
 FORMAT_VERSION = 1
@@ -320,8 +321,6 @@ def _check_tables(a: dict[str, np.ndarray], meta: dict, bad) -> None:
 def dataset_noise(data: Dataset):
     """The ``uncertainty.NoiseConfig`` the dataset's episodes ran under (``collect_dataset``'s ``noise``); a file
     without it was collected without noise (written before the setting existed, or not by ``collect_dataset``)."""
-    from .uncertainty import NoiseConfig
-
     collect = data.user_meta.get("collect") if isinstance(data.user_meta, dict) else None
     return NoiseConfig.from_dict(collect.get("noise") if isinstance(collect, dict) else None)
 

@@ -304,7 +304,7 @@ def render_site(dh: np.ndarray, config: SimConfig, pose: np.ndarray, trajectory:
                 zone: np.ndarray | None, scale: int = 3) -> np.ndarray:
     """An RGB picture (uint8) of dH (blue below the target, white at it, brown above), the target zone's
     outline, the trajectory and the dozer (a triangle pointing along its heading); row 0 at the top is y max."""
-    import cv2
+    import cv2  # loads on first use: `import agpnet_taichi.env` goes without it
 
     level = np.clip(dh / max(float(np.abs(dh).max()), 1e-6), -1, 1)
     rgb = np.empty((*dh.shape, 3), np.float64)

@@ -13,6 +13,10 @@ import numpy as np
 from ..env import EnvConfig
 from ..env.dataset import write_dataset
 from ..env.episode import Episode
+from ..env.scenarios import SCENARIOS
+from ..env.uncertainty import noise_of
+from ..policies import make_policy
+from .rollout import run_episodes
 
 
 def relabel(episodes: Sequence[Episode], labeller, name: str) -> list[Episode]:
@@ -49,11 +53,6 @@ def collect_dataset(policy, scenarios, episodes: int, seed: int = 0, config: Env
     (``dataset_noise``). A labeller labels from the true state (``relabel``: the observation without the noise),
     so that the learner is taught what the expert does where it stands, not what it would do misled by the
     noise (without noise the two are the same); ``meta["user"]["collect"]["label_view"]`` is then "true"."""
-    from ..policies import make_policy
-    from .rollout import run_episodes
-    from ..env.scenarios import SCENARIOS
-    from ..env.uncertainty import noise_of
-
     names = [scenarios] if isinstance(scenarios, str) else list(scenarios) if isinstance(scenarios, Sequence) else None
     if not names or any(s not in SCENARIOS for s in names) or len(set(names)) != len(names):
         raise ValueError(f"scenarios must be one or more distinct names from {SCENARIOS}, got {scenarios!r}")

@@ -9,19 +9,19 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..env import EnvConfig
 from ..io import atomic_write
 from ..sim import SoilSim
 from ..sim.config import SimConfig
-
-if TYPE_CHECKING:
-    from .evaluate import Evaluation
+from .evaluate import Evaluation, evaluate
+from .figures import write_episode_figures
 
 
 @dataclass(frozen=True)
@@ -79,6 +79,7 @@ def zone_volume(config: SimConfig, h: np.ndarray) -> float:
 
 def write_figure(results: list[DemoResult], config: SimConfig, path: Path) -> None:
     """Height maps before and after, one row per backend, written atomically."""
+    # matplotlib loads on first use: the light paths and `agpnet --help` do without it
     import matplotlib
 
     matplotlib.use("Agg")
@@ -141,13 +142,6 @@ def run_grading_demo(out_dir, episodes: int = 2, seed: int = 0, backend: str = "
     """SnP, the shipped policy and the random policy on ``episodes`` Init episodes (episode k reset with ``seed + k``), on
     ``EnvConfig()`` with ``max_actions`` replaced where given, ndarray storage; the dH maps are kept for episode 0
     only, and SnP's are drawn into ``out_dir`` (created if missing) with the prefix ``GRADING_PREFIX``."""
-    import dataclasses
-
-    # figures (matplotlib) is imported before the episodes run: fail early where it is missing.
-    from ..env import EnvConfig
-    from .evaluate import evaluate
-    from .figures import write_episode_figures
-
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ValueError(f"out_dir must be a folder (or not exist yet), got the file {str(out)!r}")

@@ -21,14 +21,13 @@ from pathlib import Path
 
 from ..progress import ProgressBar
 from ..ray_cluster import check_address, connect, shards, use_task_cpus
+from .rollout import recorded_episodes, run_episodes
 
 
 def _shard(policy: str, scenario: str, first: int, count: int, seed: int, recorded: frozenset, options: dict):
     """Episodes first .. first + count - 1 of one cell (reset seeds seed + k), on a simulator of this worker's
     own, with as many threads as the task holds CPUs. The episodes not recorded come back without their
     observations: they are the bulk of an episode, and the table needs none of them."""
-    from .rollout import run_episodes
-
     use_task_cpus()
     keep = {k - first for k in recorded if first <= k < first + count}
     episodes = run_episodes(policy, scenario, count, seed=seed + first, record_maps=keep, **options)
@@ -42,8 +41,6 @@ def run_cells(cells: Sequence[tuple[str, str]], episodes: int, seed: int, addres
     ``run_episodes`` gives them, run on the Ray cluster at ``address`` (``connect``) in ``workers`` shards a cell
     (default: the cluster's CPUs), each a task of one CPU. ``options`` go to ``run_episodes`` (config, backend,
     storage, arch, num_envs, noise, sample)."""
-    from .rollout import recorded_episodes
-
     if workers is not None and not (isinstance(workers, int) and not isinstance(workers, bool) and workers >= 1):
         raise ValueError(f"workers must be None or an integer >= 1, got {workers!r}")
     recorded = frozenset(recorded_episodes(record_maps, episodes))
@@ -76,7 +73,7 @@ def _collect(data, backend: str, storage: str, arch: str) -> str:
 def _train(run, *after) -> str:
     """Task: a training run trained or resumed (``reproduce.train_run``) once the tasks ``after`` (its dataset, its
     warm start) are done, on as many threads as it holds CPUs."""
-    from .reproduce import train_run
+    from .reproduce import train_run  # not at the top: a cycle (reproduce imports evaluate, which imports this)
 
     use_task_cpus()
     return str(train_run(run))

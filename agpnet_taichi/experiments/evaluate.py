@@ -21,8 +21,14 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import binomtest
 
-from ..io import atomic_write, jsonable
+from .. import __version__
+from ..env import EnvConfig
 from ..env.episode import Episode
+from ..env.scenarios import SCENARIOS
+from ..env.uncertainty import NoiseConfig, noise_of
+from ..io import atomic_write, jsonable
+from ..policies import NAMES, POLICIES, SHIPPED, is_checkpoint_path
+from .distributed import run_cells
 from .rollout import recorded_episodes, run_episodes
 
 FORMAT = 2
@@ -62,8 +68,6 @@ class Evaluation:
 def _names(value, known: Sequence[str], parameter: str, paths: bool = False) -> list[str]:
     """A name or a list of distinct names out of ``known`` (or, with ``paths``, checkpoint file paths), as a
     list."""
-    from ..policies import is_checkpoint_path
-
     names = [value] if isinstance(value, str) else list(value) if isinstance(value, Sequence) else None
     if not names or len(set(names)) != len(names) or any(
             not isinstance(n, str) or (n not in known and not (paths and is_checkpoint_path(n))) for n in names):
@@ -75,10 +79,6 @@ def _names(value, known: Sequence[str], parameter: str, paths: bool = False) -> 
 def check_request(policies, scenarios, episodes, seed, config):
     """What a run of policies over seeded scenario episodes takes, checked: (policy names, scenario names,
     episodes, seed, EnvConfig), or a ValueError naming the parameter."""
-    from ..env import EnvConfig
-    from ..env.scenarios import SCENARIOS
-    from ..policies import NAMES
-
     policy_names = _names(policies, NAMES, "policies", paths=True)
     scenario_names = _names(scenarios, SCENARIOS, "scenarios")
     if not (isinstance(episodes, (int, np.integer)) and not isinstance(episodes, bool) and episodes >= 1):
@@ -111,9 +111,7 @@ def trained_noise(policy) -> dict | None:
     the env it stepped in, rl; of each dataset it cloned, bc), each a ``NoiseConfig.to_dict()``; None for the
     rule-based policies. A checkpoint written before noise settings were recorded was trained without noise (no
     command could add any then)."""
-    from ..env.uncertainty import NoiseConfig
-    from ..policies import POLICIES, SHIPPED
-    from ..policies.checkpoint import load_checkpoint
+    from ..policies.checkpoint import load_checkpoint  # loads torch: on first use, the rule-based policies do without
 
     if policy in POLICIES:
         return None
@@ -127,8 +125,6 @@ def noise_meta(noise, trained: dict) -> dict:
     """The meta keys of an evaluation under ``noise`` of policies trained under ``trained`` ({policy: noise or
     None}): ``noise`` and ``trained_noise``, written only where some noise is involved (an evaluation without them
     ran, and its checkpoints were trained, without noise), so that files of clean evaluations stay as before."""
-    from ..env.uncertainty import NoiseConfig, noise_of
-
     noise = noise_of(noise)
     involved = noise.active or any(
         t is not None and any(NoiseConfig.from_dict(d).active for d in [t["env"], *t["datasets"]])
@@ -152,9 +148,6 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
     address of a Ray cluster ("auto": a local one) that runs each cell's episodes in ``workers`` shards
     (``distributed.run_cells``): the table and the values are the local run's, bit for bit; the episodes not
     recorded come back without their observations."""
-    from .. import __version__
-    from ..env.uncertainty import noise_of
-
     policy_names, scenario_names, episodes, seed, config = check_request(policies, scenarios, episodes, seed, config)
     noise = noise_of(noise)
     # backend, storage and arch are checked by the first simulator, before any episode runs.
@@ -170,8 +163,6 @@ def evaluate(policies, scenarios, episodes: int, seed: int = 0, config=None, bac
         episodes_of = {cell: run_episodes(*cell, int(episodes), seed=int(seed), record_maps=record_maps,
                                           progress=progress, **options) for cell in cells}
     else:
-        from .distributed import run_cells
-
         episodes_of = run_cells(cells, int(episodes), int(seed), ray, workers, record_maps, progress, **options)
     table: dict = {p: {} for p in policy_names}
     runs: dict = {p: {} for p in policy_names}
@@ -208,8 +199,6 @@ def to_markdown(evaluation: Evaluation) -> str:
 
 def noise_note(meta: dict) -> str:
     """The caption's note on the noise (" Under noise: ...") where the evaluation ran under noise, else ""."""
-    from ..env.uncertainty import NoiseConfig
-
     noise = NoiseConfig.from_dict(meta.get("noise"))
     return f" Under noise: {noise.describe()}." if noise.active else ""
 
@@ -284,8 +273,6 @@ def paired(evaluations: Sequence[Evaluation], baseline: str, metric: str = "rewa
     The evaluations must share backend, storage and ``EnvConfig`` and hold per-episode values; a (scenario,
     seed) met twice is refused. They must also share the noise they ran under (``meta.noise``; none where absent).
     """
-    from ..env.uncertainty import NoiseConfig
-
     if metric not in METRICS:
         raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
     evaluations = list(evaluations)

@@ -39,8 +39,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import __version__
+from ..env import EnvConfig, GradingEnv
 from ..hardware.compare import bias, mae, p95, rmse
-from ..io import atomic_write
+from ..io import agg_figure, atomic_write, jsonable
+from .evaluate import DIGITS, HEADERS, METRICS, check_request, evaluate
 
 BACKENDS = ("taichi", "light")
 """The two simulators compared: the first is the reference in every difference (taichi - light)."""
@@ -88,8 +91,6 @@ def replay_actions(actions, scenario: str, seed: int, config=None, backend: str 
     them, recording dH, the volume left and each action's machine time. ``start`` ((H, W) heights, e.g. another
     trace's ``start``) replaces the reset's heights (the scenario, pose, target and dumps stay the seed's; the
     soil to grade is measured on ``start``)."""
-    from ..env import EnvConfig, GradingEnv
-
     config = EnvConfig() if config is None else config
     a = np.asarray(actions)
     if a.ndim != 2 or a.shape[1] != 2 or not np.issubdtype(a.dtype, np.integer):
@@ -192,9 +193,6 @@ class FidelityReport:
 def fidelity_report(policies=("snp", "agpnet"), scenarios=("init", "continuous", "edge"), episodes: int = 5,
                     seed: int = 0, config=None, arch: str = "auto", reverse: bool = True) -> FidelityReport:
     """Run the comparison of the module docstring; every argument is checked before anything runs."""
-    from .. import __version__
-    from .evaluate import METRICS, check_request, evaluate
-
     policy_names, scenario_names, episodes, seed, config = check_request(policies, scenarios, episodes, seed, config)
 
     wall: dict = {"closed_loop": {}, "replay": {b: 0.0 for b in BACKENDS}}
@@ -312,8 +310,6 @@ def to_markdown(report: FidelityReport) -> str:
                     lines.append(f"| {policy} | {scenario} | {m['same_start_initial_rmse'] * 1e3:.3f} | "
                                  f"{m['same_start_mean_rmse'] * 1e3:.2f} | {m['same_start_final_rmse'] * 1e3:.2f} | "
                                  f"{m['final_volume_taichi']:.3f} | {m['same_start_final_volume_light']:.3f} |")
-    from .evaluate import DIGITS, HEADERS, METRICS
-
     lines += ["", "## Closed loop: each policy's own episodes on each backend", "",
               "| policy | scenario | " + " | ".join(f"{HEADERS[m]} taichi / light" for m in METRICS) + " |",
               "|---|---|" + "---:|" * len(METRICS)]
@@ -342,8 +338,6 @@ def _write_text(path, text: str) -> Path:
 
 
 def write_json(report: FidelityReport, path) -> Path:
-    from ..io import jsonable
-
     text = json.dumps(jsonable(report.to_dict(), "report"), indent=2, ensure_ascii=False, allow_nan=False) + "\n"
     return _write_text(path, text)
 
@@ -351,8 +345,6 @@ def write_json(report: FidelityReport, path) -> Path:
 def difference_figure(report: FidelityReport, config, path, *, dpi: float = 80) -> Path:
     """The final dH of each backend (one scale) and taichi - light (a symmetric scale) of the first replayed
     episode."""
-    from ..io import agg_figure
-
     def limit(x) -> float:  # robust: the light backend's ridges are tall spikes that would wash out the rest
         return max(float(np.percentile(np.abs(x), CLIP_PERCENTILE)), 1e-6)
 
@@ -378,8 +370,6 @@ def difference_figure(report: FidelityReport, config, path, *, dpi: float = 80) 
 def volume_figure(report: FidelityReport, path, *, dpi: float = 80) -> Path:
     """Volume left per step of every same-actions replay: one panel per (policy, scenario), taichi solid and
     light dashed, one colour per episode."""
-    from ..io import agg_figure
-
     cells = list(dict.fromkeys((p, s) for p, s, _, _ in report.volume_curves))
     cols = min(3, len(cells))
     rows = math.ceil(len(cells) / cols)

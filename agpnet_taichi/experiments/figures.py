@@ -143,6 +143,7 @@ def _draw_map(ax, dh: np.ndarray, sim: SimConfig, limit: float, zone: np.ndarray
 
 
 def _draw_path(ax, trajectory: np.ndarray, cut: int) -> None:
+    # matplotlib loads on first use: the light paths and `agpnet --help` do without it
     from matplotlib.collections import LineCollection
 
     points = np.asarray(trajectory)[:cut, :2]
@@ -152,6 +153,7 @@ def _draw_path(ax, trajectory: np.ndarray, cut: int) -> None:
 
 
 def _draw_dozer(ax, pose: np.ndarray, sim: SimConfig, filled: bool = True, colour: str = DOZER_COLOUR):
+    # matplotlib loads on first use: the light paths and `agpnet --help` do without it
     from matplotlib.patches import Polygon
 
     # Translucent: the machine is large against the site, and the soil under it must stay readable.
@@ -162,6 +164,7 @@ def _draw_dozer(ax, pose: np.ndarray, sim: SimConfig, filled: bool = True, colou
 
 
 def _legend(fig, past: bool) -> None:
+    # matplotlib loads on first use: the light paths and `agpnet --help` do without it
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
@@ -274,6 +277,7 @@ def episode_animation(episode: Episode, config: EnvConfig, path: str | os.PathLi
     t_total = _check_episode(episode, sim)
     maps, poses, traj = np.asarray(episode.maps), np.asarray(episode.poses), np.asarray(episode.trajectory)
     rewards = np.asarray(episode.rewards, np.float64)
+    # matplotlib loads on first use: the light paths and `agpnet --help` do without it
     from matplotlib.collections import LineCollection
 
     w, h = _panel_size(sim)
@@ -297,6 +301,7 @@ def episode_animation(episode: Episode, config: EnvConfig, path: str | os.PathLi
 
     if path.suffix.lower() == ".gif":
         def write(tmp: str) -> None:
+            # matplotlib loads on first use: the light paths and `agpnet --help` do without it
             from matplotlib.animation import PillowWriter
 
             writer = PillowWriter(fps=fps)
@@ -306,6 +311,7 @@ def episode_animation(episode: Episode, config: EnvConfig, path: str | os.PathLi
                     writer.grab_frame()
     else:
         def write(tmp: str) -> None:
+            # cv2 loads on first use: only an .mp4 needs it
             import cv2
 
             video = None

@@ -16,11 +16,15 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from ..env import EnvConfig
+from ..sim import BACKENDS, SoilSim
 from ..sim.config import SimConfig
+from .rollout import run_episodes
 
 __all__ = [
     "cone_slopes",
@@ -112,8 +116,6 @@ def _check(name, backend, reference, measured, unit, tolerance, note="", applies
 
 
 def _sim(config: SimConfig, backend: str, arch: str):
-    from ..sim import SoilSim
-
     return SoilSim(config, backend=backend, arch=arch if backend == "taichi" else "auto")
 
 
@@ -293,7 +295,7 @@ def _sandbox(cfg: SimConfig, backend: str, arch: str, shared: Path | None) -> li
     if path is None or not path.is_file():
         return [_check(name, backend, 0.0, None, "fraction", None, applies=False,
                        note=f"skipped: {'no shared folder given' if shared is None else f'{path} not found'}")]
-    from ..hardware.perception import sandbox_height_map
+    from ..hardware.perception import sandbox_height_map  # the hardware package loads cv2: only this check needs it
 
     cell = 0.01
     hmap = sandbox_height_map(np.load(path), cell_size=cell)
@@ -337,8 +339,6 @@ def physics_report(arch: str = "auto", shared: Path | None = None, backends=("ta
     ``arch``: where the Taichi kernels run; ``shared``: the shared folder holding ``data/real_sandbox`` (the
     sandbox check is skipped, with a reason, when it is None or the file is absent); ``config``: the soil and
     machine (default ``SimConfig.small_dozer()``). Deterministic: the same call gives the same report."""
-    from ..sim import BACKENDS
-
     cfg = SimConfig.small_dozer() if config is None else config
     if not isinstance(cfg, SimConfig):
         raise ValueError(f"config must be a SimConfig or None, got {type(cfg).__name__}")
@@ -414,8 +414,6 @@ their defaults (friction x tan(repose); capacity by scaling the blade's height b
 
 
 def _swept_sim(sim: SimConfig, parameter: str, value: float) -> SimConfig:
-    from dataclasses import replace
-
     if parameter == "repose_angle_deg":
         return sim.with_(repose_angle_deg=float(value))
     if parameter == "particle_friction":
@@ -433,11 +431,6 @@ def sensitivity_sweep(episodes: int = 2, scenario: str = "init", seed: int = 0, 
     one soil parameter at a time takes the values of ``sweep`` (default ``SWEEP``) and the others keep their
     defaults (``config``: an ``EnvConfig``, default ``EnvConfig()``). Returns ``{"rows": [...]}``, one row per
     (parameter, value) with the mean metrics over the episodes and the setting's actual value."""
-    from dataclasses import replace
-
-    from ..env import EnvConfig
-    from .rollout import run_episodes
-
     base = EnvConfig() if config is None else config
     sweep = SWEEP if sweep is None else sweep
     rows = []

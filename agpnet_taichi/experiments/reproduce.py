@@ -27,8 +27,17 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import __version__
+from ..env import EnvConfig
+from ..env.dataset import dataset_noise, load_dataset
+from ..env.scenarios import SCENARIOS
 from ..env.uncertainty import NO_NOISE, NoiseConfig, noise_of
-from ..io import atomic_write
+from ..io import atomic_write, config_dict, config_difference, jsonable
+from ..policies import POLICIES, SHIPPED, shipped_net
+from .collect import collect_dataset
+from .evaluate import (DIGITS, FORMAT, HEADERS, METRICS, Evaluation, evaluate, noise_note, paired, paired_markdown,
+                       read_json, to_markdown, trained_noise, write_csv, write_json)
+from .figures import noise_figure
 
 PAPER_SCENARIOS = ("init", "continuous", "edge")
 """The scenarios of the paper's tables, and of the expert dataset collected here."""
@@ -95,6 +104,7 @@ def _check_out(out) -> Path:
 
 
 def _check_options(options) -> dict:
+    # loads torch: imported on first use, the parsers import this module
     from ..policies.train import TrainConfig
 
     if options is None:
@@ -129,8 +139,6 @@ def env_config(max_actions: int | None = None, downsample_log2: int | None = Non
     """``EnvConfig()`` with the observation's ``downsample_log2`` and ``max_actions`` replaced where given (what
     ``agpnet train`` trains rl on, and what the expert data is collected under). A value the config refuses
     raises its ValueError."""
-    from ..env import EnvConfig
-
     config = EnvConfig()
     if downsample_log2 is not None:
         config = dataclasses.replace(config, observation=dataclasses.replace(config.observation,
@@ -168,8 +176,6 @@ class ExpertData:
     def seeds(self) -> dict[str, set[int]]:
         """The reset seeds of the dataset's episodes, per scenario (known before it is collected)."""
         if self.path.is_file():
-            from ..env.dataset import load_dataset
-
             data = load_dataset(self.path)
             out: dict[str, set[int]] = {}
             for seed, scenario in zip(data.episode_seed, data.episode_scenario):
@@ -181,9 +187,6 @@ class ExpertData:
     def check(self) -> None:
         """Refuse a file that exists but was collected under another config or (for a collected one) with other
         settings; writes nothing."""
-        from ..env.dataset import load_dataset
-        from ..io import config_dict, config_difference
-
         if self.path.exists() and not self.path.is_file():
             raise ValueError(f"dataset {self.path} must be a file, got a folder")
         if not self.path.is_file():
@@ -200,8 +203,6 @@ class ExpertData:
             raise ValueError(f"dataset {self.path} ran under another EnvConfig than the runs train and are evaluated "
                              f"on ({diff}); collect it with the same settings (e.g. --max-actions)")
         if self.episodes is not None:
-            from ..env.dataset import dataset_noise
-
             collect = data.user_meta.get("collect", {})
             got = (data.policy, data.scenarios, collect.get("seed"), collect.get("episodes_per_scenario"))
             want_meta = (self.policy, list(PAPER_SCENARIOS), self.seed, self.episodes)
@@ -220,8 +221,6 @@ class ExpertData:
     def ensure(self, backend: str, storage: str, arch: str, progress: bool = False) -> Path:
         """The dataset's path, collecting it first if it is absent (``collect_dataset``, atomic)."""
         if not self.path.is_file():
-            from .collect import collect_dataset
-
             collect_dataset(self.actor, list(PAPER_SCENARIOS), self.episodes, seed=self.seed, config=self.config,
                             backend=backend, storage=storage, arch=arch, out=self.path, progress=progress,
                             label=self.label, noise=self.noise)
@@ -257,6 +256,7 @@ class Run:
 
     @property
     def checkpoint(self) -> Path:
+        # loads torch: imported on first use, the parsers import this module
         from ..policies.train import CHECKPOINT_FILE
 
         return Path(self.config.out) / CHECKPOINT_FILE
@@ -269,6 +269,7 @@ def make_run(name: str, algo: str, folder, env, data: ExpertData | None, bc_step
     ``pretrain_folder`` (warm start), an rl algo with bc starts from the checkpoint of a bc run in that folder
     (``bc_steps`` on the same data, the same policy net, group norm as rl needs), which ``train_run`` trains
     first; the other algos ignore it."""
+    # loads torch: imported on first use, the parsers import this module
     from ..policies.train import TrainConfig, is_rl, parts
 
     bc = "bc" in parts(algo)
@@ -288,6 +289,7 @@ def make_run(name: str, algo: str, folder, env, data: ExpertData | None, bc_step
 def _probe(config, probe_out: str):
     """The checks of ``check_config`` that need no dataset: ``config`` as the rl algo without bc of the same
     parts (``rl`` or ``rl+cl``), without a dataset, in ``probe_out`` (a folder that is never created)."""
+    # loads torch: imported on first use, the parsers import this module
     from ..policies.train import is_rl, parts
 
     rl = is_rl(config.algo)
@@ -302,7 +304,7 @@ def check_run(run: Run, probe_out) -> None:
     """Check ``run`` before anything is written: its settings (``check_config``, on the dataset where it exists,
     else on a probe without it), and, where its folder already holds a run, that the stored config is the one
     it would write (refused otherwise, naming the folder and the first differing field)."""
-    from ..io import config_difference
+    # loads torch: imported on first use, the parsers import this module
     from ..policies.train import CONFIG_FILE, check_config, check_noise, full_config, stored_config
 
     config, out = run.config, Path(run.config.out)
@@ -334,7 +336,7 @@ def train_run(run: Run, progress: bool = False) -> Path:
     """Train ``run`` or, where its folder holds it already, continue it (``train(..., resume=True)``; a complete
     run is not retrained, nothing is written); returns the checkpoint's path. A folder whose run was stopped
     before its first checkpoint (``config.json`` but no training state) is trained from the start."""
-    from ..io import config_dict, config_difference
+    # loads torch: imported on first use, the parsers import this module
     from ..policies.train import CONFIG_FILE, STATE_FILE, check_config, train
 
     out = Path(run.config.out)
@@ -386,10 +388,6 @@ def evaluate_policies(entries: Sequence[Entry], scenarios: Sequence[str], episod
     part of the cache key only where it is active, so the cells of clean evaluations cached before stay valid.
     ``cluster`` (a ``distributed.Cluster``; None: this process) runs each cell's episodes in shards on Ray, with
     the same results."""
-    from ..io import config_dict
-    from .evaluate import Evaluation, evaluate, read_json, write_json
-    from ..policies import POLICIES, SHIPPED
-
     noise = noise_of(noise)
     out, values = {}, {}
     for entry in entries:
@@ -397,10 +395,12 @@ def evaluate_policies(entries: Sequence[Entry], scenarios: Sequence[str], episod
         if entry.policy in POLICIES:
             source = entry.policy
         elif entry.policy in SHIPPED:  # its observation is checked by make_policy, as evaluate runs it
+            # loads torch: imported on first use, not for the rule-based policies
             from ..policies.checkpoint import load_checkpoint
 
             source = load_checkpoint(SHIPPED[entry.policy])[1]["sha256"]
         else:
+            # loads torch: imported on first use, not for the rule-based policies
             from ..policies.checkpoint import load_checkpoint
 
             source = load_checkpoint(entry.policy, entry.env_config)[1]["sha256"]  # refuses another config
@@ -501,6 +501,7 @@ class Report:
 
 
 def _sim_settings(options: dict) -> tuple[str, str, str]:
+    # loads torch: imported on first use, the parsers import this module
     from ..policies.train import TrainConfig
 
     defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
@@ -509,8 +510,6 @@ def _sim_settings(options: dict) -> tuple[str, str, str]:
 
 def _check_common(out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options):
     out = _check_out(out)
-    from ..env.scenarios import SCENARIOS
-
     scenarios = _check_names(scenarios, SCENARIOS, "scenarios")
     episodes = _check_int(episodes, "episodes", 1)
     seed_eval = _check_int(seed_eval, "seed_eval", 0, 2**62)
@@ -541,6 +540,7 @@ def plan_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, s
     the rl algos with bc start from one bc run (``runs/bc_start``, ``make_run``) instead of from scratch.
     ``noise`` (a ``NoiseConfig``; None: none): the rl runs train under it, the expert data collected here is
     collected under it (a given ``dataset`` is taken as it is), and every policy is evaluated under it."""
+    # loads torch: imported on first use, the parsers import this module
     from ..policies.train import ALGOS, parts
 
     out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options = _check_common(
@@ -571,8 +571,6 @@ def plan_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, s
 def paper_table(evaluation, labels: dict[str, str] | None = None) -> str:
     """Table I in the paper's layout: one column per policy, rows grouped by scenario, each metric (and the
     done rate) as mean ± std. ``labels``: column headers by policy name (default ``algo_label``)."""
-    from .evaluate import DIGITS, HEADERS, METRICS, noise_note
-
     arrows = {"volume": " ↓", "height": " ↓", "time": " ↓", "reward": " ↑", "done_rate": " ↑"}
     names = list(evaluation.table)
     labels = labels or {}
@@ -596,10 +594,6 @@ def run_table(plan: TablePlan, progress: bool = False, cluster=None) -> Report:
     """Collect the expert data (if absent), train or resume every run, evaluate SnP and every checkpoint, write
     ``table1.md``, ``table1.json`` and ``table1.csv`` in ``plan.out``; on Ray with ``cluster`` (a
     ``distributed.Cluster``)."""
-    from .. import __version__
-    from ..io import config_dict
-    from .evaluate import FORMAT, Evaluation, to_markdown, write_csv, write_json
-
     ev = plan.eval
     checkpoints = ev.train(plan.runs, [plan.data] if plan.data is not None else [], progress, cluster)
     entries = [Entry("snp", "snp", plan.env_config)] + [Entry(r.name, str(checkpoints[r.name]), r.env_config)
@@ -661,6 +655,7 @@ class AblationPlan:
 
 
 def _policy_params(env, options: dict, algo: str) -> int:
+    # torch: imported on first use, the parsers import this module
     import torch
 
     from ..policies.networks import PolicyNet, parameter_count
@@ -683,7 +678,7 @@ def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSA
     reason. Runs whose TrainConfig is the same (the default cell of several tables) are one run. ``warm_start``:
     an rl algo with bc starts each cell from a bc run of that cell's data and policy net (``make_run``).
     ``noise``: as ``plan_table``'s (the runs, the expert data and the evaluation under it)."""
-    from ..env import EnvConfig
+    # loads torch: imported on first use, the parsers import this module
     from ..policies.networks import VARIANTS, check_lambda_sigma
     from ..policies.train import ALGOS, TrainConfig, parts
 
@@ -769,8 +764,6 @@ def pooled(per_scenario: dict[str, dict[str, float]]) -> dict[str, float]:
 
 
 def _ablation_markdown(report: dict) -> str:
-    from .evaluate import DIGITS, noise_note
-
     titles = {"downsample": "State-space down-sampling", "networks": "Network architectures (P: policy, V: value; "
               "r: ResNet, Y: YOLO-lite)", "gaussian": "Gaussian prior's sigma factor"}
     scenarios = report["meta"]["scenarios"]
@@ -809,8 +802,6 @@ def _ablation_markdown(report: dict) -> str:
 def run_ablations(plan: AblationPlan, progress: bool = False, cluster=None) -> Report:
     """Collect the expert data needed (if absent), train or resume every run, evaluate them, write
     ``ablations.md`` and ``ablations.json`` in ``plan.out``; on Ray with ``cluster`` (a ``distributed.Cluster``)."""
-    from .. import __version__
-
     ev = plan.eval
     runs = list(dict.fromkeys(c.run.name for c in plan.cells if c.run is not None))
     by_name = {c.run.name: c.run for c in plan.cells if c.run is not None}
@@ -834,8 +825,6 @@ def run_ablations(plan: AblationPlan, progress: bool = False, cluster=None) -> R
               "meta": {"algo": plan.algo, **ev.meta(), "version": __version__, "warm_start": plan.warm_start,
                        "train": {n: dataclasses.asdict(by_name[n].config) for n in runs},
                        "datasets": [str(d.path) for d in plan.data]}}
-    from ..io import jsonable
-
     report = jsonable(report, "ablations")
     text = json.dumps(report, indent=2, ensure_ascii=False, allow_nan=False) + "\n"
     markdown = _ablation_markdown(report)
@@ -917,9 +906,7 @@ def plan_noise(out, noise: NoiseConfig = NOISE, levels=NOISE_LEVELS, scenarios=P
     paper scenario (seeds ``DATASET_SEED`` + 1000 i + k), aggregated with them; ``finetune_steps``: bc gradient
     steps from the shipped net's weights on the aggregate; ``options``: the fine-tuning's ``seed``, ``lr`` (default ``FINETUNE_LR``), ``batch_size``,
     ``holdout``, ``checkpoint_every`` and the simulator's ``backend``, ``storage``, ``arch``."""
-    from ..env import EnvConfig
-    from ..env.scenarios import SCENARIOS
-    from ..policies import SHIPPED, shipped_net
+    # loads torch: imported on first use, the parsers import this module
     from ..policies.checkpoint import load_checkpoint
     from ..policies.train import TrainConfig
 
@@ -974,8 +961,6 @@ def plan_noise(out, noise: NoiseConfig = NOISE, levels=NOISE_LEVELS, scenarios=P
 
 def _sub_evaluation(result, names: dict[str, str], meta: dict):
     """The cells of ``result`` (an Evaluation) named by the keys of ``names``, renamed to its values."""
-    from .evaluate import Evaluation
-
     return Evaluation({new: result.table[old] for old, new in names.items()}, meta,
                       values={new: result.values[old] for old, new in names.items() if old in result.values})
 
@@ -985,22 +970,15 @@ def run_noise(plan: NoisePlan, progress: bool = False) -> Report:
     shipped policy and the fine-tuned one at every noise level, and write ``noise.md`` (Table I's layout, clean
     and noisy side by side, with the paired comparisons), ``noise.json``, ``noise.csv`` and ``noise.png`` (the
     reward against the noise level) in ``plan.out``."""
-    from .. import __version__
-    from ..io import config_dict
-    from .evaluate import (FORMAT, Evaluation, paired, paired_markdown, to_markdown, trained_noise, write_csv,
-                           write_json)
-    from .figures import noise_figure
-
-    from ..policies import SHIPPED, shipped_net
+    # loads torch: imported on first use, the parsers import this module
     from ..policies.checkpoint import save_checkpoint
+    from ..policies.networks import PolicyNet
 
     ev, noise = plan.eval, plan.noise
     plan.expert.ensure(ev.backend, ev.storage, ev.arch, progress)
     plan.data.ensure(ev.backend, ev.storage, ev.arch, progress)
     start = Path(plan.run.config.init)
     if not start.is_file():  # the shipped weights in a net with the run's outside mask (a flag, no weights)
-        from ..policies.networks import PolicyNet
-
         shipped = shipped_net("agpnet", plan.run.env_config)
         net = PolicyNet(**{**shipped.constructor_args(), "outside_mask": plan.run.config.outside_mask})
         net.load_state_dict(shipped.state_dict())

@@ -19,7 +19,11 @@ from collections.abc import Collection
 
 import numpy as np
 
+from ..env import EnvConfig, GradingVectorEnv
 from ..env.episode import Episode
+from ..env.scenarios import SCENARIOS
+from ..env.uncertainty import noise_of
+from ..policies import NAMES, is_checkpoint_path, make_policy
 from ..progress import ProgressBar
 
 
@@ -79,11 +83,6 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
     zone are kept. ``progress`` shows a rich progress bar of finished episodes on stderr. ``noise``: a
     ``uncertainty.NoiseConfig`` (None: none) the episodes run under; ``record_true`` also keeps, step by step,
     the observation without the noise (``Episode.true_observations``)."""
-    from ..env import EnvConfig, GradingVectorEnv
-    from ..env.scenarios import SCENARIOS
-    from ..env.uncertainty import noise_of
-    from ..policies import NAMES, is_checkpoint_path, make_policy
-
     config = EnvConfig() if config is None else config
     if not isinstance(config, EnvConfig):
         raise ValueError(f"config must be an EnvConfig or None, got {type(config).__name__}")

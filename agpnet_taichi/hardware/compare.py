@@ -37,8 +37,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..env import EnvConfig
-from ..io import atomic_write
+from ..env.planner import plan_action
+from ..io import agg_figure, atomic_write
 from ..sim import BACKENDS, SoilSim
+from ..sim.observation import pixel_centres
 from .session import Session, load_session
 
 METRICS = ("rmse", "mae", "bias", "p95", "volume_diff", "total_volume_diff", "iou", "chamfer")
@@ -180,9 +182,6 @@ def _step_legs(session: Session, step: int, face_yaw: float) -> list[tuple[np.nd
     action = session.actions[step]
     if legs or action[0] < 0:
         return legs
-    from ..env.planner import plan_action
-    from ..sim.observation import pixel_centres
-
     before = np.flatnonzero(session.pose_after <= step)
     if before.size == 0:
         raise ValueError(f"{session.path}: step {step} has an action but no legs and no pose measured before it to "
@@ -287,8 +286,6 @@ def comparison_figure(comparison: Comparison, path: str | os.PathLike, rows: int
     """Fig. 1 style: a row per selected step (up to ``rows``, evenly spread, the last included); columns the
     measured map, the simulated map of each backend (one height scale) and sim - real of each backend (one
     symmetric scale). Written atomically as PNG (or by the suffix: .png, .pdf, .svg)."""
-    from ..io import agg_figure
-
     path = Path(path)
     fmt = path.suffix.lower()[1:]
     if fmt not in ("png", "pdf", "svg"):

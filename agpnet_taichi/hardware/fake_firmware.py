@@ -50,7 +50,7 @@ class FdPort:
 def pty_link(baudrate: int = 115200):
     """(host port, firmware port): a pyserial ``Serial`` on a pty's slave end and an ``FdPort`` on its master.
     POSIX only."""
-    import serial
+    import serial  # pyserial loads on first use: only a link to a port needs it
 
     master, slave = os.openpty()
     try:

@@ -39,7 +39,7 @@ class SerialDozer(DozerDriver):
         if heartbeat_timeout is not None:
             heartbeat_timeout = checked_real(heartbeat_timeout, "heartbeat_timeout", 1e-3, 60.0)
         if isinstance(port, str):
-            import serial
+            import serial  # pyserial loads on first use: only a link to a port needs it
 
             port = serial.serial_for_url(port, baudrate=baudrate, timeout=_READ_SLICE)
         elif not all(hasattr(port, a) for a in ("read", "write", "close")):

@@ -21,6 +21,8 @@ import math
 import numpy as np
 
 from ..env.planner import plan_action
+from ..sim import SoilSim
+from ..sim.observation import pixel_centres
 from .driver import DozerDriver, EStopLatched, Limits, Sandbox
 from .protocol import VELOCITY_SCALE
 
@@ -40,8 +42,6 @@ def action_legs(env, action, index: int = 0) -> list[tuple[str, np.ndarray, np.n
     Computed exactly as the step does: p and s are the action's pixel centres at the believed pose, the legs
     start from the true pose, and a failed action (p or s outside the site) is run as the step runs it: p and
     s at the machine, so that only the last leg (turn to the piles) may move it."""
-    from ..sim.observation import pixel_centres
-
     core = env_core(env)
     if not (isinstance(index, (int, np.integer)) and 0 <= index < core.num_envs):
         raise ValueError(f"index must be an env index in [0, {core.num_envs - 1}], got {index!r}")
@@ -112,8 +112,6 @@ class SimDozer(DozerDriver):
     def __init__(self, sim, env_index: int = 0, limits: Limits | None = None, sandbox: Sandbox | None = None,
                  pose=None, dt: float = 0.05, top_speed: float | None = None, track_width: float | None = None,
                  watchdog_timeout: float = 0.5):
-        from ..sim import SoilSim
-
         if not isinstance(sim, SoilSim):
             raise ValueError(f"sim must be a SoilSim, got {type(sim).__name__}")
         if not (isinstance(env_index, (int, np.integer)) and 0 <= env_index < sim.num_envs):

@@ -13,8 +13,11 @@ import numpy as np
 
 from ..kernels import STORAGES
 from ..kernels.runtime import ARCHS
+from .backends.light import LightBackend
+from .backends.taichi_backend import TaichiBackend
 from .config import SimConfig
 from .legs import plan_leg
+from .observation import ObservationConfig
 from .piles import pile_stamps
 
 BACKENDS = ("taichi", "light")
@@ -62,12 +65,8 @@ class SoilSim:
         self.config = config
         self.num_envs = num_envs
         if backend == "taichi":
-            from .backends.taichi_backend import TaichiBackend
-
             self._impl = TaichiBackend(config, num_envs, arch, cpu_threads, storage)
         else:
-            from .backends.light import LightBackend
-
             self._impl = LightBackend(config, num_envs)
 
     @property
@@ -269,8 +268,6 @@ class SoilSim:
         (K, 3), the result (K, *config.shape)), channel 0 the mean of clip((H - H_des) / dh_range, -1, 1) per down-sampled
         pixel, channel 1 the fraction of it outside the site. ``config`` is an ``ObservationConfig`` (default
         when None); the geometry is documented in ``agpnet_taichi.sim.observation``."""
-        from .observation import ObservationConfig
-
         config = ObservationConfig() if config is None else config
         if not isinstance(config, ObservationConfig):
             raise ValueError(f"config must be an ObservationConfig, got {type(config).__name__}")

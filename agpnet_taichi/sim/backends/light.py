@@ -18,6 +18,7 @@ import numpy as np
 from ...kernels.types import COL_ACTIVE, COL_ADVANCE, COL_CX, COL_CY, COL_FX, COL_FY
 from ..config import SimConfig
 from ..legs import LegPlan
+from ..observation import observe_numpy
 from ..piles import REACH_SIGMAS, WEIGHT_SCALE, Stamp
 
 
@@ -79,8 +80,6 @@ class LightBackend:
     def observe(self, poses: np.ndarray, obs_config, envs: np.ndarray) -> np.ndarray:
         """The ego-centric observation (K, 2, m >> N, n >> N) float32 of envs (K,) at their poses (K, 3), in
         numpy (the reference implementation of the Taichi kernel)."""
-        from ..observation import observe_numpy
-
         every = len(envs) == self.num_envs and np.array_equal(envs, np.arange(self.num_envs))
         h, t = (self.h, self.target) if every else (self.h[envs], self.target[envs])
         return observe_numpy(h, t, poses, obs_config, self.config.cell_size, self.config.quantum)

@@ -13,6 +13,7 @@ from agpnet_taichi.kernels import kernel_set, runtime, slippage
 
 from ..config import SimConfig
 from ..legs import LegPlan
+from ..observation import FRAC_BITS, sampling_frame
 from ..piles import Stamp
 
 SETTLE_CHUNK = 32
@@ -208,8 +209,6 @@ class TaichiBackend:
     def observe(self, poses: np.ndarray, obs_config, envs: np.ndarray) -> np.ndarray:
         """The ego-centric observation (K, 2, m >> N, n >> N) float32 of envs (K,) at their poses (K, 3), via the
         kernel."""
-        from ..observation import FRAC_BITS, sampling_frame
-
         c, s = self.config, obs_config.block
         frame = sampling_frame(poses, obs_config, c.cell_size)
         clip = obs_config.clip_quanta(c.quantum)
