@@ -186,12 +186,6 @@ assert BAND_ROWS >= RADIUS, "_awake_span's argument needs bands at least RADIUS 
 
 
 @ti.func
-def _put_rate(src: ti.template(), wall: ti.template(), rate: ti.template(), share: ti.template(), b, i, j,
-              nb: ti.template(), thr_axis, thr_diag):
-    rate[b, i, j], share[b, i, j] = _rate(src, wall, b, i, j, nb, thr_axis, thr_diag)
-
-
-@ti.func
 def _moved_sides(win: ti.template(), prev: ti.template(), b):
     """(top, bottom, left, right): how many rows and columns at each side of env b's window the first sweep after
     the window moved from ``prev`` visits whole: the cells that entered, and RADIUS more, because the cells within
