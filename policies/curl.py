@@ -17,26 +17,18 @@ already sees a crop of the site); ``pad=0`` gives that setting. ``agpnet train``
 from __future__ import annotations
 
 import copy
-import math
 
-import numpy as np
 import torch
 from torch import nn
 from torch.func import functional_call
 from torch.nn import functional as F
 
+from ..checks import is_int, is_number
+
 MAX_PAD = 64
 """Most pixels a view may shift (each way)."""
 SCOPES = ("embedding", "encoder")
 """What of the encoder the CURL loss trains: ``encoder.embed`` only (the paper's), or the whole encoder."""
-
-
-def _is_int(v) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _check_obs(obs, min_batch: int = 1) -> None:
@@ -65,11 +57,11 @@ class HeightMapAugment:
     calls give the same views, and the global torch RNG is left alone."""
 
     def __init__(self, pad: int = 2, height_noise: float = 0.0, seed: int = 0):
-        if not (_is_int(pad) and 0 <= pad <= MAX_PAD):
+        if not (is_int(pad) and 0 <= pad <= MAX_PAD):
             raise ValueError(f"pad must be an integer in [0, {MAX_PAD}] (pixels), got {pad!r}")
-        if not (_is_number(height_noise) and 0.0 <= height_noise <= 1.0):
+        if not (is_number(height_noise) and 0.0 <= height_noise <= 1.0):
             raise ValueError(f"height_noise must be a number in [0, 1] (channel-0 units), got {height_noise!r}")
-        if not (_is_int(seed) and 0 <= seed < 2**63):
+        if not (is_int(seed) and 0 <= seed < 2**63):
             raise ValueError(f"seed must be an integer in [0, 2**63), got {seed!r}")
         self.pad, self.height_noise = int(pad), float(height_noise)
         self.generator = torch.Generator().manual_seed(int(seed))
@@ -119,12 +111,12 @@ class CURL(nn.Module):
                  augment: HeightMapAugment | None = None, scope: str = "embedding"):
         super().__init__()
         features = getattr(encoder, "features", None)
-        if not (isinstance(encoder, nn.Module) and _is_int(features) and features >= 1):
+        if not (isinstance(encoder, nn.Module) and is_int(features) and features >= 1):
             raise ValueError(f"encoder must be an nn.Module with an integer .features >= 1 (networks.Encoder), "
                              f"got {type(encoder).__name__}")
-        if not (_is_int(feature_dim) and 1 <= feature_dim <= 65536):
+        if not (is_int(feature_dim) and 1 <= feature_dim <= 65536):
             raise ValueError(f"feature_dim must be an integer in [1, 65536], got {feature_dim!r}")
-        if not (_is_number(momentum) and 0.0 <= momentum < 1.0):
+        if not (is_number(momentum) and 0.0 <= momentum < 1.0):
             raise ValueError(f"momentum must be a number in [0, 1), got {momentum!r}")
         if augment is not None and not isinstance(augment, HeightMapAugment):
             raise ValueError(f"augment must be a HeightMapAugment or None, got {type(augment).__name__}")

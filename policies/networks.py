@@ -36,6 +36,8 @@ from torch.nn import functional as F
 
 from agpnet_taichi.sim.observation import ObservationConfig
 
+from ..checks import is_int, is_number
+
 VARIANTS = ("yolo", "resnet")
 """Encoder variants: YOLO-lite-like and ResNet18-like."""
 NORMS = ("batch", "group")
@@ -62,20 +64,12 @@ MASKED_LOGIT = -1.0e4
 entropy's 0 * log 0 terms are 0, not NaN."""
 
 
-def _is_int(v) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
-
-
 def _check_obs_shape(obs_shape) -> tuple[int, int, int]:
     try:
         shape = tuple(obs_shape)
     except TypeError:
         shape = ()
-    if not (len(shape) == 3 and all(_is_int(v) and 1 <= v <= 4096 for v in shape)):
+    if not (len(shape) == 3 and all(is_int(v) and 1 <= v <= 4096 for v in shape)):
         raise ValueError(f"obs_shape must be three integers (channels, rows, cols) in [1, 4096], got {obs_shape!r}")
     return tuple(int(v) for v in shape)
 
@@ -89,7 +83,7 @@ def _check_choice(value, choices: Sequence[str], name: str) -> str:
 def check_lambda_sigma(value) -> float:
     """``value`` as a float, or a ValueError naming the accepted range."""
     lo, hi = LAMBDA_SIGMA_RANGE
-    if not (_is_number(value) and lo <= value <= hi):
+    if not (is_number(value) and lo <= value <= hi):
         raise ValueError(f"lambda_sigma must be a number in [{lo:g}, {hi:g}], got {value!r}")
     return float(value)
 
@@ -121,13 +115,13 @@ class GaussianPrior(nn.Module):
             g = tuple(grid)
         except TypeError:
             g = ()
-        if not (len(g) == 2 and all(_is_int(v) and 1 <= v <= 4096 for v in g)):
+        if not (len(g) == 2 and all(is_int(v) and 1 <= v <= 4096 for v in g)):
             raise ValueError(f"grid must be two integers (rows, cols) in [1, 4096], got {grid!r}")
         try:
             d = tuple(dozer)
         except TypeError:
             d = ()
-        if not (len(d) == 2 and all(_is_number(v) for v in d) and 0 <= d[0] <= g[0] and 0 <= d[1] <= g[1]):
+        if not (len(d) == 2 and all(is_number(v) for v in d) and 0 <= d[0] <= g[0] and 0 <= d[1] <= g[1]):
             raise ValueError(f"dozer must be two numbers (row, col) in pixel units within [0, {g[0] if g else '?'}]"
                              f" x [0, {g[1] if len(g) == 2 else '?'}], got {dozer!r}")
         lam = check_lambda_sigma(lambda_sigma)
@@ -252,13 +246,13 @@ class PolicyNet(nn.Module):
         if outside_mask and shape[0] <= OUTSIDE_CHANNEL:
             raise ValueError(f"outside_mask needs observation channel {OUTSIDE_CHANNEL} (the outside fraction), "
                              f"but obs_shape {shape} has {shape[0]} channel(s)")
-        if not (_is_int(pixels) and pixels == shape[1] * shape[2]):
+        if not (is_int(pixels) and pixels == shape[1] * shape[2]):
             raise ValueError(f"pixels must be rows * cols of obs_shape {shape} = {shape[1] * shape[2]}, got "
                              f"{pixels!r}")
         _check_choice(variant, VARIANTS, "variant")
         _check_choice(norm, NORMS, "norm")
         lam = check_lambda_sigma(lambda_sigma)
-        if not (_is_int(hidden) and 1 <= hidden <= 65536):
+        if not (is_int(hidden) and 1 <= hidden <= 65536):
             raise ValueError(f"hidden must be an integer in [1, 65536], got {hidden!r}")
         if dozer is None:
             dozer = (ObservationConfig().dozer_row * shape[1], shape[2] / 2)
@@ -306,7 +300,7 @@ class ValueNet(nn.Module):
         shape = _check_obs_shape(obs_shape)
         _check_choice(variant, VARIANTS, "variant")
         _check_choice(norm, NORMS, "norm")
-        if not (_is_int(hidden) and 1 <= hidden <= 65536):
+        if not (is_int(hidden) and 1 <= hidden <= 65536):
             raise ValueError(f"hidden must be an integer in [1, 65536], got {hidden!r}")
         self.obs_shape, self.variant, self.norm, self.hidden_units = shape, variant, norm, int(hidden)
         self.encoder = Encoder(shape, variant, norm)

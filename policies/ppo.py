@@ -29,21 +29,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..checks import is_int, is_number
 from ..env import EnvConfig, GradingVectorEnv
 from ..env.scenarios import scenario_names
 from ..kernels import STORAGES
 from ..progress import ProgressBar
 from ..sim.soil_sim import ARCHS, BACKENDS
 from .networks import log_prob_entropy  # one masked categorical for the rollout, the update and the nets
-
-
-def _is_int(value) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-
-
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) \
-        and math.isfinite(value)
 
 
 @dataclass(frozen=True)
@@ -108,25 +100,25 @@ class PPOConfig:
         for name, low, high in (("num_envs", 1, 4096), ("num_steps", 1, None), ("total_steps", 1, None),
                                 ("num_minibatches", 1, None), ("update_epochs", 1, None), ("seed", 0, None)):
             value = getattr(self, name)
-            if not (_is_int(value) and value >= low and (high is None or value <= high)):
+            if not (is_int(value) and value >= low and (high is None or value <= high)):
                 accepted = f"[{low}, {high}]" if high is not None else f">= {low}"
                 raise ValueError(f"{name} must be an integer {accepted}, got {value!r}")
         for name in ("lr", "clip_coef", "max_grad_norm"):
             value = getattr(self, name)
-            if not (_is_number(value) and value > 0):
+            if not (is_number(value) and value > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
         for name in ("ent_coef", "vf_coef", "bc_coef"):
             value = getattr(self, name)
-            if not (_is_number(value) and value >= 0):
+            if not (is_number(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         for name in ("gamma", "gae_lambda"):
             value = getattr(self, name)
-            if not (_is_number(value) and 0 <= value <= 1):
+            if not (is_number(value) and 0 <= value <= 1):
                 raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
         for name in ("anneal_lr", "norm_adv", "clip_vloss"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
-        if self.target_kl is not None and not (_is_number(self.target_kl) and self.target_kl > 0):
+        if self.target_kl is not None and not (is_number(self.target_kl) and self.target_kl > 0):
             raise ValueError(f"target_kl must be None or a finite number > 0, got {self.target_kl!r}")
         if len(scenario_names(self.scenario)) > self.num_envs:
             raise ValueError(f"scenario names at most num_envs ({self.num_envs}) scenarios, got {self.scenario!r}")
@@ -170,9 +162,9 @@ def gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, 
     value of the last observation at t = T - 1. The TD error bootstraps from it unless step t terminated (there
     is no future after a terminal state, but there is one after a time limit); the advantage carries nothing
     back across an end of either kind, since the next step belongs to another episode."""
-    if not (_is_number(gamma) and 0 <= gamma <= 1):
+    if not (is_number(gamma) and 0 <= gamma <= 1):
         raise ValueError(f"gamma must be a number in [0, 1], got {gamma!r}")
-    if not (_is_number(lam) and 0 <= lam <= 1):
+    if not (is_number(lam) and 0 <= lam <= 1):
         raise ValueError(f"lam must be a number in [0, 1], got {lam!r}")
     shape = rewards.shape
     if rewards.dim() != 2 or any(x.shape != shape for x in (values, next_values, terminated, truncated)):
@@ -208,12 +200,12 @@ def ppo_losses(new_logp: torch.Tensor, old_logp: torch.Tensor, advantages: torch
     if len(n) != 1 or any(x.shape != n for x in tensors):
         raise ValueError(f"new_logp, old_logp, advantages, new_values, old_values, returns and entropy must all "
                          f"have one shape (N,), got {[tuple(x.shape) for x in tensors]}")
-    if not (_is_number(clip_coef) and clip_coef > 0):
+    if not (is_number(clip_coef) and clip_coef > 0):
         raise ValueError(f"clip_coef must be a finite number > 0, got {clip_coef!r}")
-    if vf_clip is not None and not (_is_number(vf_clip) and vf_clip > 0):
+    if vf_clip is not None and not (is_number(vf_clip) and vf_clip > 0):
         raise ValueError(f"vf_clip must be None or a finite number > 0, got {vf_clip!r}")
     for name, value in (("ent_coef", ent_coef), ("vf_coef", vf_coef)):
-        if not (_is_number(value) and value >= 0):
+        if not (is_number(value) and value >= 0):
             raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
     if norm_adv and n[0] < 2:
         raise ValueError(f"norm_adv needs at least 2 advantages to normalize, got {n[0]}")

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from agpnet_taichi.checks import is_int, is_number
 from agpnet_taichi.env import EnvConfig
 from agpnet_taichi.env.dataset import concat_datasets, dataset_noise, load_dataset
 from agpnet_taichi.env.scenarios import SCENARIOS
@@ -65,14 +66,6 @@ def parts(algo: str) -> frozenset:
 
 def is_rl(algo: str) -> bool:
     return "rl" in parts(algo)
-
-
-def _int(v) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
-
-
-def _number(v) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _option(default=dataclasses.MISSING, help: str = "", **cli):
@@ -246,14 +239,14 @@ def check_workers(config: TrainConfig) -> None:
     """Refuse rollout workers where they cannot run (``check_config`` calls it)."""
     if config.workers is None:
         return
-    if not (_int(config.workers) and config.workers >= 1):
+    if not (is_int(config.workers) and config.workers >= 1):
         raise ValueError(f"workers must be None or an integer >= 1, got {config.workers!r}")
     if not is_rl(config.algo):
         raise ValueError(f"--workers: {config.algo} steps no env; only the rl algos collect rollouts")
     if "res" in parts(config.algo):
         raise ValueError(f"--workers: {config.algo}'s residual reward peeks at SnP's action on the learner's env; "
                          f"use an algo without +res")
-    if _int(config.num_envs) and config.workers > config.num_envs:
+    if is_int(config.num_envs) and config.workers > config.num_envs:
         raise ValueError(f"workers must be at most num_envs ({config.num_envs}), got {config.workers}")
 
 
@@ -263,7 +256,7 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
     if config.algo not in ALGOS:
         raise ValueError(f"algo must be one of {ALGOS}, got {config.algo!r}")
-    if not (_int(config.total_steps) and config.total_steps >= 1):
+    if not (is_int(config.total_steps) and config.total_steps >= 1):
         raise ValueError(f"total_steps must be an integer >= 1, got {config.total_steps!r}")
     for f in dataclasses.fields(TrainConfig):  # the declared choices and positive integers of the set fields
         value, required = getattr(config, f.name), f.default is not None
@@ -271,11 +264,11 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
         if required and f.metadata.get("choices") is not None and any(v not in f.metadata["choices"]
                                                                        for v in values):
             raise ValueError(f"{f.name} must be one of {tuple(f.metadata['choices'])}, got {value!r}")
-        if required and f.metadata.get("kind") == "positive" and not (_int(value) and value >= 1):
+        if required and f.metadata.get("kind") == "positive" and not (is_int(value) and value >= 1):
             raise ValueError(f"{f.name} must be an integer >= 1, got {value!r}")
-    if not (_int(config.seed) and 0 <= config.seed < 2**63):
+    if not (is_int(config.seed) and 0 <= config.seed < 2**63):
         raise ValueError(f"seed must be an integer in [0, 2^63), got {config.seed!r}")
-    if config.max_actions is not None and not (_int(config.max_actions) and config.max_actions >= 1):
+    if config.max_actions is not None and not (is_int(config.max_actions) and config.max_actions >= 1):
         raise ValueError(f"max_actions must be None or an integer >= 1, got {config.max_actions!r}")
     check_lambda_sigma(config.lambda_sigma)
     if not isinstance(config.outside_mask, bool):
@@ -289,18 +282,18 @@ def check_config(config: TrainConfig, resume: bool = False) -> Prepared:
     check_workers(config)
 
     dataset = None
-    if config.cl_every is not None and not (_int(config.cl_every) and config.cl_every >= 1):
+    if config.cl_every is not None and not (is_int(config.cl_every) and config.cl_every >= 1):
         raise ValueError(f"cl_every must be None or an integer >= 1, got {config.cl_every!r}")
     if config.cl_coef is not None and not (isinstance(config.cl_coef, (int, float)) and math.isfinite(config.cl_coef)
                                            and config.cl_coef > 0):
         raise ValueError(f"cl_coef must be None or a finite number > 0, got {config.cl_coef!r}")
     if config.cl_scope is not None and config.cl_scope not in SCOPES:
         raise ValueError(f"cl_scope must be None or one of {SCOPES}, got {config.cl_scope!r}")
-    if config.cl_pad is not None and not (_int(config.cl_pad) and 0 <= config.cl_pad <= MAX_PAD):
+    if config.cl_pad is not None and not (is_int(config.cl_pad) and 0 <= config.cl_pad <= MAX_PAD):
         raise ValueError(f"cl_pad must be None or an integer in [0, {MAX_PAD}] (pixels), got {config.cl_pad!r}")
-    if config.cl_noise is not None and not (_number(config.cl_noise) and 0 <= config.cl_noise <= 1):
+    if config.cl_noise is not None and not (is_number(config.cl_noise) and 0 <= config.cl_noise <= 1):
         raise ValueError(f"cl_noise must be None or a number in [0, 1] (channel-0 units), got {config.cl_noise!r}")
-    if config.cl_momentum is not None and not (_number(config.cl_momentum) and 0 <= config.cl_momentum < 1):
+    if config.cl_momentum is not None and not (is_number(config.cl_momentum) and 0 <= config.cl_momentum < 1):
         raise ValueError(f"cl_momentum must be None or a number in [0, 1), got {config.cl_momentum!r}")
     given = [flag for flag, value in (("--cl-every", config.cl_every), ("--cl-coef", config.cl_coef),
                                       ("--cl-scope", config.cl_scope), ("--cl-pad", config.cl_pad),
@@ -460,7 +453,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = False, sto
     ``prepared``: what ``check_config(config, resume)`` returned (so the dataset is not read twice). ``ray``: the
     Ray cluster of ``config.workers`` (``ray_cluster.connect``; "auto": a local one)."""
     prep = prepared if prepared is not None and prepared.config == config else check_config(config, resume)
-    if stop_after is not None and not (_int(stop_after) and stop_after >= 1):
+    if stop_after is not None and not (is_int(stop_after) and stop_after >= 1):
         raise ValueError(f"stop_after must be None or an integer >= 1, got {stop_after!r}")
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -18,7 +18,7 @@ LAYERS = {
     "experiments": ("experiments",),
     "hardware": ("hardware",),
     "cli": ("cli",),
-    "shared": ("io", "progress", "ray_cluster", "__version__"),
+    "shared": ("io", "progress", "ray_cluster", "checks", "__version__"),
 }
 KNOWN_BREAKS: dict[tuple[str, str], str] = {}
 """Upward imports allowed for now, each (layer, module) with the reason: none are left."""

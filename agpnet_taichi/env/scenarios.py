@@ -51,6 +51,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..checks import is_number
 from ..sim.config import SimConfig
 from ..sim.piles import REACH_SIGMAS
 
@@ -60,10 +61,6 @@ SCENARIOS = ("random", "init", "continuous", "edge")
 
 def _fail(name: str, accepted: str, value) -> None:
     raise ValueError(f"{name} must be {accepted}, got {value!r}")
-
-
-def _number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _integer(value) -> bool:
@@ -132,7 +129,7 @@ class ScenarioConfig:
     """Random: the probability that the dozer starts on a platform at H_des rather than on natural ground."""
 
     def __post_init__(self) -> None:
-        if not (_number(self.target_height) and self.target_height > 0):
+        if not (is_number(self.target_height) and self.target_height > 0):
             _fail("target_height", "a finite number > 0 (m)", self.target_height)
         for name, low in (("rows", 1), ("cols", 1), ("dump_rows", 0), ("dump_every", 1)):
             value = getattr(self, name)
@@ -140,18 +137,18 @@ class ScenarioConfig:
                 _fail(name, f"an integer in [{low}, 1000]", value)
         for name in ("row_spacing", "dump_volume", "dump_height", "dump_radius"):
             value = getattr(self, name)
-            if not (_number(value) and value > 0):
+            if not (is_number(value) and value > 0):
                 _fail(name, "a finite number > 0", value)
         for name in ("front_gap", "start_margin", "site_margin", "platform_ahead", "jitter"):
             value = getattr(self, name)
-            if not (_number(value) and value >= 0):
+            if not (is_number(value) and value >= 0):
                 _fail(name, "a finite number >= 0 (m)", value)
-        if self.col_spacing is not None and not (_number(self.col_spacing) and self.col_spacing > 0):
+        if self.col_spacing is not None and not (is_number(self.col_spacing) and self.col_spacing > 0):
             _fail("col_spacing", "None or a finite number > 0 (m)", self.col_spacing)
         for name in ("volume_range", "sigma_range", "leftover_volume_range", "leftover_sigma_range",
                      "random_volume_range"):
             value = tuple(getattr(self, name)) if isinstance(getattr(self, name), (tuple, list)) else None
-            if not (value is not None and len(value) == 2 and all(_number(v) for v in value)
+            if not (value is not None and len(value) == 2 and all(is_number(v) for v in value)
                     and 0 < value[0] <= value[1]):
                 _fail(name, "a pair (low, high) of finite numbers with 0 < low <= high", getattr(self, name))
             object.__setattr__(self, name, (float(value[0]), float(value[1])))
@@ -162,9 +159,9 @@ class ScenarioConfig:
                 _fail(name, f"a pair (low, high) of integers with {low} <= low <= high <= 1000",
                       getattr(self, name))
             object.__setattr__(self, name, (int(value[0]), int(value[1])))
-        if not (_number(self.edge_graded_fraction) and 0.5 <= self.edge_graded_fraction < 1):
+        if not (is_number(self.edge_graded_fraction) and 0.5 <= self.edge_graded_fraction < 1):
             _fail("edge_graded_fraction", "in [0.5, 1)", self.edge_graded_fraction)
-        if not (_number(self.random_platform_prob) and 0 <= self.random_platform_prob <= 1):
+        if not (is_number(self.random_platform_prob) and 0 <= self.random_platform_prob <= 1):
             _fail("random_platform_prob", "in [0, 1]", self.random_platform_prob)
         if self.jitter > self.row_spacing / 2:
             _fail("jitter", f"<= row_spacing / 2 ({self.row_spacing / 2:g} m), so that rows keep their order",
@@ -174,7 +171,7 @@ class ScenarioConfig:
     def prototype(cls, scale: float = 9.0, **changes) -> ScenarioConfig:
         """The defaults scaled for the 1:9 prototype (``SimConfig.prototype``): lengths by 1/scale, volumes by
         1/scale^3; ``changes`` then override fields."""
-        if not (_number(scale) and scale > 0):
+        if not (is_number(scale) and scale > 0):
             _fail("scale", "a finite number > 0", scale)
         full, s = cls(), 1.0 / scale
         lengths = ("target_height", "row_spacing", "jitter", "front_gap", "start_margin", "site_margin",

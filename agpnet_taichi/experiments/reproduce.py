@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
+from ..checks import is_int
 from ..env import EnvConfig
 from ..env.dataset import dataset_noise, load_dataset
 from ..env.scenarios import SCENARIOS
@@ -70,12 +71,8 @@ _FIXED_FIELDS = ("algo", "out", "total_steps", "dataset", "init")
 """TrainConfig fields ``reproduce`` sets itself (the others are ``options``)."""
 
 
-def _is_int(value) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-
-
 def _check_int(value, name: str, lo: int, hi: int | None = None) -> int:
-    if not (_is_int(value) and value >= lo and (hi is None or value <= hi)):
+    if not (is_int(value) and value >= lo and (hi is None or value <= hi)):
         accepted = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
         raise ValueError(f"{name} must be {accepted}, got {value!r}")
     return int(value)
@@ -295,7 +292,7 @@ def _probe(config, probe_out: str):
     rl = is_rl(config.algo)
     changes = {"algo": "rl+cl" if "cl" in parts(config.algo) else "rl", "dataset": None, "out": probe_out}
     if not rl:  # bc: its steps are gradient steps, its norm may be batch; the PPO fields are not its own
-        batch = config.num_envs * config.num_steps if _is_int(config.num_envs) and _is_int(config.num_steps) else 1
+        batch = config.num_envs * config.num_steps if is_int(config.num_envs) and is_int(config.num_steps) else 1
         changes.update(total_steps=max(1, batch), num_minibatches=1, norm=None)
     return dataclasses.replace(config, **changes)
 
@@ -696,7 +693,7 @@ def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSA
         if not isinstance(vals, list) or not vals or len({repr(v) for v in vals}) != len(vals):
             raise ValueError(f"{name} must be a non-empty list of distinct values, got {vals!r}")
     for n in values["downsample"]:
-        if not _is_int(n):
+        if not is_int(n):
             raise ValueError(f"downsample values must be integers (downsample_log2), got {n!r}")
     for pair in values["networks"]:
         if not (isinstance(pair, (tuple, list)) and len(pair) == 2 and all(p in VARIANTS for p in pair)):

@@ -19,6 +19,7 @@ from collections.abc import Collection
 
 import numpy as np
 
+from ..checks import is_int
 from ..env import EnvConfig, GradingVectorEnv
 from ..env.episode import Episode
 from ..env.scenarios import SCENARIOS
@@ -40,10 +41,6 @@ MAX_DEFAULT_ENVS = 16
 """Slots of the vector env when ``num_envs`` is not given (fewer when there are fewer episodes)."""
 
 
-def _is_int(value) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-
-
 def recorded_episodes(record_maps, episodes: int) -> set[int]:
     """The episode indices whose maps are kept, from False, True or a collection of indices."""
     if record_maps is False or record_maps is None:
@@ -51,7 +48,7 @@ def recorded_episodes(record_maps, episodes: int) -> set[int]:
     if record_maps is True:
         return set(range(episodes))
     if isinstance(record_maps, (str, bytes)) or not isinstance(record_maps, Collection) \
-            or not all(_is_int(k) and 0 <= k < episodes for k in record_maps):
+            or not all(is_int(k) and 0 <= k < episodes for k in record_maps):
         raise ValueError(f"record_maps must be False, True or a collection of episode indices in [0, {episodes}), "
                          f"got {record_maps!r}")
     return {int(k) for k in record_maps}
@@ -88,11 +85,11 @@ def run_episodes(policy, scenario: str, episodes: int, seed: int = 0, config=Non
         raise ValueError(f"config must be an EnvConfig or None, got {type(config).__name__}")
     if scenario not in SCENARIOS:
         raise ValueError(f"scenario must be one of {SCENARIOS}, got {scenario!r}")
-    if not (_is_int(episodes) and episodes >= 1):
+    if not (is_int(episodes) and episodes >= 1):
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
-    if not (_is_int(seed) and seed >= 0):
+    if not (is_int(seed) and seed >= 0):
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
-    if num_envs is not None and not (_is_int(num_envs) and 1 <= num_envs <= 4096):
+    if num_envs is not None and not (is_int(num_envs) and 1 <= num_envs <= 4096):
         raise ValueError(f"num_envs must be None or an integer in [1, 4096], got {num_envs!r}")
     if (policy not in NAMES and not is_checkpoint_path(policy)) if isinstance(policy, str) \
             else not callable(getattr(policy, "act", None)):

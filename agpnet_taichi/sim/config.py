@@ -9,14 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-
-def _require(ok: bool, name: str, accepted: str, value) -> None:
-    if not ok:
-        raise ValueError(f"{name} must be {accepted}, got {value!r}")
-
-
-def _positive(name: str, value: float) -> None:
-    _require(isinstance(value, (int, float)) and math.isfinite(value) and value > 0, name, "a finite number > 0", value)
+from ..checks import positive, require
 
 
 @dataclass(frozen=True)
@@ -29,8 +22,8 @@ class BladeSpec:
     """Blade height H_b (m) above the cutting edge; SAE J1265 capacity is 0.8 W H_b^2."""
 
     def __post_init__(self) -> None:
-        _positive("blade.width", self.width)
-        _positive("blade.height", self.height)
+        positive("blade.width", self.width)
+        positive("blade.height", self.height)
 
     @property
     def j1265_capacity(self) -> float:
@@ -60,12 +53,12 @@ class MachineSpec:
     """How far (m) the cutting edge can reach below the ground under the reference point (the tracks)."""
 
     def __post_init__(self) -> None:
-        _require(isinstance(self.blade, BladeSpec), "machine.blade", "a BladeSpec", self.blade)
+        require(isinstance(self.blade, BladeSpec), "machine.blade", "a BladeSpec", self.blade)
         for name in ("blade_offset", "length", "forward_speed", "loaded_speed", "reverse_speed", "turn_rate_deg"):
-            _positive(f"machine.{name}", getattr(self, name))
-        _require(self.loaded_speed <= self.forward_speed, "machine.loaded_speed",
+            positive(f"machine.{name}", getattr(self, name))
+        require(self.loaded_speed <= self.forward_speed, "machine.loaded_speed",
                  f"<= machine.forward_speed ({self.forward_speed})", self.loaded_speed)
-        _require(math.isfinite(self.max_cut_depth) and self.max_cut_depth >= 0, "machine.max_cut_depth",
+        require(math.isfinite(self.max_cut_depth) and self.max_cut_depth >= 0, "machine.max_cut_depth",
                  "a finite number >= 0", self.max_cut_depth)
 
     @property
@@ -85,7 +78,7 @@ class MachineSpec:
         Lengths scale by 1/scale; speeds by 1/sqrt(scale) and turn rates by sqrt(scale), so that a scaled
         leg takes the full-size time divided by sqrt(scale), as gravity-driven soil flow does.
         """
-        _positive("scale", scale)
+        positive("scale", scale)
         full = cls.small_dozer()
         s, v = 1.0 / scale, 1.0 / math.sqrt(scale)
         return cls(
@@ -134,25 +127,25 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         shape = tuple(self.shape)
-        _require(len(shape) == 2 and all(isinstance(n, int) and 3 <= n <= 8192 for n in shape), "shape",
+        require(len(shape) == 2 and all(isinstance(n, int) and 3 <= n <= 8192 for n in shape), "shape",
                  "two integers in [3, 8192]", self.shape)
         object.__setattr__(self, "shape", shape)
-        _positive("cell_size", self.cell_size)
-        _require(isinstance(self.repose_angle_deg, (int, float)) and 0 < self.repose_angle_deg < 90,
+        positive("cell_size", self.cell_size)
+        require(isinstance(self.repose_angle_deg, (int, float)) and 0 < self.repose_angle_deg < 90,
                  "repose_angle_deg", "in (0, 90)", self.repose_angle_deg)
-        _positive("quantum", self.quantum)
-        _require(isinstance(self.machine, MachineSpec), "machine", "a MachineSpec", self.machine)
+        positive("quantum", self.quantum)
+        require(isinstance(self.machine, MachineSpec), "machine", "a MachineSpec", self.machine)
         for name in ("slip_sweeps_per_substep", "settle_sweeps_after_leg"):
             value = getattr(self, name)
-            _require(isinstance(value, int) and 0 <= value <= 10_000, name, "an integer in [0, 10000]", value)
-        _require(isinstance(self.particle_capacity, int) and 1 <= self.particle_capacity <= 1 << 20,
+            require(isinstance(value, int) and 0 <= value <= 10_000, name, "an integer in [0, 10000]", value)
+        require(isinstance(self.particle_capacity, int) and 1 <= self.particle_capacity <= 1 << 20,
                  "particle_capacity", "an integer in [1, 1048576]", self.particle_capacity)
         if self.particle_friction is not None:
-            _positive("particle_friction", self.particle_friction)
-        _require(isinstance(self.load_flank, (int, float)) and 0 <= self.load_flank <= 2, "load_flank", "in [0, 2]",
+            positive("particle_friction", self.particle_friction)
+        require(isinstance(self.load_flank, (int, float)) and 0 <= self.load_flank <= 2, "load_flank", "in [0, 2]",
                  self.load_flank)
         for name in ("particle_dt", "spill_speed", "gravity"):
-            _positive(name, getattr(self, name))
+            positive(name, getattr(self, name))
 
     # Derived quantities, so that no caller recomputes them its own way.
     @property
