@@ -28,9 +28,9 @@ PerEnvI = ti.types.ndarray(dtype=ti.i32, ndim=1)
 Table = ti.types.ndarray(dtype=ti.f32, ndim=2)
 """(B, 8) the blade table of the sub-step running, one row per env, its columns named below."""
 PlanTables = ti.types.ndarray(dtype=ti.f32, ndim=3)
-"""(n, B, 8) a leg's blade table rows, sub-step by sub-step (``legs.LegPlan.substeps``), uploaded once per leg."""
+"""(n, B, 8) a leg's blade table rows, sub-step by sub-step (``substeps.LegPlan.substeps``), uploaded once per leg."""
 PlanWindows = ti.types.ndarray(dtype=ti.i32, ndim=3)
-"""(n, B, 4) a leg's per-sub-step windows (``legs.LegPlan.windows``), uploaded once per leg."""
+"""(n, B, 4) a leg's per-sub-step windows (``substeps.LegPlan.windows``), uploaded once per leg."""
 Particles = ti.types.ndarray(dtype=ti.f32, ndim=3)
 """(B, N, 6) particle position (x, y, z) and velocity (vx, vy, vz), SI units."""
 ParticleInts = ti.types.ndarray(dtype=ti.i32, ndim=2)
@@ -52,7 +52,7 @@ I_THR_AXIS, I_THR_DIAG, I_MAX_CUT_Q, I_BLADE_Q = range(4)
 quanta."""
 INTS = 4
 
-# Columns of the blade table (``Table``; a leg's rows are ``legs.LegPlan.substeps``).
+# Columns of the blade table (``Table``; a leg's rows are ``substeps.LegPlan.substeps``).
 COL_CX, COL_CY = 0, 1
 """The blade's centre (m)."""
 COL_FX, COL_FY = 2, 3

@@ -18,7 +18,7 @@ episodes evenly from them. Episodes differ a lot between scenarios (their length
 compare like with like. The wall time of the timed episodes is split by wrapping, with ``time.perf_counter``
 accumulators:
 - detection: ``policies.snp.detect_piles``;
-- planning: the rest of ``SnPPolicy.act``, plus ``planner.plan_action`` (the six legs, called by the env);
+- planning: the rest of ``SnPPolicy.act``, plus ``six_legs.plan_action`` (the six legs, called by the env);
 - simulation: the rest of ``GradingEnv.step`` (the legs on the soil, the dumper, the metrics, the observation);
 - reset: ``GradingEnv.reset`` (scenario, settling, the first observation);
 - other: what is left (the episode loop).

@@ -9,7 +9,7 @@ from agpnet_taichi.policies import make_policy
 from agpnet_taichi import SimConfig
 from agpnet_taichi.env import EnvConfig, GradingEnv
 from agpnet_taichi.hardware.compare import compare_session
-from agpnet_taichi.hardware.legs import LegController, Tolerances
+from agpnet_taichi.hardware.controller import LegController, Tolerances
 from agpnet_taichi.hardware.mirror import run_episode
 from agpnet_taichi.hardware.session import SessionRecorder, load_session
 from agpnet_taichi.hardware.sim_dozer import SimDozer

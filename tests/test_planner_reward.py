@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from agpnet_taichi import SimConfig, SoilSim
-from agpnet_taichi.env.planner import BLADE_DOWN, plan_action
 from agpnet_taichi.env.reward import RewardConfig
+from agpnet_taichi.env.six_legs import BLADE_DOWN, plan_action
 
 
 def test_six_legs_follow_fig5():

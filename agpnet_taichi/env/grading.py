@@ -4,7 +4,7 @@
   (``agpnet_taichi.sim.observation``): float32 (2, m / 2^N, n / 2^N); channel 0 is dH / dh_range clipped to
   [-1, 1], channel 1 the share of the pixel outside the site.
 - Action: ``MultiDiscrete([P, P])``, two pixels of the view: p, where the push ends, and s, where the next one
-  starts. The planner (``agpnet_taichi.env.planner``) runs them as six legs on the soil simulator.
+  starts. The planner (``agpnet_taichi.env.six_legs``) runs them as six legs on the soil simulator.
 - Reward: the paper's R = l_v f_v - l_t f_t + l_h f_h + l_d 1[done] - l_f 1[failed], less l_u at a truncation
   before the task is done (``agpnet_taichi.env.reward``).
 - Termination: done when the volume above the target is at most ``reward.done_fraction`` of the soil to grade
@@ -30,9 +30,9 @@ import numpy as np
 from ..sim import SoilSim
 from ..sim.config import SimConfig
 from ..sim.observation import ObservationConfig, pixel_centres
-from .planner import plan_action
 from .reward import RewardConfig
 from .scenarios import ScenarioConfig, apply_scenarios, make_scenario, scenario_names
+from .six_legs import plan_action
 
 
 DEFAULT_SITE = (128, 192)
@@ -72,7 +72,7 @@ class EnvConfig:
 class GradingCore:
     """The MDP for B sites at once on one batched simulator: what ``GradingEnv`` (B = 1) and
     ``GradingVectorEnv`` share. Env i draws all its randomness from its own generator, and its soil does not
-    depend on the others (``legs.plan_leg``), so env i of a batch behaves as a single env with the same
+    depend on the others (``substeps.plan_leg``), so env i of a batch behaves as a single env with the same
     generator. ``scenario`` is one name or several (``scenarios.scenario_names``): env i always plays the
     (i mod n)-th, so one vector env can train on Init and Edge at once."""
 

@@ -22,7 +22,7 @@ episode came from reproduces it (``reproduces``: its final volume and total rewa
 Machine time: the Taichi backend's forward speed falls linearly with the blade's load, from
 ``machine.forward_speed`` (empty) to ``machine.loaded_speed`` (at J1265 capacity); the light backend uses the same
 formula on the load its lanes carry (``backends.light``). Turns, reversing and blade-up driving take the same constant-speed time in both
-(``legs.plan_leg``).
+(``substeps.plan_leg``).
 
 ``FidelityReport.data`` is deterministic (the same seed gives the same data); the wall-clock timings are kept
 apart, in ``FidelityReport.wall`` (the JSON's ``"wall"`` key).

@@ -21,7 +21,7 @@ import numpy as np
 from ..sim.config import SimConfig
 from ..env import EnvConfig
 from ..io import agg_figure, atomic_write
-from ..env.planner import BLADE_DOWN, LEG_NAMES
+from ..env.six_legs import BLADE_DOWN, LEG_NAMES
 from ..env.episode import Episode
 
 LEGS_PER_ACTION = len(LEG_NAMES)

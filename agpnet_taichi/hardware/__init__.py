@@ -2,7 +2,7 @@
 the other end. ``protocol`` is the serial line protocol, ``driver`` the interface and its safety rules,
 ``SerialDozer`` the prototype over a serial port, ``FakeFirmware`` the firmware's reference behaviour for tests.
 ``aruco`` (camera calibration and the dozer's pose from ArUco markers) and ``depth`` (depth frames to a height
-map) are the perception; ``SimDozer`` mirrors legs into ``SoilSim``, ``legs`` closes them on the measured pose,
+map) are the perception; ``SimDozer`` mirrors legs into ``SoilSim``, ``controller`` closes them on the measured pose,
 ``replay`` plays a recorded log, ``session`` records a run and ``compare`` replays it in the simulator (``agpnet
 compare``); ``mesh`` turns height maps into solids and back. See ``docs/hardware.md``."""
 
@@ -25,7 +25,7 @@ __all__ += ["CalibrationError", "CameraPose", "DepthFrameError", "DozerPose", "F
             "MarkerNotFound", "ProjectedHeights", "calibrate", "locate_dozer", "project_depth"]
 
 # the simulator mirror, closed-loop legs, replay, sessions
-from .legs import Gains, LegController, LegReport, LegTimeout, Timeouts, Tolerances
+from .controller import Gains, LegController, LegReport, LegTimeout, Timeouts, Tolerances
 from .mirror import EpisodeSummary, run_episode
 from .replay import ReplayDozer
 from .session import Session, SessionRecorder, load_session

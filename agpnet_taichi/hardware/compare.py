@@ -4,7 +4,7 @@
 For each backend, a ``SoilSim`` starts from the session's first measured height map (``SoilSim.set_heights``)
 with the session's target grade (``set_target``: the blade never cuts below it), then runs each later step's
 legs (``SoilSim.drive``). A step recorded with an action but no legs gets its six legs from the planner
-(``observation.pixel_centres`` and ``planner.plan_action``, as ``GradingEnv`` does) from the last pose measured
+(``observation.pixel_centres`` and ``six_legs.plan_action``, as ``GradingEnv`` does) from the last pose measured
 before it, turning at the end to the yaw of the session's first pose; an action whose points fall outside the
 site is not run (a failed action). After every step that has a measured map (the last one of that step), the
 simulated map, cast to float32 like the measured ones, is compared with it.
@@ -37,7 +37,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..env import EnvConfig
-from ..env.planner import plan_action
+from ..env.six_legs import plan_action
 from ..io import agg_figure, atomic_write
 from ..sim import BACKENDS, SoilSim
 from ..sim.observation import pixel_centres

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from ..env.planner import plan_action
+from ..env.six_legs import plan_action
 from ..sim import SoilSim
 from ..sim.observation import pixel_centres
 from .driver import DozerDriver, EStopLatched, Limits, Sandbox

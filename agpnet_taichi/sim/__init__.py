@@ -1,5 +1,5 @@
 """The sim layer: the configs (``config``), Gaussian piles (``piles``), one leg cut into blade sub-steps
-(``legs``), the ego-centric view both backends sample (``observation``), the two backends (``backends``) and the
+(``substeps``), the ego-centric view both backends sample (``observation``), the two backends (``backends``) and the
 ``SoilSim`` facade (``soil_sim``) over them."""
 
 from .config import BladeSpec, MachineSpec, SimConfig

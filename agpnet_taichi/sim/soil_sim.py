@@ -16,9 +16,9 @@ from ..kernels.runtime import ARCHS
 from .backends.light import LightBackend
 from .backends.taichi_backend import TaichiBackend
 from .config import SimConfig
-from .legs import plan_leg
 from .observation import ObservationConfig
 from .piles import pile_stamps
+from .substeps import plan_leg
 
 BACKENDS = ("taichi", "light")
 _DROP_SETTLE_SWEEPS = 10_000

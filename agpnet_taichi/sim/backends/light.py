@@ -17,9 +17,9 @@ import numpy as np
 
 from ...kernels.types import COL_ACTIVE, COL_ADVANCE, COL_CX, COL_CY, COL_FX, COL_FY
 from ..config import SimConfig
-from ..legs import LegPlan
 from ..observation import observe_numpy
 from ..piles import REACH_SIGMAS, WEIGHT_SCALE, Stamp
+from ..substeps import LegPlan
 
 
 class LightBackend:

@@ -12,9 +12,9 @@ import taichi as ti
 from agpnet_taichi.kernels import kernel_set, runtime, slippage, types
 
 from ..config import SimConfig
-from ..legs import LegPlan
 from ..observation import FRAC_BITS, sampling_frame
 from ..piles import Stamp
+from ..substeps import LegPlan
 
 SETTLE_CHUNK = 32
 """Sweeps between two looks at the per-sweep transfer counts in ``settle``."""

@@ -6,20 +6,20 @@ import numpy as np
 import pytest
 
 from agpnet_taichi.env import EnvConfig, GradingEnv
-from agpnet_taichi.env.planner import plan_action
+from agpnet_taichi.env.six_legs import plan_action
+from agpnet_taichi.hardware.controller import (
+    Gains,
+    LegController,
+    LegTimeout,
+    Timeouts,
+    Tolerances,
+)
 from agpnet_taichi.hardware.driver import (
     EStopLatched,
     HardwareError,
     Limits,
     OutsideSandbox,
     Sandbox,
-)
-from agpnet_taichi.hardware.legs import (
-    Gains,
-    LegController,
-    LegTimeout,
-    Timeouts,
-    Tolerances,
 )
 from agpnet_taichi.hardware.sim_dozer import (
     SimDozer,

@@ -1,11 +1,11 @@
-"""Closed-loop legs: run an environment leg (start pose -> end pose, blade down or up) on a real machine, closed
-on the measured pose, not on timing.
+"""The closed-loop leg controller: run an environment leg (start pose -> end pose, blade down or up) on a real
+machine, closed on the measured pose, not on timing.
 
 ``LegController(driver, pose_source).run_leg(start, end, blade_down)``:
 
 1. check the leg's end with ``driver.check_target`` (``OutsideSandbox`` before any motion);
 2. rotate in place to the heading of travel (towards the end, or away from it when the leg reverses, as
-   ``legs.plan_leg`` decides: forward when the displacement is not behind the start heading) until
+   ``substeps.plan_leg`` decides: forward when the displacement is not behind the start heading) until
    |yaw error| < ``tolerances.yaw``;
 3. drive towards the end, with a proportional heading correction towards the end point, until the along-track
    distance left is < ``tolerances.distance`` (an overshoot ends the phase too);
