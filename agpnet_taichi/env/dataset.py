@@ -18,7 +18,6 @@ from __future__ import annotations
 import datetime
 import hashlib
 import json
-import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -27,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
+from ..checks import is_number
 from ..io import atomic_write, config_difference, config_dict, config_from_dict, jsonable, read_npz
 from .episode import Episode
 from .grading import EnvConfig
@@ -98,8 +98,7 @@ def _episode_arrays(episodes: Sequence[Episode], config: EnvConfig) -> tuple[dic
                              f"{rewards.shape}")
         for name in ("volume", "height", "time", "total_reward", "volume_first", "height_first"):
             value = getattr(ep, name)
-            if not (isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
-                    and math.isfinite(value)):
+            if not is_number(value):
                 raise ValueError(f"{where}.{name} must be a finite number, got {value!r}")
         for name in ("done", "failed", "truncated"):
             if not isinstance(getattr(ep, name), (bool, np.bool_)):

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
+from ..checks import is_int
 from ..sim import SoilSim
 from ..sim.config import SimConfig
 from ..sim.observation import ObservationConfig, pixel_centres
@@ -349,7 +350,7 @@ def _autoreset_mode(mode) -> gym.vector.AutoresetMode:
 
 
 def _is_seed(value) -> bool:
-    return value is None or isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 0
+    return value is None or is_int(value) and value >= 0
 
 
 class GradingVectorEnv(gym.vector.VectorEnv):

@@ -51,7 +51,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..checks import is_number
+from ..checks import is_int, is_number
 from ..sim.config import SimConfig
 from ..sim.piles import REACH_SIGMAS
 
@@ -61,10 +61,6 @@ SCENARIOS = ("random", "init", "continuous", "edge")
 
 def _fail(name: str, accepted: str, value) -> None:
     raise ValueError(f"{name} must be {accepted}, got {value!r}")
-
-
-def _integer(value) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
 @dataclass(frozen=True)
@@ -133,7 +129,7 @@ class ScenarioConfig:
             _fail("target_height", "a finite number > 0 (m)", self.target_height)
         for name, low in (("rows", 1), ("cols", 1), ("dump_rows", 0), ("dump_every", 1)):
             value = getattr(self, name)
-            if not (_integer(value) and low <= value <= 1000):
+            if not (is_int(value) and low <= value <= 1000):
                 _fail(name, f"an integer in [{low}, 1000]", value)
         for name in ("row_spacing", "dump_volume", "dump_height", "dump_radius"):
             value = getattr(self, name)
@@ -154,7 +150,7 @@ class ScenarioConfig:
             object.__setattr__(self, name, (float(value[0]), float(value[1])))
         for name, low in (("edge_leftovers", 0), ("random_piles", 1)):
             value = tuple(getattr(self, name)) if isinstance(getattr(self, name), (tuple, list)) else None
-            if not (value is not None and len(value) == 2 and all(_integer(v) for v in value)
+            if not (value is not None and len(value) == 2 and all(is_int(v) for v in value)
                     and low <= value[0] <= value[1] <= 1000):
                 _fail(name, f"a pair (low, high) of integers with {low} <= low <= high <= 1000",
                       getattr(self, name))
@@ -400,7 +396,7 @@ def make_scenario(name: str, sim_config: SimConfig, config: ScenarioConfig | Non
     if name not in SCENARIOS:
         raise ValueError(f"scenario must be one of {SCENARIOS}, got {name!r}")
     cfg = ScenarioConfig() if config is None else config
-    if rng is None or _integer(rng):
+    if rng is None or is_int(rng):
         rng = np.random.default_rng(0 if rng is None else int(rng))
     if not isinstance(rng, np.random.Generator):
         _fail("rng", "a numpy.random.Generator or an integer seed", rng)
@@ -445,7 +441,7 @@ def make_scenario(name: str, sim_config: SimConfig, config: ScenarioConfig | Non
 
 # ---- into the simulator -----------------------------------------------------------------------------------
 def _env_index(sim, env) -> None:
-    if env is not None and not (_integer(env) and 0 <= env < sim.num_envs):
+    if env is not None and not (is_int(env) and 0 <= env < sim.num_envs):
         _fail("env", f"None or an environment index in [0, {sim.num_envs - 1}]", env)
 
 
@@ -504,7 +500,7 @@ def apply_dump(sim, dump: Dump, env: int | None = None, seed: int = 0, parcels: 
     if not isinstance(dump, Dump):
         _fail("dump", "a Dump", type(dump).__name__)
     _env_index(sim, env)
-    if not (_integer(parcels) and parcels >= 1):
+    if not (is_int(parcels) and parcels >= 1):
         _fail("parcels", "an integer >= 1", parcels)
     return sim.drop(dump.x, dump.y, dump.volume, height=dump.height, radius=dump.radius,
                     envs=None if env is None else [env], parcels=int(parcels), seed=seed)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
+from ..checks import is_number
 from .grading import GradingEnv, GradingVectorEnv
 
 POSE_TAG, HEIGHT_TAG = 1, 2
@@ -247,8 +248,7 @@ class NoiseConfig:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if not (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-                    and math.isfinite(value) and value >= 0):
+            if not (is_number(value) and value >= 0):
                 raise ValueError(f"{f.name} ({FLAGS[f.name]}) must be a finite number >= 0, got {value!r}")
             object.__setattr__(self, f.name, float(value))
         if self.hole_rate >= 1:

@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..checks import is_int
 from ..progress import ProgressBar
 from ..ray_cluster import check_address, connect, shards, use_task_cpus
 from .rollout import recorded_episodes, run_episodes
@@ -95,7 +96,7 @@ class Cluster:
         check_address(self.address)
         for name in ("workers", "train_cpus"):
             value = getattr(self, name)
-            if value is not None and not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+            if value is not None and not (is_int(value) and value >= 1):
                 raise ValueError(f"{name} must be None or an integer >= 1, got {value!r}")
 
     def threads(self) -> int:

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..checks import is_int
+from ..checks import is_int, is_number
 from ..env import EnvConfig
 from ..env.dataset import dataset_noise, load_dataset
 from ..env.scenarios import SCENARIOS
@@ -924,8 +924,7 @@ def plan_noise(out, noise: NoiseConfig = NOISE, levels=NOISE_LEVELS, scenarios=P
                          f"starts from the shipped net, made for EnvConfig(): its network and episode limit are "
                          f"fixed)")
     values = list(levels) if isinstance(levels, Sequence) and not isinstance(levels, str) else None
-    if not values or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
-                             for v in values):
+    if not values or not all(is_number(v) and v >= 0 for v in values):
         raise ValueError(f"levels must be one or more finite numbers >= 0 (multiples of the noise), got {levels!r}")
     levels = sorted({float(v) for v in values} | {0.0, 1.0})
     for level in levels:

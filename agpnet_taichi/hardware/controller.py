@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..checks import positive
 from .driver import HardwareError
 
 
@@ -39,11 +40,6 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-def _positive(name: str, value) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-
-
 @dataclass(frozen=True)
 class Tolerances:
     yaw: float = math.radians(2.0)
@@ -52,8 +48,8 @@ class Tolerances:
     """Along-track distance (m) left that ends a drive; also the shortest leg that drives at all."""
 
     def __post_init__(self):
-        _positive("tolerances.yaw", self.yaw)
-        _positive("tolerances.distance", self.distance)
+        positive("tolerances.yaw", self.yaw)
+        positive("tolerances.distance", self.distance)
 
 
 @dataclass(frozen=True)
@@ -64,8 +60,8 @@ class Timeouts:
     """Longest drive (s)."""
 
     def __post_init__(self):
-        _positive("timeouts.rotate", self.rotate)
-        _positive("timeouts.drive", self.drive)
+        positive("timeouts.rotate", self.rotate)
+        positive("timeouts.drive", self.drive)
 
 
 @dataclass(frozen=True)
@@ -88,7 +84,7 @@ class Gains:
 
     def __post_init__(self):
         for name in ("yaw_p", "max_turn", "min_turn", "distance_p", "max_speed", "min_speed", "heading_p"):
-            _positive(f"gains.{name}", getattr(self, name))
+            positive(f"gains.{name}", getattr(self, name))
         for name in ("max_turn", "min_turn", "max_speed", "min_speed"):
             if getattr(self, name) > 1:
                 raise ValueError(f"gains.{name} must be at most 1 (full speed), got {getattr(self, name)!r}")

@@ -52,6 +52,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..checks import is_int
+
 FRAC_BITS = 32
 """Fractional bits of the fixed-point sample positions (in site cells)."""
 MAX_VIEW = 8192
@@ -83,8 +85,7 @@ class ObservationConfig:
         except TypeError:
             view = ()
         s = 1 << int(n)
-        if not (len(view) == 2 and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool)
-                                       and s <= v <= MAX_VIEW and v % s == 0 for v in view)):
+        if not (len(view) == 2 and all(is_int(v) and s <= v <= MAX_VIEW and v % s == 0 for v in view)):
             raise ValueError(f"view must be two integers (rows, cols) in [{s}, {MAX_VIEW}], each divisible by "
                              f"2^downsample_log2 = {s}, got {self.view!r}")
         object.__setattr__(self, "view", (int(view[0]), int(view[1])))
