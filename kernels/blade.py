@@ -265,41 +265,42 @@ def carry_forward_pass(h: ti.template(), wall: ti.template(), blade: ti.template
                         top += 1
                         hull_x[b, top] = m
                         hull_y[b, top] = y_m
-                    # Heights from the hull: Q(m - 1) = floor(R(m)) - C(m - 1), R linear on each hull segment
-                    # [x0, x1]: floor(y0 + (y1 - y0) (m - x0) / (x1 - x0)) stepped from m - 1 to m as a quotient
-                    # and a remainder, one division per segment instead of one per cell (// floors, as in Python).
-                    seg = -1
-                    x1 = 0
-                    r_floor, r_rem, slope, slope_rem, run = ti.i64(0), ti.i64(0), ti.i64(0), ti.i64(0), ti.i64(1)
-                    q_prev = ti.i64(0)
-                    c_sum = ti.i64(0)
-                    c_step = ti.i64(0)
-                    for m in range(1, n + 1):
-                        cell = cells[b, m - 1]
-                        if m >= 2:
-                            prev = cells[b, m - 2]
-                            axis = (prev >> 16 == cell >> 16) or (prev & 0xFFFF == cell & 0xFFFF)
-                            c_step += thr_axis if axis else thr_diag
-                        c_sum += c_step
-                        if x1 < m:  # the next segment, which starts at m - 1 (hull points are whole m)
-                            seg += 1
-                            x1 = hull_x[b, seg + 1]
-                            run = ti.cast(x1 - hull_x[b, seg], ti.i64)
-                            rise = hull_y[b, seg + 1] - hull_y[b, seg]
-                            slope = rise // run
-                            slope_rem = rise - slope * run
-                            r_floor, r_rem = hull_y[b, seg], ti.i64(0)
-                        r_floor += slope
-                        r_rem += slope_rem
-                        if r_rem >= run:
-                            r_floor += 1
-                            r_rem -= run
-                        q = r_floor - c_sum
-                        ci, cj, new = cell >> 16, cell & 0xFFFF, ti.cast(q - q_prev, ti.i32)
-                        if h[b, ci, cj] != new:
-                            h[b, ci, cj] = new
-                            touch(stamp, spans, b, ci, cj, cj, last_sweep)
-                        q_prev = q
+                    if top < n:  # else the hull holds every point: the line is stable as it stands
+                        # Heights from the hull: Q(m - 1) = floor(R(m)) - C(m - 1), R linear on each hull segment
+                        # [x0, x1]: floor(y0 + (y1 - y0) (m - x0) / (x1 - x0)) stepped from m - 1 to m as a quotient
+                        # and a remainder, one division per segment instead of one per cell (// floors, as in Python).
+                        seg = -1
+                        x1 = 0
+                        r_floor, r_rem, slope, slope_rem, run = ti.i64(0), ti.i64(0), ti.i64(0), ti.i64(0), ti.i64(1)
+                        q_prev = ti.i64(0)
+                        c_sum = ti.i64(0)
+                        c_step = ti.i64(0)
+                        for m in range(1, n + 1):
+                            cell = cells[b, m - 1]
+                            if m >= 2:
+                                prev = cells[b, m - 2]
+                                axis = (prev >> 16 == cell >> 16) or (prev & 0xFFFF == cell & 0xFFFF)
+                                c_step += thr_axis if axis else thr_diag
+                            c_sum += c_step
+                            if x1 < m:  # the next segment, which starts at m - 1 (hull points are whole m)
+                                seg += 1
+                                x1 = hull_x[b, seg + 1]
+                                run = ti.cast(x1 - hull_x[b, seg], ti.i64)
+                                rise = hull_y[b, seg + 1] - hull_y[b, seg]
+                                slope = rise // run
+                                slope_rem = rise - slope * run
+                                r_floor, r_rem = hull_y[b, seg], ti.i64(0)
+                            r_floor += slope
+                            r_rem += slope_rem
+                            if r_rem >= run:
+                                r_floor += 1
+                                r_rem -= run
+                            q = r_floor - c_sum
+                            ci, cj, new = cell >> 16, cell & 0xFFFF, ti.cast(q - q_prev, ti.i32)
+                            if h[b, ci, cj] != new:
+                                h[b, ci, cj] = new
+                                touch(stamp, spans, b, ci, cj, cj, last_sweep)
+                            q_prev = q
 
 
 @functools.cache
