@@ -95,7 +95,7 @@ def _patched_train_ppo(*args, log=None, wrap_env=None, **kwargs):
     return _real_train_ppo(*args, log=recording_log, wrap_env=wrap_env, **kwargs)
 
 
-ppo_mod.train_ppo = _patched_train_ppo  # policies.train imports it from .ppo at call time
+ppo_mod.train_ppo = train_mod.train_ppo = _patched_train_ppo  # where policies.train looks it up, and its origin
 _SCALE = {"config": None}
 
 
