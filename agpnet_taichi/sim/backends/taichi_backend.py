@@ -29,8 +29,9 @@ SUBSTEP_BLOCK = 32
 block per set bit of K (37 = 32 + 4 + 1), so a leg costs a few host calls, not one per sub-step."""
 SUBSTEP_OPENS_ON_CHANGES = True
 """A leg's sub-step after the first opens with a sweep of only the cells that may change: those near the last
-sweep's changes, near the blade's regions and the parcels' landings since, and at the window's moved sides
-(``kernels.slippage._segments``); False sweeps its whole window (the same result, for the tests to compare)."""
+sweep's changes, near the heights and blade marks that the blade and the parcels changed since
+(``kernels.slippage.touch``), and at the window's moved sides (``kernels.slippage._segments``); False sweeps its
+whole window (the same result, for the tests to compare)."""
 PARTICLE_MAX_TIME = 60.0
 """Simulated seconds after which parcels still moving are deposited where they are."""
 
@@ -99,9 +100,9 @@ class TaichiBackend:
         """The launch sequences (``_launches``), by kind and size."""
         self._args = self._named_args()
 
-    def _named_args(self) -> dict:
-        """The arguments the launch sequences share, by name: the state arrays and the constants (the blade's and
-        the particles' packed in ``reals`` and ``ints`` at the offsets ``kernels.types`` names)."""
+    def _constants(self) -> tuple[ti.Ndarray, ti.Ndarray]:
+        """The blade's and the particles' constants on the device, packed at the offsets ``kernels.types`` names:
+        (reals, ints)."""
         c, m = self.config, self.config.machine
         ta, td = self.thresholds
         reals = np.zeros(types.REALS, np.float32)
@@ -117,9 +118,15 @@ class TaichiBackend:
         for offset, value in ((types.I_THR_AXIS, ta), (types.I_THR_DIAG, td), (types.I_MAX_CUT_Q,
                               c.quanta(m.max_cut_depth)), (types.I_BLADE_Q, c.quanta(m.blade.height))):
             ints[offset] = value
-        self._reals, self._ints = ti.ndarray(ti.f32, reals.shape), ti.ndarray(ti.i32, ints.shape)
-        self._reals.from_numpy(reals)
-        self._ints.from_numpy(ints)
+        on_device = ti.ndarray(ti.f32, reals.shape), ti.ndarray(ti.i32, ints.shape)
+        on_device[0].from_numpy(reals)
+        on_device[1].from_numpy(ints)
+        return on_device
+
+    def _named_args(self) -> dict:
+        """The arguments the launch sequences share, by name: the state arrays and the constants."""
+        reals, ints = self._constants()
+        ta, td = self.thresholds
         return {
             "h": self.h, "scratch": self.scratch, "target": self.target, "wall": self.wall, "rate": self.rate,
             "share": self.share, "counts": self._counts, "stamp": self._stamp, "spans": self._spans,
@@ -127,8 +134,8 @@ class TaichiBackend:
             "floor": self._per_env_i["floor"], "line_cells": self._line_cells, "hull_x": self._hull_x,
             "hull_y": self._hull_y, "parts": self.parts, "quanta": self.quanta, "state": self.state,
             "cursor": self.cursor, "dt": self._per_env_f["dt"], "elapsed": self._per_env_f["elapsed"],
-            "spilled": self._totals["spilled"], "moving": self._per_env_i["moving"], "reals": self._reals,
-            "ints": self._ints, "thr_axis": int(ta), "thr_diag": int(td), "edges_on": 1, "edges_off": 0}
+            "spilled": self._totals["spilled"], "moving": self._per_env_i["moving"], "reals": reals,
+            "ints": ints, "thr_axis": int(ta), "thr_diag": int(td), "edges_on": 1, "edges_off": 0}
 
     def _grids(self, storage: str, shape: tuple[int, int, int], dtypes: dict) -> dict:
         """The (B, H, W) state arrays: ndarrays, or fields in an SNode tree of their own that is freed with
