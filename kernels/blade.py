@@ -12,7 +12,7 @@ from types import SimpleNamespace
 import taichi as ti
 
 from .particles import advance_pass, alloc_slot, deposit_pass, emit
-from .slippage import NO_CHANGE, fill_pass, touch
+from .slippage import NO_CHANGE, fill_pass, steep, touch
 from .types import (BLADE, BLADE_COLUMNS, COL_ACTIVE, COL_ADVANCE, COL_CX, COL_CY, COL_FX, COL_FY, COL_REF_X, COL_REF_Y,
                     GRIDS, I_BLADE_Q, I_MAX_CUT_Q, I_THR_AXIS, I_THR_DIAG, LOAD, R_CAPACITY, R_CELL_VOLUME, R_DX,
                     R_EMPTY_SPEED, R_FRICTION, R_GRAVITY, R_HALF_WIDTH, R_LOAD_HALF_WIDTH, R_LOAD_LENGTH,
@@ -75,10 +75,11 @@ def region_pass(blade: ti.template(), win: ti.template(), region: ti.template(),
 
 
 @ti.func
-def unmark_pass(wall: ti.template(), old: ti.template(), region: ti.template(), wh, stamp: ti.template(),
-                spans: ti.template(), last_sweep):
-    """Clear the marks of the last sub-step's blade region ``old`` outside this one's, each cleared mark a change
-    of sweep ``last_sweep`` for the slippage (``slippage.touch``): the mask is zero outside the blade region."""
+def unmark_pass(h: ti.template(), wall: ti.template(), old: ti.template(), region: ti.template(), wh, thr_axis,
+                thr_diag, stamp: ti.template(), spans: ti.template(), last_sweep):
+    """Clear the marks of the last sub-step's blade region ``old`` outside this one's, each cleared mark of a
+    steep cell (``slippage.steep``) a change of sweep ``last_sweep`` for the slippage (``slippage.touch``): the
+    mask is zero outside the blade region."""
     for b, ii in ti.ndrange(wall.shape[0], wh):
         i = old[b, 0] + ii
         if i < old[b, 1]:
@@ -87,7 +88,8 @@ def unmark_pass(wall: ti.template(), old: ti.template(), region: ti.template(), 
             for j in range(old[b, 2], old[b, 3]):
                 if wall[b, i, j] != 0 and not (row_in and region[b, 2] <= j < region[b, 3]):
                     wall[b, i, j] = ti.u8(0)
-                    lo, hi = ti.min(lo, j), ti.max(hi, j)
+                    if steep(h, b, i, j, thr_axis, thr_diag):
+                        lo, hi = ti.min(lo, j), ti.max(hi, j)
             if lo <= hi:
                 touch(stamp, spans, b, i, lo, hi, last_sweep)
 
@@ -95,10 +97,10 @@ def unmark_pass(wall: ti.template(), old: ti.template(), region: ti.template(), 
 @ti.func
 def cut_pass(h: ti.template(), target: ti.template(), wall: ti.template(), blade: ti.template(),
              region: ti.template(), wh, dx, half_width, load_half_width, front_length, floor_q: ti.template(),
-             stamp: ti.template(), spans: ti.template(), last_sweep):
+             thr_axis, thr_diag, stamp: ti.template(), spans: ti.template(), last_sweep):
     """Mark the blade (BLADE) and the load it carries (LOAD), and move the soil above the edge in the swept
-    band (-advance, 0] one cell ahead; every mark or height that changes is a change of sweep ``last_sweep`` for
-    the slippage. The next sub-step's ``unmark_pass`` clears the marks left outside its region, and the leg's
+    band (-advance, 0] one cell ahead; every height that changes, and every mark that changes at a steep cell
+    (``slippage.steep``), is a change of sweep ``last_sweep`` for the slippage. The next sub-step's ``unmark_pass`` clears the marks left outside its region, and the leg's
     ``unmark`` the last, so the mask is zero elsewhere."""
     nrow, ncol = h.shape[1], h.shape[2]
     for b, ii in ti.ndrange(h.shape[0], wh):
@@ -114,7 +116,9 @@ def cut_pass(h: ti.template(), target: ti.template(), wall: ti.template(), blade
                     mark = BLADE
                 elif ti.abs(u) <= load_half_width and 0 < v <= front_length:
                     mark = LOAD
-                changed = wall[b, i, j] != mark
+                changed = False
+                if wall[b, i, j] != mark:
+                    changed = steep(h, b, i, j, thr_axis, thr_diag)
                 wall[b, i, j] = ti.cast(mark, ti.u8)
                 if on_blade and -d < v <= 0:
                     edge_q = ti.max(target[b, i, j], floor_q[b])
@@ -327,10 +331,10 @@ def build(storage: str) -> SimpleNamespace:
                 prev[b, c], win[b, c] = win[b, c], windows[k, b, c]
                 old_region[b, c] = region[b, c]
         region_pass(blade, win, region, dx, half_width, load_half_width, front_length)
-        unmark_pass(wall, old_region, region, wh, stamp, spans, last_sweep)
+        unmark_pass(h, wall, old_region, region, wh, thr_axis, thr_diag, stamp, spans, last_sweep)
         edge_floor_pass(h, blade, dx, max_cut_q, floor_q)
-        cut_pass(h, target, wall, blade, region, wh, dx, half_width, load_half_width, front_length, floor_q, stamp,
-                 spans, last_sweep)
+        cut_pass(h, target, wall, blade, region, wh, dx, half_width, load_half_width, front_length, floor_q, thr_axis,
+                 thr_diag, stamp, spans, last_sweep)
         carry_forward_pass(h, wall, blade, dx, load_half_width, front_length, thr_axis, thr_diag, cells, hull_x,
                            hull_y, stamp, spans, last_sweep)
 

@@ -332,6 +332,23 @@ def touch(stamp: ti.template(), spans: ti.template(), b, i, lo, hi, last_sweep):
 
 
 @ti.func
+def steep(h: ti.template(), b, i, j, thr_axis, thr_diag):
+    """Whether cell (i, j) of env b stands more than the stable height difference above or below a neighbour. A
+    change of a cell's mark (blade or load), which opens or closes its pairs, can change a flow only then: a pair
+    within repose moves nothing, open or closed. So a mark changed at a cell that is not steep is no change for
+    ``touch``; a height that changes later is touched where it changes."""
+    hc = h[b, i, j]
+    over = 0
+    for di, dj in ti.static(ti.ndrange((-1, 2), (-1, 2))):
+        if ti.static(di != 0 or dj != 0):
+            thr = thr_diag if ti.static(di != 0 and dj != 0) else thr_axis
+            ni, nj = i + di, j + dj
+            if 0 <= ni < h.shape[1] and 0 <= nj < h.shape[2]:
+                over += ti.select(ti.abs(hc - h[b, ni, nj]) > thr, 1, 0)
+    return over > 0
+
+
+@ti.func
 def fill_pass(mask: ti.template(), win: ti.template(), wh, value):
     """mask = value over each env's window (the rows within the extent ``wh``)."""
     for b, ii in ti.ndrange(mask.shape[0], wh):
