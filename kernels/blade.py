@@ -12,7 +12,7 @@ from types import SimpleNamespace
 import taichi as ti
 
 from .particles import advance_pass, alloc_slot, deposit_pass, emit
-from .slippage import NO_CHANGE, fill_pass, steep, touch
+from .slippage import NO_CHANGE, border_pass, fill_pass, steep, touch
 from .types import (BLADE, BLADE_COLUMNS, COL_ACTIVE, COL_ADVANCE, COL_CX, COL_CY, COL_FX, COL_FY, COL_REF_X, COL_REF_Y,
                     GRIDS, I_BLADE_Q, I_MAX_CUT_Q, I_THR_AXIS, I_THR_DIAG, LOAD, R_CAPACITY, R_CELL_VOLUME, R_DX,
                     R_EMPTY_SPEED, R_FRICTION, R_GRAVITY, R_HALF_WIDTH, R_LOAD_HALF_WIDTH, R_LOAD_LENGTH,
@@ -313,15 +313,15 @@ def build(storage: str) -> SimpleNamespace:
     g = GRIDS[storage]
 
     @ti.kernel
-    def push(h: g.i32, target: g.i32, wall: g.u8, tables: PlanTables, windows: PlanWindows, k: ti.i32, blade: Table,
-             win: Windows, prev: Windows, region: Windows, old_region: Windows, wh: ti.i32, reals: Reals, ints: Ints,
+    def push(h: g.i32, scratch: g.i32, target: g.i32, wall: g.u8, tables: PlanTables, windows: PlanWindows, k: ti.i32,
+             blade: Table, win: Windows, prev: Windows, region: Windows, old_region: Windows, wh: ti.i32, reals: Reals, ints: Ints,
              floor_q: PerEnvI, cells: ParticleInts, hull_x: ParticleInts, hull_y: Counts, stamp: Stamps, spans: Spans,
              last_sweep: ti.i32):
         """A sub-step's first half: sub-step k's blade rows and windows taken from the leg's plan (on the device:
         the slippage and ``spill`` read them from ``blade``, ``win`` and ``region``; the last sub-step's window
         and region go to ``prev`` and ``old_region``), the blade region, the edge height, the marks, the cut, and
-        the load carried forward. Every height or mark that changes is a change of sweep ``last_sweep`` for the
-        slippage (``slippage.touch``)."""
+        the load carried forward. Every height that changes, and every mark and window border that changes at a
+        steep cell, is a change of sweep ``last_sweep`` for the slippage (``slippage.touch``, ``border_pass``)."""
         dx, half_width, load_half_width = reals[R_DX], reals[R_HALF_WIDTH], reals[R_LOAD_HALF_WIDTH]
         front_length, max_cut_q = reals[R_LOAD_LENGTH], ints[I_MAX_CUT_Q]
         thr_axis, thr_diag = ints[I_THR_AXIS], ints[I_THR_DIAG]
@@ -330,6 +330,8 @@ def build(storage: str) -> SimpleNamespace:
             if c < 4:
                 prev[b, c], win[b, c] = win[b, c], windows[k, b, c]
                 old_region[b, c] = region[b, c]
+        # A leg's first sub-step sweeps its whole window: its window's move from the last leg's is no change.
+        border_pass(h, scratch, win, prev, wh, k > 0, thr_axis, thr_diag, stamp, spans, last_sweep)
         region_pass(blade, win, region, dx, half_width, load_half_width, front_length)
         unmark_pass(h, wall, old_region, region, wh, thr_axis, thr_diag, stamp, spans, last_sweep)
         edge_floor_pass(h, blade, dx, max_cut_q, floor_q)

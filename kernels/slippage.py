@@ -186,42 +186,6 @@ assert BAND_ROWS >= RADIUS, "_awake_span's argument needs bands at least RADIUS 
 
 
 @ti.func
-def _moved_sides(win: ti.template(), prev: ti.template(), b):
-    """(top, bottom, left, right): how many rows and columns at each side of env b's window the first sweep after
-    the window moved from ``prev`` visits whole: the cells that entered, and RADIUS more, because the cells within
-    a cell of the old or the new border have another clamped neighbourhood (another rate) and the cells within a
-    cell of those another new height. Every row when the two windows do not overlap."""
-    i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
-    p0, p1, q0, q1 = prev[b, 0], prev[b, 1], prev[b, 2], prev[b, 3]
-    top = ti.select(p0 != i0, ti.max(p0, i0) - i0 + RADIUS, 0)
-    bottom = ti.select(p1 != i1, i1 - ti.min(p1, i1) + RADIUS, 0)
-    left = ti.select(q0 != j0, ti.max(q0, j0) - j0 + RADIUS, 0)
-    right = ti.select(q1 != j1, j1 - ti.min(q1, j1) + RADIUS, 0)
-    apart = p0 >= i1 or i0 >= p1 or q0 >= j1 or j0 >= q1
-    return ti.select(apart, i1 - i0, top), bottom, left, right
-
-
-@ti.func
-def _segments(stamp: ti.template(), spans: ti.template(), win: ti.template(), prev: ti.template(), b, i, i0, i1,
-              j0, jend, since, edges):
-    """The columns of row i that a sweep visits, as three ordered, disjoint ranges [j0, e0), [s1, e1), [s2, jend):
-    the row's awake span (``_awake_span``) and, where ``edges`` is set (a sub-step's first sweep, after its window
-    moved from ``prev``), the window's moved sides (``_moved_sides``)."""
-    ja, je = _awake_span(stamp, spans, b, i, j0, jend, since)
-    top, bottom, left, right = 0, 0, 0, 0
-    if edges != 0 and since != ALL_AWAKE:
-        top, bottom, left, right = _moved_sides(win, prev, b)
-    if i - i0 < top or i >= i1 - bottom:
-        ja, je = j0, jend
-    if ja >= je:
-        ja, je = j0, j0
-    e0 = ti.min(j0 + left, jend)
-    s1 = ti.max(ja, e0)
-    e1 = ti.max(s1, je)
-    return e0, s1, e1, ti.max(jend - right, e1)
-
-
-@ti.func
 def _put_rate(src: ti.template(), wall: ti.template(), rate: ti.template(), share: ti.template(), b, i, j,
               nb: ti.template(), thr_axis, thr_diag):
     rate[b, i, j], share[b, i, j] = _rate(src, wall, b, i, j, nb, thr_axis, thr_diag)
@@ -240,43 +204,39 @@ def _put_height(src: ti.template(), dst: ti.template(), wall: ti.template(), rat
 
 
 @ti.func
-def rates_pass(src: ti.template(), wall: ti.template(), win: ti.template(), prev: ti.template(), wh, ww, thr_axis,
-               thr_diag, rate: ti.template(), share: ti.template(), stamp: ti.template(), spans: ti.template(), since,
-               edges):
-    """Pass 1: the rate and the share of every cell of each row's visited columns (``_segments``) of each env's
-    window. The window's first and last rows and each row's first and last cells take the clamped path; the rest
-    of a range is a loop of its own, free of clamps and flags, which LLVM vectorizes."""
+def rates_pass(src: ti.template(), wall: ti.template(), win: ti.template(), wh, ww, thr_axis, thr_diag,
+               rate: ti.template(), share: ti.template(), stamp: ti.template(), spans: ti.template(), since):
+    """Pass 1: the rate and the share of every cell of each row's awake span (``_awake_span``) of each env's window.
+    The window's first and last rows and each row's first and last cells take the clamped path; the rest of a span
+    is a loop of its own, free of clamps and flags, which LLVM vectorizes."""
     for b, ii in ti.ndrange(src.shape[0], wh):
         i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
         i = i0 + ii
         jend = ti.min(j0 + ww, j1)
         if i < i1:
-            e0, s1, e1, s2 = _segments(stamp, spans, win, prev, b, i, i0, i1, j0, jend, since, edges)
-            for seg in range(3):  # a loop, not three copies: the kernel's size sets Taichi's compile time
-                ja = ti.select(seg == 0, j0, ti.select(seg == 1, s1, s2))
-                je = ti.select(seg == 0, e0, ti.select(seg == 1, e1, jend))
-                if ja < je:
-                    if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
-                        if ja == j0:
-                            _put_rate(src, wall, rate, share, b, i, j0, _clamped(i, j0, i0, i1, j0, j1), thr_axis,
-                                      thr_diag)
-                        for j in range(ti.max(ja, j0 + 1), ti.min(je, jend - 1)):
-                            _put_rate(src, wall, rate, share, b, i, j, _interior(i, j), thr_axis, thr_diag)
-                        if je == jend:
-                            last = jend - 1
-                            _put_rate(src, wall, rate, share, b, i, last, _clamped(i, last, i0, i1, j0, j1),
-                                      thr_axis, thr_diag)
-                    else:
-                        for j in range(ja, je):
-                            _put_rate(src, wall, rate, share, b, i, j, _clamped(i, j, i0, i1, j0, j1), thr_axis,
-                                      thr_diag)
+            ja, je = _awake_span(stamp, spans, b, i, j0, jend, since)
+            if ja < je:
+                if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
+                    if ja == j0:
+                        _put_rate(src, wall, rate, share, b, i, j0, _clamped(i, j0, i0, i1, j0, j1), thr_axis,
+                                  thr_diag)
+                    for j in range(ti.max(ja, j0 + 1), ti.min(je, jend - 1)):
+                        _put_rate(src, wall, rate, share, b, i, j, _interior(i, j), thr_axis, thr_diag)
+                    if je == jend:
+                        last = jend - 1
+                        _put_rate(src, wall, rate, share, b, i, last, _clamped(i, last, i0, i1, j0, j1), thr_axis,
+                                  thr_diag)
+                else:
+                    for j in range(ja, je):
+                        _put_rate(src, wall, rate, share, b, i, j, _clamped(i, j, i0, i1, j0, j1), thr_axis,
+                                  thr_diag)
 
 
 @ti.func
 def apply_pass(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(),
-               share: ti.template(), win: ti.template(), prev: ti.template(), wh, ww, thr_axis, thr_diag,
-               moved: ti.template(), sweep, stamp: ti.template(), spans: ti.template(), since, edges, sweep_id):
-    """Pass 2: dst = src + inflows - outflows over each row's visited columns (``_segments``) of each env's window;
+               share: ti.template(), win: ti.template(), wh, ww, thr_axis, thr_diag, moved: ti.template(), sweep,
+               stamp: ti.template(), spans: ti.template(), since, sweep_id):
+    """Pass 2: dst = src + inflows - outflows over each row's awake span (``_awake_span``) of each env's window;
     adds the quanta moved to moved[b, sweep], stamps the bands with a changed cell with ``sweep_id`` and records
     their first and last changed column in ``spans[b, sweep_id & 1]`` (cleared first)."""
     for b, band in ti.ndrange(src.shape[0], stamp.shape[1]):
@@ -286,31 +246,28 @@ def apply_pass(src: ti.template(), dst: ti.template(), wall: ti.template(), rate
         i = i0 + ii
         jend = ti.min(j0 + ww, j1)
         if i < i1:
-            e0, s1, e1, s2 = _segments(stamp, spans, win, prev, b, i, i0, i1, j0, jend, since, edges)
+            ja, je = _awake_span(stamp, spans, b, i, j0, jend, since)
             out_row = ti.i64(0)
             lo, hi = NO_CHANGE
-            for seg in range(3):
-                ja = ti.select(seg == 0, j0, ti.select(seg == 1, s1, s2))
-                je = ti.select(seg == 0, e0, ti.select(seg == 1, e1, jend))
-                if ja < je:
-                    if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
-                        if ja == j0:
-                            lo, hi, out_row = _put_height(src, dst, wall, rate, share, b, i, j0,
-                                                          _clamped(i, j0, i0, i1, j0, j1), thr_axis, thr_diag, lo, hi,
-                                                          out_row)
-                        for j in range(ti.max(ja, j0 + 1), ti.min(je, jend - 1)):
-                            lo, hi, out_row = _put_height(src, dst, wall, rate, share, b, i, j, _interior(i, j),
-                                                          thr_axis, thr_diag, lo, hi, out_row)
-                        if je == jend:
-                            last = jend - 1
-                            lo, hi, out_row = _put_height(src, dst, wall, rate, share, b, i, last,
-                                                          _clamped(i, last, i0, i1, j0, j1), thr_axis, thr_diag, lo,
-                                                          hi, out_row)
-                    else:
-                        for j in range(ja, je):
-                            lo, hi, out_row = _put_height(src, dst, wall, rate, share, b, i, j,
-                                                          _clamped(i, j, i0, i1, j0, j1), thr_axis, thr_diag, lo, hi,
-                                                          out_row)
+            if ja < je:
+                if i - 1 >= i0 and i + 1 < i1 and jend - j0 >= 3:
+                    if ja == j0:
+                        lo, hi, out_row = _put_height(src, dst, wall, rate, share, b, i, j0,
+                                                      _clamped(i, j0, i0, i1, j0, j1), thr_axis, thr_diag, lo, hi,
+                                                      out_row)
+                    for j in range(ti.max(ja, j0 + 1), ti.min(je, jend - 1)):
+                        lo, hi, out_row = _put_height(src, dst, wall, rate, share, b, i, j, _interior(i, j),
+                                                      thr_axis, thr_diag, lo, hi, out_row)
+                    if je == jend:
+                        last = jend - 1
+                        lo, hi, out_row = _put_height(src, dst, wall, rate, share, b, i, last,
+                                                      _clamped(i, last, i0, i1, j0, j1), thr_axis, thr_diag, lo, hi,
+                                                      out_row)
+                else:
+                    for j in range(ja, je):
+                        lo, hi, out_row = _put_height(src, dst, wall, rate, share, b, i, j,
+                                                      _clamped(i, j, i0, i1, j0, j1), thr_axis, thr_diag, lo, hi,
+                                                      out_row)
             if lo <= hi:  # the band's rows may all write its stamp: the same value
                 band = i // BAND_ROWS
                 stamp[b, band] = sweep_id
@@ -349,6 +306,43 @@ def steep(h: ti.template(), b, i, j, thr_axis, thr_diag):
 
 
 @ti.func
+def _border_row(h: ti.template(), scratch: ti.template(), now: ti.template(), other: ti.template(), b, ii,
+                entered: ti.template(), thr_axis, thr_diag, stamp: ti.template(), spans: ti.template(), last_sweep):
+    """``border_pass`` on row ii of window ``now``: its cells outside window ``other``."""
+    i = now[b, 0] + ii
+    if i < now[b, 1]:
+        j0, j1 = now[b, 2], now[b, 3]
+        q0, q1 = other[b, 2], other[b, 3]
+        if not (other[b, 0] <= i < other[b, 1]):
+            q0, q1 = j1, j1  # the whole row
+        lo, hi = NO_CHANGE
+        for part in range(2):  # [j0, j1) less [q0, q1): the columns before q0, and after q1
+            ja = ti.select(part == 0, j0, ti.max(j0, q1))
+            je = ti.select(part == 0, ti.min(j1, q0), j1)
+            for j in range(ja, je):
+                if ti.static(entered):
+                    scratch[b, i, j] = h[b, i, j]
+                if steep(h, b, i, j, thr_axis, thr_diag):
+                    lo, hi = ti.min(lo, j), ti.max(hi, j)
+        if lo <= hi:
+            touch(stamp, spans, b, i, lo, hi, last_sweep)
+
+
+@ti.func
+def border_pass(h: ti.template(), scratch: ti.template(), win: ti.template(), prev: ti.template(), wh, active,
+                thr_axis, thr_diag, stamp: ti.template(), spans: ti.template(), last_sweep):
+    """Where ``active``: the window moved from ``prev`` to ``win`` (both within ``wh`` rows) between two sweeps;
+    the pairs of a cell that entered or left it opened or closed, which is a change (``touch``) only where that
+    cell is steep (``steep``). A cell that entered gets its height in ``scratch`` too: the sweeps keep their other
+    buffer equal to the heights only inside the window, and a sweep reads it wherever the sweep before did not
+    write it."""
+    for b, ii in ti.ndrange(h.shape[0], wh):
+        if active:
+            _border_row(h, scratch, win, prev, b, ii, True, thr_axis, thr_diag, stamp, spans, last_sweep)
+            _border_row(h, scratch, prev, win, b, ii, False, thr_axis, thr_diag, stamp, spans, last_sweep)
+
+
+@ti.func
 def fill_pass(mask: ti.template(), win: ti.template(), wh, value):
     """mask = value over each env's window (the rows within the extent ``wh``)."""
     for b, ii in ti.ndrange(mask.shape[0], wh):
@@ -365,31 +359,30 @@ def build(storage: str) -> SimpleNamespace:
     g = GRIDS[storage]
 
     @ti.kernel
-    def slip_rates(src: g.i32, wall: g.u8, win: Windows, prev: Windows, wh: ti.i32, ww: ti.i32, thr_axis: ti.i32,
-                   thr_diag: ti.i32, rate: g.f32, share: g.i32, stamp: Stamps, spans: Spans, since: ti.i32,
-                   edges: ti.i32):
-        rates_pass(src, wall, win, prev, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, since, edges)
+    def slip_rates(src: g.i32, wall: g.u8, win: Windows, wh: ti.i32, ww: ti.i32, thr_axis: ti.i32, thr_diag: ti.i32,
+                   rate: g.f32, share: g.i32, stamp: Stamps, spans: Spans, since: ti.i32):
+        rates_pass(src, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, since)
 
     @ti.kernel
-    def slip_apply(src: g.i32, dst: g.i32, wall: g.u8, rate: g.f32, share: g.i32, win: Windows, prev: Windows,
-                   wh: ti.i32, ww: ti.i32, thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, sweep: ti.i32,
-                   stamp: Stamps, spans: Spans, since: ti.i32, edges: ti.i32, sweep_id: ti.i32):
-        apply_pass(src, dst, wall, rate, share, win, prev, wh, ww, thr_axis, thr_diag, moved, sweep, stamp, spans,
-                   since, edges, sweep_id)
+    def slip_apply(src: g.i32, dst: g.i32, wall: g.u8, rate: g.f32, share: g.i32, win: Windows, wh: ti.i32,
+                   ww: ti.i32, thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, sweep: ti.i32, stamp: Stamps,
+                   spans: Spans, since: ti.i32, sweep_id: ti.i32):
+        apply_pass(src, dst, wall, rate, share, win, wh, ww, thr_axis, thr_diag, moved, sweep, stamp, spans, since,
+                   sweep_id)
 
     @ti.kernel
-    def slip_pair(h: g.i32, scratch: g.i32, wall: g.u8, rate: g.f32, share: g.i32, win: Windows, prev: Windows,
-                  wh: ti.i32, ww: ti.i32, thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, first: ti.i32,
-                  stamp: Stamps, spans: Spans, since: ti.i32, edges: ti.i32, sweep_id: ti.i32):
+    def slip_pair(h: g.i32, scratch: g.i32, wall: g.u8, rate: g.f32, share: g.i32, win: Windows, wh: ti.i32,
+                  ww: ti.i32, thr_axis: ti.i32, thr_diag: ti.i32, moved: Counts, first: ti.i32, stamp: Stamps,
+                  spans: Spans, since: ti.i32, sweep_id: ti.i32):
         """Two sweeps in one launch, h -> scratch -> h, numbered sweep_id and sweep_id + 1; their transfers are
-        counted in moved[b, first (+ 1)]; ``edges`` applies to the first (``_segments``). (More sweeps per kernel
-        would save launches but Taichi's compile time grows steeply with kernel size.)"""
-        rates_pass(h, wall, win, prev, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, since, edges)
-        apply_pass(h, scratch, wall, rate, share, win, prev, wh, ww, thr_axis, thr_diag, moved, first, stamp, spans,
-                   since, edges, sweep_id)
-        rates_pass(scratch, wall, win, prev, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, sweep_id, 0)
-        apply_pass(scratch, h, wall, rate, share, win, prev, wh, ww, thr_axis, thr_diag, moved, first + 1, stamp,
-                   spans, sweep_id, 0, sweep_id + 1)
+        counted in moved[b, first (+ 1)]. (More sweeps per kernel would save launches but Taichi's compile time
+        grows steeply with kernel size.)"""
+        rates_pass(h, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, since)
+        apply_pass(h, scratch, wall, rate, share, win, wh, ww, thr_axis, thr_diag, moved, first, stamp, spans, since,
+                   sweep_id)
+        rates_pass(scratch, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, sweep_id)
+        apply_pass(scratch, h, wall, rate, share, win, wh, ww, thr_axis, thr_diag, moved, first + 1, stamp, spans,
+                   sweep_id, sweep_id + 1)
 
     @ti.kernel
     def copy_window(src: g.i32, dst: g.i32, win: Windows, wh: ti.i32, ww: ti.i32):

@@ -291,49 +291,45 @@ class NumpySlip:
 # Taichi: the shipped kernels on ndarrays, the shipped ti.funcs on fields, and empty kernels
 # ---------------------------------------------------------------------------------------------------------
 @ti.kernel
-def fl_rates(src: ti.template(), wall: ti.template(), win: ti.template(), prev: ti.template(), wh: ti.i32,
-             ww: ti.i32, ta: ti.i32, td: ti.i32, rate: ti.template(), share: ti.template(), stamp: Stamps,
-             spans: Spans, since: ti.i32, edges: ti.i32):
+def fl_rates(src: ti.template(), wall: ti.template(), win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32,
+             td: ti.i32, rate: ti.template(), share: ti.template(), stamp: Stamps, spans: Spans, since: ti.i32):
     """``slip_rates`` on fields."""
-    slip_k.rates_pass(src, wall, win, prev, wh, ww, ta, td, rate, share, stamp, spans, since, edges)
+    slip_k.rates_pass(src, wall, win, wh, ww, ta, td, rate, share, stamp, spans, since)
 
 
 @ti.kernel
 def fl_apply(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(),
-             share: ti.template(), win: ti.template(), prev: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32,
-             td: ti.i32, moved: ti.template(), sweep: ti.i32, stamp: Stamps, spans: Spans, since: ti.i32,
-             edges: ti.i32, sweep_id: ti.i32):
+             share: ti.template(), win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32,
+             moved: ti.template(), sweep: ti.i32, stamp: Stamps, spans: Spans, since: ti.i32, sweep_id: ti.i32):
     """``slip_apply`` on fields."""
-    slip_k.apply_pass(src, dst, wall, rate, share, win, prev, wh, ww, ta, td, moved, sweep, stamp, spans, since,
-                      edges, sweep_id)
+    slip_k.apply_pass(src, dst, wall, rate, share, win, wh, ww, ta, td, moved, sweep, stamp, spans, since, sweep_id)
 
 
 @ti.kernel
-def nd_empty_rates(src: Heights, wall: Mask, win: Windows, prev: Windows, wh: ti.i32, ww: ti.i32, ta: ti.i32,
-                   td: ti.i32, rate: Rates, share: Heights, stamp: Stamps, spans: Spans, since: ti.i32,
-                   edges: ti.i32):
+def nd_empty_rates(src: Heights, wall: Mask, win: Windows, wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32,
+                   rate: Rates, share: Heights, stamp: Stamps, spans: Spans, since: ti.i32):
     """The arguments of ``slip_rates`` and no work: the launch cost."""
 
 
 @ti.kernel
 def nd_empty_apply(src: Heights, dst: Heights, wall: Mask, rate: Rates, share: Heights, win: Windows,
-                   prev: Windows, wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32, moved: Counts, sweep: ti.i32,
-                   stamp: Stamps, spans: Spans, since: ti.i32, edges: ti.i32, sweep_id: ti.i32):
+                   wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32, moved: Counts, sweep: ti.i32, stamp: Stamps,
+                   spans: Spans, since: ti.i32, sweep_id: ti.i32):
     pass
 
 
 @ti.kernel
-def fl_empty_rates(src: ti.template(), wall: ti.template(), win: ti.template(), prev: ti.template(), wh: ti.i32,
-                   ww: ti.i32, ta: ti.i32, td: ti.i32, rate: ti.template(), share: ti.template(), stamp: Stamps,
-                   spans: Spans, since: ti.i32, edges: ti.i32):
+def fl_empty_rates(src: ti.template(), wall: ti.template(), win: ti.template(), wh: ti.i32, ww: ti.i32,
+                   ta: ti.i32, td: ti.i32, rate: ti.template(), share: ti.template(), stamp: Stamps, spans: Spans,
+                   since: ti.i32):
     pass
 
 
 @ti.kernel
 def fl_empty_apply(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: ti.template(),
-                   share: ti.template(), win: ti.template(), prev: ti.template(), wh: ti.i32, ww: ti.i32,
-                   ta: ti.i32, td: ti.i32, moved: ti.template(), sweep: ti.i32, stamp: Stamps, spans: Spans,
-                   since: ti.i32, edges: ti.i32, sweep_id: ti.i32):
+                   share: ti.template(), win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32,
+                   moved: ti.template(), sweep: ti.i32, stamp: Stamps, spans: Spans, since: ti.i32,
+                   sweep_id: ti.i32):
     pass
 
 
@@ -404,14 +400,14 @@ class TaichiSlip:
         if self.pair:
             assert n % 2 == 0
             for s in range(0, n, 2):
-                slip_k.slip_pair(self.h, self.scratch, self.wall, self.rate, self.share, self.window, self.window, wh,
-                                 ww, ta, td, self.counts, s % 32, self.stamp, self.spans, ALL_AWAKE, 0, s)
+                slip_k.slip_pair(self.h, self.scratch, self.wall, self.rate, self.share, self.window, wh, ww, ta, td,
+                                 self.counts, s % 32, self.stamp, self.spans, ALL_AWAKE, s)
         else:
             for s in range(n):
-                self.rates(self.a, self.wall, self.window, self.window, wh, ww, ta, td, self.rate, self.share,
-                           self.stamp, self.spans, ALL_AWAKE, 0)
-                self.apply(self.a, self.b, self.wall, self.rate, self.share, self.window, self.window, wh, ww, ta,
-                           td, self.counts, s % 32, self.stamp, self.spans, ALL_AWAKE, 0, s)
+                self.rates(self.a, self.wall, self.window, wh, ww, ta, td, self.rate, self.share, self.stamp,
+                           self.spans, ALL_AWAKE)
+                self.apply(self.a, self.b, self.wall, self.rate, self.share, self.window, wh, ww, ta, td,
+                           self.counts, s % 32, self.stamp, self.spans, ALL_AWAKE, s)
                 self.a, self.b = self.b, self.a
         ti.sync()
 

@@ -29,9 +29,9 @@ SUBSTEP_BLOCK = 32
 block per set bit of K (37 = 32 + 4 + 1), so a leg costs a few host calls, not one per sub-step."""
 SUBSTEP_OPENS_ON_CHANGES = True
 """A leg's sub-step after the first opens with a sweep of only the cells that may change: those near the last
-sweep's changes, near the heights and blade marks that the blade and the parcels changed since
-(``kernels.slippage.touch``), and at the window's moved sides (``kernels.slippage._segments``); False sweeps its
-whole window (the same result, for the tests to compare)."""
+sweep's changes and near what the blade and the parcels changed since (``kernels.slippage.touch``): heights, and
+the marks and the window's border where they open or close a pair out of repose (``kernels.slippage.steep``,
+``border_pass``); False sweeps its whole window (the same result, for the tests to compare)."""
 PARTICLE_MAX_TIME = 60.0
 """Simulated seconds after which parcels still moving are deposited where they are."""
 
@@ -135,7 +135,7 @@ class TaichiBackend:
             "hull_y": self._hull_y, "parts": self.parts, "quanta": self.quanta, "state": self.state,
             "cursor": self.cursor, "dt": self._per_env_f["dt"], "elapsed": self._per_env_f["elapsed"],
             "spilled": self._totals["spilled"], "moving": self._per_env_i["moving"], "reals": reals,
-            "ints": ints, "thr_axis": int(ta), "thr_diag": int(td), "edges_on": 1, "edges_off": 0}
+            "ints": ints, "thr_axis": int(ta), "thr_diag": int(td)}
 
     def _grids(self, storage: str, shape: tuple[int, int, int], dtypes: dict) -> dict:
         """The (B, H, W) state arrays: ndarrays, or fields in an SNode tree of their own that is freed with
@@ -242,21 +242,17 @@ class TaichiBackend:
             self._sequences[key] = runtime.Launches(steps(), graph=self.storage == "ndarray")
         return self._sequences[key]
 
-    def _sweep_steps(self, n: int, suffix: str = "", edges: str = "edges_off") -> list:
+    def _sweep_steps(self, n: int, suffix: str = "") -> list:
         """n Jacobi sweeps in the window named "window": in pairs (one kernel each) and a last single sweep, their
-        numbers named with ``suffix`` (``_sweep_values``); the first sweep's ``edges`` (``kernels.slippage.
-        _segments``: the sides of the window that moved from the one named "prev") is the value named ``edges``."""
-        grids = ("h", "scratch", "wall", "rate", "share", "window", "prev", "wh", "ww", "thr_axis", "thr_diag",
-                 "counts")
-        steps = [(self.k.slip_pair, (*grids, f"slot{p}", "stamp", "spans", f"since{p}{suffix}",
-                                     edges if p == 0 else "edges_off", f"sweep{p}{suffix}"))
+        numbers named with ``suffix`` (``_sweep_values``)."""
+        grids = ("h", "scratch", "wall", "rate", "share", "window", "wh", "ww", "thr_axis", "thr_diag", "counts")
+        steps = [(self.k.slip_pair, (*grids, f"slot{p}", "stamp", "spans", f"since{p}{suffix}", f"sweep{p}{suffix}"))
                  for p in range(n // 2)]
         if n % 2:
-            since, opens = f"since_last{suffix}", edges if n == 1 else "edges_off"
-            steps += [(self.k.slip_rates, ("h", "wall", "window", "prev", "wh", "ww", "thr_axis", "thr_diag", "rate",
-                                           "share", "stamp", "spans", since, opens)),
-                      (self.k.slip_apply, (*grids, "slot_last", "stamp", "spans", since, opens,
-                                           f"sweep_last{suffix}")),
+            since = f"since_last{suffix}"
+            steps += [(self.k.slip_rates, ("h", "wall", "window", "wh", "ww", "thr_axis", "thr_diag", "rate", "share",
+                                           "stamp", "spans", since)),
+                      (self.k.slip_apply, (*grids, "slot_last", "stamp", "spans", since, f"sweep_last{suffix}")),
                       (self.k.copy_window, ("scratch", "h", "window", "wh", "ww"))]
         return steps
 
@@ -300,7 +296,7 @@ class TaichiBackend:
             chunk = min(SETTLE_CHUNK, max_sweeps - done)
             self._counts.fill(0)
             sweeps = self._launches(("sweeps", chunk), lambda: self._sweep_steps(chunk))
-            sweeps.run({**self._args, "window": self._settle_window, "prev": self._settle_window, "wh": wh, "ww": ww,
+            sweeps.run({**self._args, "window": self._settle_window, "wh": wh, "ww": ww,
                         **self._sweep_values(chunk, fresh=done == 0)})
             moved = self._counts.to_numpy()[:, :chunk].any(axis=0)
             if not moved.all():
@@ -373,8 +369,8 @@ class TaichiBackend:
             values = {**leg, "closes": int(first + size == count)}
             for j in range(size):
                 # Sub-step k's first sweep visits the cells near the last sweep's changes and near those the
-                # blade and the parcels made since, recorded as changes of that sweep ("mark"), and the window's
-                # moved sides; the leg's first sub-step sweeps its whole window.
+                # blade, the window's move and the parcels made since, recorded as changes of that sweep ("mark");
+                # the leg's first sub-step sweeps its whole window.
                 values[f"mark{j}"] = self._sweep_id - 1
                 values.update(self._sweep_values(n, fresh=first + j == 0 or not SUBSTEP_OPENS_ON_CHANGES,
                                                  suffix=f"@{j}"))
@@ -391,7 +387,7 @@ class TaichiBackend:
         """``size`` sub-steps, the j-th of them sub-step number "kj" of the leg: each the blade's push (cut, carry,
         walls), n slippage sweeps in its window, then the load's spill and the parcels' flight; the blade's last
         marks cleared if the block "closes" the leg."""
-        push = ("h", "target", "wall", "tables", "windows", "k", "blade", "window", "prev", "region", "old_region",
+        push = ("h", "scratch", "target", "wall", "tables", "windows", "k", "blade", "window", "prev", "region", "old_region",
                 "wh", "reals", "ints", "floor", "line_cells", "hull_x", "hull_y", "stamp", "spans", "mark_before")
         spill = ("h", "target", "wall", "blade", "region", "wh", "reals", "ints", "parts", "quanta", "state", "cursor",
                  "floor", "dt", "elapsed", "spilled", "moving", "stamp", "spans", "mark_after")
@@ -401,5 +397,5 @@ class TaichiBackend:
             return tuple(own.get(name, name) for name in names)
 
         return [step for j in range(size) for step in
-                [(self.k.push, of(j, push)), *self._sweep_steps(n, suffix=f"@{j}", edges="edges_on"),
+                [(self.k.push, of(j, push)), *self._sweep_steps(n, suffix=f"@{j}"),
                  (self.k.spill, of(j, spill))]] + [(self.k.unmark, ("wall", "region", "wh", "closes"))]
