@@ -49,58 +49,79 @@ def _cell(x, y, dx, nrow, ncol):
         ti.math.clamp(ti.cast(ti.floor(x / dx), ti.i32), 0, ncol - 1)
 
 
+SLOT_BLOCK = 64
+"""Slots one thread of the particle passes visits in order: most slots are free, and a flat loop over every slot
+spends more on splitting its index than on a free slot."""
+
+
+@ti.func
+def _slots(state: ti.template(), c):
+    """Block c's slots [k0, k1)."""
+    k0 = c * SLOT_BLOCK
+    return k0, ti.min(k0 + SLOT_BLOCK, state.shape[1])
+
+
+@ti.func
+def _advance(h: ti.template(), wall: ti.template(), parts: ti.template(), state: ti.template(), dt: ti.template(),
+             dt_max, dx, q, g, mu, nrow, ncol, xmax, ymax, b, k):
+    """``advance_pass`` for slot k of env b."""
+    if state[b, k] == MOVING and dt[b] > 0:
+        n = ti.cast(ti.ceil(dt[b] / dt_max), ti.i32)
+        step = dt[b] / n
+        p = ti.math.vec3(parts[b, k, 0], parts[b, k, 1], parts[b, k, 2])
+        v = ti.math.vec3(parts[b, k, 3], parts[b, k, 4], parts[b, k, 5])
+        resting = False
+        for _ in range(n):
+            if not resting:
+                i, j = _cell(p.x, p.y, dx, nrow, ncol)
+                ground = h[b, i, j] * q
+                if p.z > ground + 1e-6:  # flying
+                    v.z -= g * step
+                    p += v * step
+                else:  # sliding: down the slope, against friction
+                    gx = (h[b, i, ti.min(j + 1, ncol - 1)] - h[b, i, ti.max(j - 1, 0)]) * q / (2 * dx)
+                    gy = (h[b, ti.min(i + 1, nrow - 1), j] - h[b, ti.max(i - 1, 0), j]) * q / (2 * dx)
+                    # On a slope of gradient G the pull is g G / (1 + |G|^2) and the friction mu g / (1 + |G|^2)
+                    # (an inclined plane's sin cos and cos^2), so a cliff between two cells never flings a parcel.
+                    cos2 = 1.0 / (1.0 + gx * gx + gy * gy)
+                    vh = ti.math.vec2(v.x - g * gx * cos2 * step, v.y - g * gy * cos2 * step)
+                    speed = vh.norm()
+                    brake = mu * g * cos2 * step
+                    vh = vh * (speed - brake) / speed if speed > brake else ti.math.vec2(0.0, 0.0)
+                    v = ti.math.vec3(vh.x, vh.y, 0.0)
+                    p.x += v.x * step
+                    p.y += v.y * step
+                    if speed <= brake and gx * gx + gy * gy <= mu * mu and wall[b, i, j] != BLADE:
+                        resting = True
+                # The site's border stops a parcel.
+                if p.x < 0 or p.x > xmax:
+                    p.x = ti.math.clamp(p.x, 0.0, xmax)
+                    v.x = 0.0
+                if p.y < 0 or p.y > ymax:
+                    p.y = ti.math.clamp(p.y, 0.0, ymax)
+                    v.y = 0.0
+                i2, j2 = _cell(p.x, p.y, dx, nrow, ncol)
+                ground2 = h[b, i2, j2] * q
+                if p.z <= ground2:
+                    p.z = ground2
+                    v.z = 0.0
+        for c in ti.static(range(3)):
+            parts[b, k, c] = p[c]
+            parts[b, k, 3 + c] = v[c]
+        if resting:
+            state[b, k] = RESTING
+
+
 @ti.func
 def advance_pass(h: ti.template(), wall: ti.template(), parts: ti.template(), quanta: ti.template(),
                  state: ti.template(), dt: ti.template(), dt_max, dx, q, g, mu):
     """Move every parcel of env b by dt[b] seconds (in steps of at most dt_max); mark those at rest RESTING."""
     nrow, ncol = h.shape[1], h.shape[2]
     xmax, ymax = ncol * dx * (1 - 1e-6), nrow * dx * (1 - 1e-6)
-    for b, k in ti.ndrange(parts.shape[0], parts.shape[1]):
-        if state[b, k] == MOVING and dt[b] > 0:
-            n = ti.cast(ti.ceil(dt[b] / dt_max), ti.i32)
-            step = dt[b] / n
-            p = ti.math.vec3(parts[b, k, 0], parts[b, k, 1], parts[b, k, 2])
-            v = ti.math.vec3(parts[b, k, 3], parts[b, k, 4], parts[b, k, 5])
-            resting = False
-            for _ in range(n):
-                if not resting:
-                    i, j = _cell(p.x, p.y, dx, nrow, ncol)
-                    ground = h[b, i, j] * q
-                    if p.z > ground + 1e-6:  # flying
-                        v.z -= g * step
-                        p += v * step
-                    else:  # sliding: down the slope, against friction
-                        gx = (h[b, i, ti.min(j + 1, ncol - 1)] - h[b, i, ti.max(j - 1, 0)]) * q / (2 * dx)
-                        gy = (h[b, ti.min(i + 1, nrow - 1), j] - h[b, ti.max(i - 1, 0), j]) * q / (2 * dx)
-                        # On a slope of gradient G the pull is g G / (1 + |G|^2) and the friction mu g / (1 + |G|^2)
-                        # (an inclined plane's sin cos and cos^2), so a cliff between two cells never flings a parcel.
-                        cos2 = 1.0 / (1.0 + gx * gx + gy * gy)
-                        vh = ti.math.vec2(v.x - g * gx * cos2 * step, v.y - g * gy * cos2 * step)
-                        speed = vh.norm()
-                        brake = mu * g * cos2 * step
-                        vh = vh * (speed - brake) / speed if speed > brake else ti.math.vec2(0.0, 0.0)
-                        v = ti.math.vec3(vh.x, vh.y, 0.0)
-                        p.x += v.x * step
-                        p.y += v.y * step
-                        if speed <= brake and gx * gx + gy * gy <= mu * mu and wall[b, i, j] != BLADE:
-                            resting = True
-                    # The site's border stops a parcel.
-                    if p.x < 0 or p.x > xmax:
-                        p.x = ti.math.clamp(p.x, 0.0, xmax)
-                        v.x = 0.0
-                    if p.y < 0 or p.y > ymax:
-                        p.y = ti.math.clamp(p.y, 0.0, ymax)
-                        v.y = 0.0
-                    i2, j2 = _cell(p.x, p.y, dx, nrow, ncol)
-                    ground2 = h[b, i2, j2] * q
-                    if p.z <= ground2:
-                        p.z = ground2
-                        v.z = 0.0
-            for c in ti.static(range(3)):
-                parts[b, k, c] = p[c]
-                parts[b, k, 3 + c] = v[c]
-            if resting:
-                state[b, k] = RESTING
+    for b, c in ti.ndrange(parts.shape[0], -(-parts.shape[1] // SLOT_BLOCK)):
+        k0, k1 = _slots(state, c)
+        for k in range(k0, k1):
+            _advance(h, wall, parts, state, dt, dt_max, dx, q, g, mu, nrow, ncol, xmax, ymax, b, k)
 
 
 @ti.func
@@ -109,16 +130,21 @@ def deposit_pass(h: ti.template(), parts: ti.template(), quanta: ti.template(), 
     """Deposit RESTING parcels (all parcels if ``everything``) into the cell below, each a change of sweep
     ``last_sweep`` for the slippage (``slippage.touch``); count those still moving."""
     nrow, ncol = h.shape[1], h.shape[2]
-    for b, k in ti.ndrange(parts.shape[0], parts.shape[1]):
-        s = state[b, k]
-        if s == RESTING or (s == MOVING and everything != 0):
-            i, j = _cell(parts[b, k, 0], parts[b, k, 1], dx, nrow, ncol)
-            ti.atomic_add(h[b, i, j], quanta[b, k])
-            touch(stamp, spans, b, i, j, j, last_sweep)
-            quanta[b, k] = 0
-            state[b, k] = FREE
-        elif s == MOVING:
-            ti.atomic_add(moving[b], 1)
+    for b, c in ti.ndrange(parts.shape[0], -(-parts.shape[1] // SLOT_BLOCK)):
+        k0, k1 = _slots(state, c)
+        still = 0
+        for k in range(k0, k1):
+            s = state[b, k]
+            if s == RESTING or (s == MOVING and everything != 0):
+                i, j = _cell(parts[b, k, 0], parts[b, k, 1], dx, nrow, ncol)
+                ti.atomic_add(h[b, i, j], quanta[b, k])
+                touch(stamp, spans, b, i, j, j, last_sweep)
+                quanta[b, k] = 0
+                state[b, k] = FREE
+            elif s == MOVING:
+                still += 1
+        if still > 0:
+            ti.atomic_add(moving[b], still)
 
 
 @functools.cache
