@@ -15,7 +15,9 @@ episodes end early: a reset-heavy load, as under a young policy. Episodes follow
 (``max_actions`` 40) with SAME_STEP autoreset, so resets are part of the figures. Per configuration it prints
 actions/s (B x steps / s over the timed steps, after one untimed step that compiles the kernels), the warm
 batched reset of all B envs (s), and Taichi kernel launches per step (``kernels.runtime.count_launches``; the
-baseline's are counted the same way). The load average is printed before every measurement.
+baseline's are counted the same way). The load average is printed before every measurement. ``--repeat N`` runs
+each configuration N times on each side, alternating this checkout and the baseline, and reports the best run of
+each (the least disturbed by the machine's other load; every run's actions/s is kept in the JSON).
 """
 
 from __future__ import annotations
@@ -139,9 +141,13 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline", default="c53651c", help="commit to compare with, or 'none'")
     ap.add_argument("--arch", default="cpu", help="cpu, cuda, vulkan, metal or auto")
     ap.add_argument("--paper", action="store_true", help="600^2-cell site and view, down-sampled 2^3 to 75^2")
+    ap.add_argument("--repeat", type=int, default=1, help="runs per configuration and side, alternating; the best "
+                                                           "is reported")
     ap.add_argument("--json", help="also write the raw figures to this file")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.repeat < 1:
+        ap.error(f"--repeat must be an integer >= 1, got {args.repeat}")
     if args.child:
         print(json.dumps(measure(json.loads(args.child))))
         return 0
@@ -158,9 +164,16 @@ def main(argv=None) -> int:
                 for b in (int(x) for x in args.envs.split(",")):
                     spec = {"backend": backend, "storage": storage or "ndarray", "envs": b, "actions": kind,
                             "steps": args.steps, "arch": args.arch, "paper": args.paper}
-                    row = {**spec, "variant": variant, "load": os.getloadavg()[0], "now": _run_child(spec, None)}
-                    if site is not None:
-                        row["base"] = _run_child(spec, site)
+                    row = {**spec, "variant": variant, "load": os.getloadavg()[0]}
+                    runs = {"now": [], "base": []}
+                    for _ in range(args.repeat):
+                        runs["now"].append(_run_child(spec, None))
+                        if site is not None:
+                            runs["base"].append(_run_child(spec, site))
+                    for side, done in runs.items():
+                        if done:
+                            row[side] = max(done, key=lambda run: run["actions_per_s"])
+                            row[f"{side}_runs"] = [run["actions_per_s"] for run in done]
                     rows.append(row)
                     print(json.dumps(row), flush=True)
     finally:
