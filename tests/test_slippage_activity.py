@@ -83,3 +83,33 @@ def test_substeps_opening_on_changes_equal_sweeping_the_whole_window(storage, sw
     assert all(np.array_equal(p_new[k], p_ref[k]) for k in p_ref)
     assert all(np.array_equal(a, b) for a, b in zip(r_new, r_ref))
     assert sum(np.sum(x) for x in r_ref[2::3]) > 0, "the legs must spill, so that parcels land between sweeps"
+
+
+@pytest.mark.parametrize("storage", ["ndarray", "fields"])
+def test_window_moves_open_and_close_pairs_at_steep_cells(storage, monkeypatch):
+    """The pairs that a moving window opens or closes are changes at its steep cells (``slippage.border_pass``),
+    far from the blade: spikes that enter the window's upper side must slip when they enter, and a ridge that is
+    stable while both its lower neighbours are in the window (each offer rounds to 0 quanta: excess 4 over
+    two receivers) must shed one quantum when one of them leaves at the lower side. Both as sweeping the whole
+    window does; each half of ``border_pass`` left out fails this test."""
+    from agpnet_taichi.sim.backends import taichi_backend
+    from agpnet_taichi.sim.substeps import plan_leg
+
+    cfg = SimConfig.small_dozer(shape=(160, 200))
+    thr = cfg.repose_thresholds()[0]
+    start, end = np.array([[1.5, 2.0, 0.3]] * 2), np.array([[6.5, 3.55, 0.3]] * 2)
+    windows = plan_leg(cfg, start, end, True).windows[:, 0]
+    top = windows[0, 1]
+    assert windows[-1, 1] > top + 3 and windows[-1, 0] > 12, "the window must move up past the spikes and the ridge"
+    q = np.zeros((2, *cfg.shape), np.int64)
+    q[:, top:top + 3:2, windows[0, 2]::3] = 5000
+    q[:, 11, :] = thr + 4
+    results = []
+    for opens_on_changes in (True, False):
+        monkeypatch.setattr(taichi_backend, "SUBSTEP_OPENS_ON_CHANGES", opens_on_changes)
+        sim = SoilSim(cfg, num_envs=2, backend="taichi", arch="cpu", storage=storage)
+        sim._impl.set_quanta(q, np.arange(2))
+        sim.drive(start, end)
+        results.append(sim._impl.get_quanta())
+    assert np.array_equal(*results)
+    assert not np.array_equal(results[1][:, 11], q[:, 11]), "the ridge must shed once a receiver left"
