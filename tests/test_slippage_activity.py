@@ -55,8 +55,9 @@ def test_short_sequences_and_odd_counts_equal_the_plain_scheme(sweeps, monkeypat
 @pytest.mark.parametrize("storage", ["ndarray", "fields"])
 @pytest.mark.parametrize("sweeps", [8, 6, 3])
 def test_substeps_opening_on_changes_equal_sweeping_the_whole_window(storage, sweeps, monkeypatch):
-    """A leg's sub-steps after the first open with a sweep of the cells near the changes only (the blade's
-    regions, the parcels' landings, the last sweep's changes and the window's moved sides): diagonal, reversed
+    """A leg's sub-steps after the first open with a sweep of the cells near the changes only (the heights the
+    blade and the parcels changed, the marks and the window's border where they changed at a steep cell, and the
+    last sweep's changes): diagonal, reversed
     and short legs (envs whose leg ends early) and legs clipped by the site's border, with piles that spill,
     give the heights, parcels and leg results of sweeping the whole window (an odd count always does)."""
     from agpnet_taichi.sim.backends import taichi_backend
