@@ -14,18 +14,21 @@ data="$work/snp150.npz"
 [ -f "$data" ] || agpnet collect --policy snp --episodes 150 --seed 0 --backend light --out "$data"
 [ -f "$work/bc/checkpoint.pt" ] || agpnet train --algo bc --norm group --dataset "$data" --total-steps 3000 \
     --seed "$seed" --backend light --out "$work/bc"
-fine_tune() {  # NAME ALGO [FLAGS...]
-    local run="$work/$1" algo=$2
-    shift 2
+fine_tune() {  # NAME ALGO SCENARIOS [FLAGS...]
+    local run="$work/$1" algo=$2 scenarios=$3
+    shift 3
     local resume=$([ -f "$run/training_state.pt" ] && echo --resume || true)
-    agpnet train --algo "$algo" --init "$work/bc/checkpoint.pt" --dataset "$data" --scenario random \
+    agpnet train --algo "$algo" --init "$work/bc/checkpoint.pt" --dataset "$data" --scenario $scenarios \
         --total-steps "$steps" --backend light --seed "$seed" --out "$run" "$@" $resume
     python scripts/learning_curve.py "$run" --out "$run/curve.png" --csv "$run/curve.csv" \
-        --title "$algo $* from BC on Random (light backend): training episodes"
+        --title "$algo $* from BC on $scenarios (light backend): training episodes"
 }
-fine_tune rlbc rl+bc
-fine_tune rlbccl rl+bc+cl
-fine_tune rlbc_b01 rl+bc --bc-coef 0.1
+fine_tune rlbc rl+bc random
+fine_tune rlbccl rl+bc+cl random
+fine_tune rlbc_b01 rl+bc random --bc-coef 0.1
+# the second try: the three paper scenarios at once (as rl_mix), a gentler lr and a tenth of the BC loss
+fine_tune rlbc3 rl+bc "edge init continuous" --lr 1e-4 --bc-coef 0.1
+fine_tune rlbccl3 rl+bc+cl "edge init continuous" --lr 1e-4 --bc-coef 0.1
 policies=(snp "$work/bc/checkpoint.pt" "$work/rlbc/checkpoint.pt" "$work/rlbccl/checkpoint.pt"
           "$work/rlbc_b01/checkpoint.pt" agpnet rl_init)
 for backend in light taichi; do
@@ -33,6 +36,9 @@ for backend in light taichi; do
         --backend "$backend" --json "$work/eval_$backend.json"
     agpnet paired "$work/eval_$backend.json" --baseline "$work/bc/checkpoint.pt" > "$work/paired_${backend}_vs_bc.md"
     agpnet paired "$work/eval_$backend.json" > "$work/paired_${backend}_vs_snp.md"
+    agpnet evaluate --policy snp "$work/bc/checkpoint.pt" "$work/rlbc3/checkpoint.pt" "$work/rlbccl3/checkpoint.pt" \
+        --scenario init continuous edge --episodes 50 --seed 5000 --backend "$backend" --json "$work/eval3_$backend.json"
+    agpnet paired "$work/eval3_$backend.json" --baseline "$work/bc/checkpoint.pt" > "$work/paired3_${backend}_vs_bc.md"
 done
 agpnet evaluate --policy "$work/bc/checkpoint.pt" "$work/rlbc/checkpoint.pt" --scenario init continuous edge \
     --episodes 50 --seed 5000 --backend light --sample --json "$work/eval_light_sample.json"
