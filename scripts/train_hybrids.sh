@@ -39,10 +39,15 @@ for backend in light taichi; do
     agpnet evaluate --policy snp "$work/bc/checkpoint.pt" "$work/rlbc3/checkpoint.pt" "$work/rlbccl3/checkpoint.pt" \
         --scenario init continuous edge --episodes 50 --seed 5000 --backend "$backend" --json "$work/eval3_$backend.json"
     agpnet paired "$work/eval3_$backend.json" --baseline "$work/bc/checkpoint.pt" > "$work/paired3_${backend}_vs_bc.md"
+    agpnet paired "$work/eval3_$backend.json" > "$work/paired3_${backend}_vs_snp.md"
+    agpnet evaluate --policy rl_mix --scenario init continuous edge --episodes 50 --seed 5000 --backend "$backend" \
+        --json "$work/eval3_rlmix_$backend.json"
 done
 agpnet evaluate --policy "$work/bc/checkpoint.pt" "$work/rlbc/checkpoint.pt" --scenario init continuous edge \
     --episodes 50 --seed 5000 --backend light --sample --json "$work/eval_light_sample.json"
 python scripts/argmax_cycles.py "${policies[@]:1}" > "$work/cycles_light.md"
+python scripts/argmax_cycles.py "$work/bc/checkpoint.pt" "$work/rlbc3/checkpoint.pt" "$work/rlbccl3/checkpoint.pt" \
+    > "$work/cycles3_light.md"
 # the shipped-policy goal: 150 fresh seeds a scenario on Taichi
 agpnet evaluate --policy snp agpnet rl_init --scenario init continuous edge --episodes 150 --seed 8000 \
     --backend taichi --num-envs 25 --json "$work/goal_taichi_8000.json"
