@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The hybrids from one BC start, on the lightweight backend: SnP's episodes, a group-norm BC policy cloned from
-# them (the start), rl+bc, rl+bc+cl and rl+bc with l_b = 0.1 fine-tuned from it at the train defaults, then
-# all of them, SnP and the shipped policies on held-out seeds of the three scenarios on both backends, and the
-# argmax-cycle count. See docs/learning_results.md for what each produced.
+# them (the start), rl+bc, rl+bc+cl and rl+bc with l_b = 0.1 fine-tuned from it on Random at the train defaults,
+# and a second try (rl+bc and rl+bc+cl on Edge, Init and Continuous with lr 1e-4 and l_b = 0.1), then all of them,
+# SnP and the shipped policies on held-out seeds of the three scenarios on both backends, and the argmax-cycle
+# counts. See docs/learning_results.md for what each produced.
 # Usage: scripts/train_hybrids.sh [WORK_DIR] [RL_STEPS] [SEED]
 set -euo pipefail
 work=${1:-runs/hybrids}
