@@ -15,19 +15,24 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import sys
+import importlib.util
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_env import working_actions  # noqa: E402
+from agpnet_taichi.env import EnvConfig, GradingVectorEnv
 
-from agpnet_taichi.env import EnvConfig, GradingVectorEnv  # noqa: E402
+
+def _working_actions():
+    """``bench_env.working_actions``, loaded from the file beside this one (scripts/ is not a package)."""
+    spec = importlib.util.spec_from_file_location("_bench_env", Path(__file__).resolve().parent / "bench_env.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.working_actions
 
 
 def digest(envs: int, steps: int, storages, scenarios, arch: str) -> str:
-    h = hashlib.sha256()
+    working_actions, h = _working_actions(), hashlib.sha256()
     for storage in storages:
         for scenario in scenarios:
             venv = GradingVectorEnv(envs, scenario, EnvConfig(), backend="taichi", arch=arch, storage=storage)
