@@ -30,6 +30,7 @@ fine_tune rlbc_b01 rl+bc random --bc-coef 0.1
 # the second try: the three paper scenarios at once (as rl_mix), a gentler lr and a tenth of the BC loss
 fine_tune rlbc3 rl+bc "edge init continuous" --lr 1e-4 --bc-coef 0.1
 fine_tune rlbccl3 rl+bc+cl "edge init continuous" --lr 1e-4 --bc-coef 0.1
+fine_tune rlbccl_random rl+bc+cl random --lr 1e-4 --bc-coef 0.1   # the same on Random (ran on 2 torch threads)
 policies=(snp "$work/bc/checkpoint.pt" "$work/rlbc/checkpoint.pt" "$work/rlbccl/checkpoint.pt"
           "$work/rlbc_b01/checkpoint.pt" agpnet rl_init)
 for backend in light taichi; do
@@ -37,6 +38,10 @@ for backend in light taichi; do
         --backend "$backend" --json "$work/eval_$backend.json"
     agpnet paired "$work/eval_$backend.json" --baseline "$work/bc/checkpoint.pt" > "$work/paired_${backend}_vs_bc.md"
     agpnet paired "$work/eval_$backend.json" > "$work/paired_${backend}_vs_snp.md"
+    agpnet evaluate --policy "$work/bc/checkpoint.pt" "$work/rlbccl_random/checkpoint.pt" --scenario init continuous \
+        edge --episodes 50 --seed 5000 --backend "$backend" --json "$work/eval3_random_$backend.json"
+    agpnet paired "$work/eval3_random_$backend.json" --baseline "$work/bc/checkpoint.pt" \
+        > "$work/paired3_random_${backend}_vs_bc.md"
     agpnet evaluate --policy snp "$work/bc/checkpoint.pt" "$work/rlbc3/checkpoint.pt" "$work/rlbccl3/checkpoint.pt" \
         --scenario init continuous edge --episodes 50 --seed 5000 --backend "$backend" --json "$work/eval3_$backend.json"
     agpnet paired "$work/eval3_$backend.json" --baseline "$work/bc/checkpoint.pt" > "$work/paired3_${backend}_vs_bc.md"
