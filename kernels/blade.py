@@ -100,8 +100,9 @@ def cut_pass(h: ti.template(), target: ti.template(), wall: ti.template(), blade
              thr_axis, thr_diag, stamp: ti.template(), spans: ti.template(), last_sweep):
     """Mark the blade (BLADE) and the load it carries (LOAD), and move the soil above the edge in the swept
     band (-advance, 0] one cell ahead; every height that changes, and every mark that changes at a steep cell
-    (``slippage.steep``), is a change of sweep ``last_sweep`` for the slippage. The next sub-step's ``unmark_pass`` clears the marks left outside its region, and the leg's
-    ``unmark`` the last, so the mask is zero elsewhere."""
+    (``slippage.steep``), is a change of sweep ``last_sweep`` for the slippage. The next sub-step's
+    ``unmark_pass`` clears the marks left outside its region, and the leg's ``unmark`` the last, so the mask is
+    zero elsewhere."""
     nrow, ncol = h.shape[1], h.shape[2]
     for b, ii in ti.ndrange(h.shape[0], wh):
         i = region[b, 0] + ii
@@ -314,8 +315,8 @@ def build(storage: str) -> SimpleNamespace:
 
     @ti.kernel
     def push(h: g.i32, scratch: g.i32, target: g.i32, wall: g.u8, tables: PlanTables, windows: PlanWindows, k: ti.i32,
-             blade: Table, win: Windows, prev: Windows, region: Windows, old_region: Windows, wh: ti.i32, reals: Reals, ints: Ints,
-             floor_q: PerEnvI, cells: ParticleInts, hull_x: ParticleInts, hull_y: Counts, stamp: Stamps, spans: Spans,
+             blade: Table, win: Windows, prev: Windows, region: Windows, old_region: Windows, wh: ti.i32,
+             reals: Reals, ints: Ints, floor_q: PerEnvI, cells: ParticleInts, hull_x: ParticleInts, hull_y: Counts, stamp: Stamps, spans: Spans,
              last_sweep: ti.i32):
         """A sub-step's first half: sub-step k's blade rows and windows taken from the leg's plan (on the device:
         the slippage and ``spill`` read them from ``blade``, ``win`` and ``region``; the last sub-step's window

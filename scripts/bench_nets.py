@@ -88,18 +88,19 @@ def main(argv=None) -> int:
         r = rows[name] = measure(net, obs_rollout, obs_update, actions, args.repeats)
         print(f"| {name} | {r['rollout_s'] * 1e3:.2f} | {r['update_s'] * 1e3:.1f} | {r['update_flop'] / 1e9:.2f} | "
               f"{r['update_flop'] / r['update_s'] / 1e9:.1f} |")
-    per_step = {}  # seconds of network passes per env step, for a policy and value pair
+    def per_step(r: dict) -> float:
+        """Seconds of one network's passes per env step: a rollout forward per step of the B envs, and the
+        update's forward and backward passes of every minibatch of every epoch."""
+        return (train.num_steps * r["rollout_s"] + train.update_epochs * train.num_minibatches * r["update_s"]) \
+            / (train.num_envs * train.num_steps)
+
+    policy = per_step(rows["policy (yolo)"])
     for value in ("value (resnet)", "value (yolo), not the default"):
-        pair = [rows["policy (yolo)"], rows[value]]
-        batch = train.num_envs * train.num_steps
-        rollout = train.num_steps * sum(r["rollout_s"] for r in pair)
-        update = train.update_epochs * train.num_minibatches * sum(r["update_s"] for r in pair)
-        per_step[value] = (rollout + update) / batch
-        print(f"policy + {value}: {per_step[value] * 1e3:.2f} ms of network passes per env step, at most "
-              f"{1 / per_step[value]:.1f} SPS with a free environment")
-    share = (train.num_steps * rows["value (resnet)"]["rollout_s"] + train.update_epochs * train.num_minibatches
-             * rows["value (resnet)"]["update_s"]) / (train.num_envs * train.num_steps) / per_step["value (resnet)"]
-    print(f"the default value net's share of the network time: {share:.2f}")
+        total = policy + per_step(rows[value])
+        print(f"policy + {value}: {total * 1e3:.2f} ms of network passes per env step, at most {1 / total:.1f} SPS "
+              f"with a free environment")
+    print(f"the default value net's share of the network time: "
+          f"{per_step(rows['value (resnet)']) / (policy + per_step(rows['value (resnet)'])):.2f}")
     return 0
 
 

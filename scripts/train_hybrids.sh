@@ -43,7 +43,8 @@ for backend in light taichi; do
     agpnet paired "$work/eval3_random_$backend.json" --baseline "$work/bc/checkpoint.pt" \
         > "$work/paired3_random_${backend}_vs_bc.md"
     agpnet evaluate --policy snp "$work/bc/checkpoint.pt" "$work/rlbc3/checkpoint.pt" "$work/rlbccl3/checkpoint.pt" \
-        --scenario init continuous edge --episodes 50 --seed 5000 --backend "$backend" --json "$work/eval3_$backend.json"
+        --scenario init continuous edge --episodes 50 --seed 5000 --backend "$backend" \
+        --json "$work/eval3_$backend.json"
     agpnet paired "$work/eval3_$backend.json" --baseline "$work/bc/checkpoint.pt" > "$work/paired3_${backend}_vs_bc.md"
     agpnet paired "$work/eval3_$backend.json" > "$work/paired3_${backend}_vs_snp.md"
     agpnet evaluate --policy rl_mix --scenario init continuous edge --episodes 50 --seed 5000 --backend "$backend" \

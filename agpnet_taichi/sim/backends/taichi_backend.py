@@ -387,8 +387,8 @@ class TaichiBackend:
         """``size`` sub-steps, the j-th of them sub-step number "kj" of the leg: each the blade's push (cut, carry,
         walls), n slippage sweeps in its window, then the load's spill and the parcels' flight; the blade's last
         marks cleared if the block "closes" the leg."""
-        push = ("h", "scratch", "target", "wall", "tables", "windows", "k", "blade", "window", "prev", "region", "old_region",
-                "wh", "reals", "ints", "floor", "line_cells", "hull_x", "hull_y", "stamp", "spans", "mark_before")
+        push = ("h", "scratch", "target", "wall", "tables", "windows", "k", "blade", "window", "prev", "region",
+                "old_region", "wh", "reals", "ints", "floor", "line_cells", "hull_x", "hull_y", "stamp", "spans", "mark_before")
         spill = ("h", "target", "wall", "blade", "region", "wh", "reals", "ints", "parts", "quanta", "state", "cursor",
                  "floor", "dt", "elapsed", "spilled", "moving", "stamp", "spans", "mark_after")
 
