@@ -311,3 +311,34 @@ def test_warm_start_trains_one_bc_run_first_and_starts_the_rl_algos_with_bc_from
     assert main(["reproduce", "ablations", "--out", str(tmp_path / "c"), "--warm-start", "--backend", "light",
                  "--arch", "cpu", "--max-actions", str(MAX_ACTIONS)]) == 0
     assert seen[0].warm_start and all(c.run.pretrain is not None for c in seen[0].cells if c.run is not None)
+
+
+def test_warm_lr_bc_coef_and_several_training_scenarios_reach_the_runs_they_name(tmp_path, dataset, monkeypatch):
+    plan = reproduce.plan_table(tmp_path / "t", algos=["bc", "rl", "rl+bc"], dataset=dataset, **BUDGET,
+                                options={**OPTIONS, "bc_coef": 0.1, "scenario": ("edge", "init")}, warm_start=True,
+                                warm_lr=1e-4)
+    runs = {r.name: r for r in plan.runs}
+    assert runs["rl+bc"].config.lr == 1e-4 and runs["rl+bc"].config.bc_coef == 0.1
+    assert runs["rl+bc"].pretrain.config.lr is None  # the bc start keeps bc's learning rate
+    assert runs["rl"].config.lr is None and runs["bc"].config.lr is None  # rl from scratch keeps rl's
+    assert {r.config.scenario for r in plan.runs} == {("edge", "init")}
+    with pytest.raises(ValueError, match="warm_lr .* needs warm_start=True"):
+        reproduce.plan_table(tmp_path / "bad", dataset=dataset, **BUDGET, options=OPTIONS, warm_lr=1e-4)
+    for bad in (0, -1e-4, float("nan"), True, "1e-4"):
+        with pytest.raises(ValueError, match="warm_lr must be None or a finite number > 0"):
+            reproduce.plan_table(tmp_path / "bad", dataset=dataset, **BUDGET, options=OPTIONS, warm_start=True,
+                                 warm_lr=bad)
+    assert not (tmp_path / "bad").exists()
+    seen = []
+    monkeypatch.setattr(reproduce, "run_table",
+                        lambda plan, progress, cluster: seen.append(plan) or reproduce.Report(None, ""))
+    assert main(["reproduce", "table", "--out", str(tmp_path / "c"), "--dataset", dataset, "--backend", "light",
+                 "--arch", "cpu", "--max-actions", str(MAX_ACTIONS), "--algos", "rl", "rl+bc+cl", "--warm-start",
+                 "--warm-lr", "1e-4", "--bc-coef", "0.1", "--scenario-train", "edge", "init", "continuous"]) == 0
+    runs = {r.name: r.config for r in seen[0].runs}
+    assert runs["rl+bc+cl"].lr == 1e-4 and runs["rl+bc+cl"].bc_coef == 0.1 and runs["rl"].lr is None
+    assert runs["rl"].scenario == runs["rl+bc+cl"].scenario == ("edge", "init", "continuous")
+    assert main(["reproduce", "table", "--out", str(tmp_path / "c"), "--dataset", dataset, "--backend", "light",
+                 "--arch", "cpu", "--max-actions", str(MAX_ACTIONS), "--algos", "rl"]) == 0
+    assert seen[1].runs[0].config.scenario == "random"
+    assert not (tmp_path / "c").exists()

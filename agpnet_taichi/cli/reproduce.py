@@ -33,11 +33,12 @@ def run(args) -> int:
         return 0
     options = {f: getattr(args, f) for f in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "backend",
                                              "storage", "arch", "seed", "max_actions", "policy_net", "value_net",
-                                             "lambda_sigma", "outside_mask")}
-    options["scenario"] = args.scenario_train
+                                             "lambda_sigma", "outside_mask", "bc_coef")}
+    # nargs="+": one scenario as itself, several as a tuple (TrainConfig.scenario)
+    options["scenario"] = args.scenario_train[0] if len(args.scenario_train) == 1 else tuple(args.scenario_train)
     common = dict(scenarios=args.scenario, episodes=args.episodes, seed_eval=args.seed_eval,
                   dataset_episodes=args.dataset_episodes, bc_steps=args.bc_steps, rl_steps=args.rl_steps,
-                  options=options, warm_start=args.warm_start, noise=noise(args))
+                  options=options, warm_start=args.warm_start, noise=noise(args), warm_lr=args.warm_lr)
     try:
         if args.reproduce == "table":
             plan = reproduce.plan_table(args.out, algos=args.algos, dataset=args.dataset, **common)
@@ -90,12 +91,16 @@ def add(sub) -> None:
         p.add_argument("--rl-steps", type=positive_int, default=RL_STEPS, help=f"rl*: env steps (default {RL_STEPS})")
         config_flags(p, TrainConfig, ("num_envs", "num_steps", "num_minibatches", "update_epochs", "seed",
                                        "policy_net", "value_net", "lambda_sigma", "outside_mask", "backend",
-                                       "storage", "arch", "max_actions"))
-        p.add_argument("--scenario-train", choices=SCENARIOS, default="random", help="rl: training scenario "
-                                                                                     "(default random)")
+                                       "storage", "arch", "max_actions", "bc_coef"))
+        p.add_argument("--scenario-train", choices=SCENARIOS, nargs="+", default=["random"],
+                       help="rl: training scenario, or several to train on together (env i plays the (i mod n)-th; "
+                            "default random)")
         p.add_argument("--warm-start", action="store_true",
                        help="start the rl algos with bc from a bc run (--bc-steps on the same data, group norm) "
                             "instead of from scratch (the paper's)")
+        p.add_argument("--warm-lr", type=float, default=None,
+                       help="with --warm-start: the learning rate at which the rl algos with bc fine-tune the bc "
+                            "run (default: rl's, 2.5e-4)")
         noise_flags(p, "collect the expert data, train the rl algos and evaluate")
         ray_flags(p, "the datasets, the training runs (tasks of --train-cpus CPUs) and the evaluations")
         p.add_argument("--train-cpus", type=positive_int, default=None,

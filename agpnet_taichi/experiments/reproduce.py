@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..checks import is_int, is_number
+from ..checks import is_int, is_number, require
 from ..env import EnvConfig
 from ..env.dataset import dataset_noise, load_dataset
 from ..env.scenarios import SCENARIOS
@@ -260,12 +260,13 @@ class Run:
 
 
 def make_run(name: str, algo: str, folder, env, data: ExpertData | None, bc_steps: int, rl_steps: int,
-             options: dict, pretrain_folder=None) -> Run:
+             options: dict, pretrain_folder=None, warm_lr: float | None = None) -> Run:
     """The run of ``algo`` in ``folder``: ``bc_steps`` gradient steps (bc, bc+cl) or ``rl_steps`` env steps
     (rl*), on ``data`` for the algos with bc, every other TrainConfig field from ``options``. With
     ``pretrain_folder`` (warm start), an rl algo with bc starts from the checkpoint of a bc run in that folder
     (``bc_steps`` on the same data, the same policy net, group norm as rl needs), which ``train_run`` trains
-    first; the other algos ignore it."""
+    first, and fine-tunes it at learning rate ``warm_lr`` (None: ``options``' or rl's default); the other algos
+    ignore both."""
     # loads torch: imported on first use, the parsers import this module
     from ..policies.train import TrainConfig, is_rl, parts
 
@@ -279,7 +280,8 @@ def make_run(name: str, algo: str, folder, env, data: ExpertData | None, bc_step
         # bc has no value net: its default keeps one pretrain run for every value_net
         opts = {**options, "norm": "group", "value_net": TrainConfig.value_net}
         pretrain = make_run(f"{name} (bc start)", "bc", pretrain_folder, env, data, bc_steps, rl_steps, opts)
-        config = dataclasses.replace(config, init=str(pretrain.checkpoint))
+        config = dataclasses.replace(config, init=str(pretrain.checkpoint),
+                                     lr=config.lr if warm_lr is None else warm_lr)
     return Run(name, config, env, data if bc else None, pretrain)
 
 
@@ -517,6 +519,17 @@ def _check_common(out, scenarios, episodes, seed_eval, dataset_episodes, bc_step
     return out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options
 
 
+def _check_warm(warm_start, warm_lr) -> tuple[bool, float | None]:
+    warm_start = _check_bool(warm_start, "warm_start")
+    if warm_lr is not None:
+        require(is_number(warm_lr) and warm_lr > 0, "warm_lr", "None or a finite number > 0", warm_lr)
+        if not warm_start:
+            raise ValueError("warm_lr is the learning rate of the runs that start from the bc run: it needs "
+                             "warm_start=True")
+        warm_lr = float(warm_lr)
+    return warm_start, warm_lr
+
+
 def _with_noise(options: dict, noise) -> tuple[dict, NoiseConfig]:
     """``options`` with the rl runs' noise, and the noise checked: the one noise of a reproduce command (its runs',
     its collected expert data's and its evaluation's) comes as ``noise``, not among the options."""
@@ -529,12 +542,14 @@ def _with_noise(options: dict, noise) -> tuple[dict, NoiseConfig]:
 
 def plan_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, seed_eval: int = SEED_EVAL,
                dataset=None, dataset_episodes: int = 150, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
-               options: dict | None = None, warm_start: bool = False, noise=None) -> TablePlan:
+               options: dict | None = None, warm_start: bool = False, noise=None,
+               warm_lr: float | None = None) -> TablePlan:
     """Check everything ``reproduce_table`` takes, and every run folder already there, before anything is
     written. ``algos``: names from ``ALGOS`` (None: all); ``dataset``: an ``agpnet collect`` file (None:
     ``out/snp_dataset.npz``, collected when absent with ``dataset_episodes`` SnP episodes per paper scenario);
     ``options``: the other TrainConfig fields (backend, storage, arch, seed, num_envs, ...); ``warm_start``:
-    the rl algos with bc start from one bc run (``runs/bc_start``, ``make_run``) instead of from scratch.
+    the rl algos with bc start from one bc run (``runs/bc_start``, ``make_run``) instead of from scratch, and
+    fine-tune it at learning rate ``warm_lr`` (None: rl's default; needs ``warm_start``).
     ``noise`` (a ``NoiseConfig``; None: none): the rl runs train under it, the expert data collected here is
     collected under it (a given ``dataset`` is taken as it is), and every policy is evaluated under it."""
     # loads torch: imported on first use, the parsers import this module
@@ -543,7 +558,7 @@ def plan_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, s
     out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options = _check_common(
         out, scenarios, episodes, seed_eval, dataset_episodes, bc_steps, rl_steps, options)
     options, noise = _with_noise(options, noise)
-    warm_start = _check_bool(warm_start, "warm_start")
+    warm_start, warm_lr = _check_warm(warm_start, warm_lr)
     algos = [a for a in ALGOS if a in _check_names(list(ALGOS) if algos is None else algos, ALGOS, "algos")]
     if dataset is not None and not isinstance(dataset, (str, Path)):
         raise ValueError(f"dataset must be None or the path of an agpnet collect file, got {dataset!r}")
@@ -556,8 +571,8 @@ def plan_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, s
         data.check()
         _check_disjoint(data, scenarios, episodes, seed_eval)
     pretrain = out / RUNS_DIR / PRETRAIN_FOLDER if warm_start else None
-    runs = [make_run(a, a, out / RUNS_DIR / folder_name(a), env, data, bc_steps, rl_steps, options, pretrain)
-            for a in algos]
+    runs = [make_run(a, a, out / RUNS_DIR / folder_name(a), env, data, bc_steps, rl_steps, options, pretrain,
+                     warm_lr) for a in algos]
     probe = out / RUNS_DIR / ".reproduce-check"
     for run in runs:
         check_run(run, probe)
@@ -603,8 +618,12 @@ def run_table(plan: TablePlan, progress: bool = False, cluster=None) -> Report:
             "dataset": None if plan.data is None else str(plan.data.path)}
     evaluation = Evaluation(table, meta, values=result.values)
     paper = paper_table(evaluation)
-    start = ("The rl algos with bc started from the bc run `runs/bc_start` (warm start).\n\n" if plan.warm_start
-             else "")
+    warm = [r.config.lr for r in plan.runs if r.pretrain is not None]
+    start = ""
+    if warm:
+        rate = "rl's default learning rate" if warm[0] is None else f"learning rate {warm[0]:g}"
+        start = f"The rl algos with bc started from the bc run `runs/bc_start` (warm start), fine-tuned at {rate}." \
+                "\n\n"
     text = (f"# Table I (reproduced)\n\n{start}{paper}\n\n## Long form\n\n{to_markdown(evaluation)}\n\n"
             f"Checkpoints: {', '.join(f'{n}: `{p}`' for n, p in checkpoints.items()) or 'none'}.\n")
     paths = [write_json(evaluation, plan.out / "table1.json"), write_csv(evaluation, plan.out / "table1.csv"),
@@ -615,10 +634,10 @@ def run_table(plan: TablePlan, progress: bool = False, cluster=None) -> Report:
 def reproduce_table(out, algos=None, scenarios=PAPER_SCENARIOS, episodes: int = 50, seed_eval: int = SEED_EVAL,
                     dataset=None, dataset_episodes: int = 150, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
                     options: dict | None = None, progress: bool = False, warm_start: bool = False,
-                    noise=None, cluster=None) -> Report:
+                    noise=None, cluster=None, warm_lr: float | None = None) -> Report:
     """``run_table(plan_table(...))``: the paper's Table I end to end, into the folder ``out``."""
     return run_table(plan_table(out, algos, scenarios, episodes, seed_eval, dataset, dataset_episodes, bc_steps,
-                                rl_steps, options, warm_start, noise), progress, cluster)
+                                rl_steps, options, warm_start, noise, warm_lr), progress, cluster)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -667,13 +686,15 @@ def _policy_params(env, options: dict, algo: str) -> int:
 def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSAMPLE, networks=NETWORKS,
                    lambdas=LAMBDAS, scenarios=PAPER_SCENARIOS, episodes: int = 20, seed_eval: int = SEED_EVAL,
                    dataset_episodes: int = 50, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
-                   options: dict | None = None, warm_start: bool = False, noise=None) -> AblationPlan:
+                   options: dict | None = None, warm_start: bool = False, noise=None,
+                   warm_lr: float | None = None) -> AblationPlan:
     """Check everything ``reproduce_ablations`` takes before anything is written. ``tables``: names from
     ``TABLES``; ``downsample``, ``networks``, ``lambdas``: the values of each table (the paper's by default);
     the fields a table does not vary come from ``options`` (policy_net, value_net, lambda_sigma) or
     ``EnvConfig()`` (downsample_log2). A down-sampling value the EnvConfig refuses is a cell not run, with the
     reason. Runs whose TrainConfig is the same (the default cell of several tables) are one run. ``warm_start``:
-    an rl algo with bc starts each cell from a bc run of that cell's data and policy net (``make_run``).
+    an rl algo with bc starts each cell from a bc run of that cell's data and policy net (``make_run``), at
+    learning rate ``warm_lr``.
     ``noise``: as ``plan_table``'s (the runs, the expert data and the evaluation under it)."""
     # loads torch: imported on first use, the parsers import this module
     from ..policies.networks import VARIANTS, check_lambda_sigma
@@ -684,7 +705,7 @@ def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSA
     options, noise = _with_noise(options, noise)
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
-    warm_start = _check_bool(warm_start, "warm_start")
+    warm_start, warm_lr = _check_warm(warm_start, warm_lr)
     tables = [t for t in TABLES if t in _check_names(tables, TABLES, "tables")]
     values = {"downsample": list(downsample) if isinstance(downsample, Sequence) else downsample,
               "networks": list(networks) if isinstance(networks, Sequence) else networks,
@@ -723,7 +744,8 @@ def plan_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=DOWNSA
         net, value, lam = (opts.get(f, getattr(TrainConfig, f)) for f in ("policy_net", "value_net", "lambda_sigma"))
         folder = f"{folder_name(algo)}-ds{n}-P{net}-V{value}-lambda{float(lam):g}"
         pretrain = out / RUNS_DIR / f"{PRETRAIN_FOLDER}-ds{n}-P{net}-lambda{float(lam):g}" if warm_start else None
-        run = make_run(folder, algo, out / RUNS_DIR / folder, env, data, bc_steps, rl_steps, opts, pretrain)
+        run = make_run(folder, algo, out / RUNS_DIR / folder, env, data, bc_steps, rl_steps, opts, pretrain,
+                       warm_lr)
         if folder in runs and runs[folder] != run:  # cannot happen: the folder names the fields that vary
             raise AssertionError(f"two ablation cells map to {folder} with other configs")
         run = runs.setdefault(folder, run)
@@ -834,11 +856,11 @@ def reproduce_ablations(out, algo: str = "rl+bc+cl", tables=TABLES, downsample=D
                         lambdas=LAMBDAS, scenarios=PAPER_SCENARIOS, episodes: int = 20, seed_eval: int = SEED_EVAL,
                         dataset_episodes: int = 50, bc_steps: int = BC_STEPS, rl_steps: int = RL_STEPS,
                         options: dict | None = None, progress: bool = False, warm_start: bool = False,
-                        noise=None, cluster=None) -> Report:
+                        noise=None, cluster=None, warm_lr: float | None = None) -> Report:
     """``run_ablations(plan_ablations(...))``: the paper's ablation tables end to end, into the folder ``out``."""
     return run_ablations(plan_ablations(out, algo, tables, downsample, networks, lambdas, scenarios, episodes,
-                                        seed_eval, dataset_episodes, bc_steps, rl_steps, options, warm_start, noise),
-                         progress, cluster)
+                                        seed_eval, dataset_episodes, bc_steps, rl_steps, options, warm_start, noise,
+                                        warm_lr), progress, cluster)
 
 
 # --------------------------------------------------------------------------------------------------------------
