@@ -2,6 +2,8 @@
 kernels for many envs as for one (no loop over envs), and a leg's sub-steps cost a few host calls (compute graphs
 of up to 32 sub-steps on ndarrays)."""
 
+import math
+
 import numpy as np
 import pytest
 import taichi as ti
@@ -9,7 +11,7 @@ import taichi as ti
 from agpnet_taichi import SimConfig, SoilSim
 from agpnet_taichi.env import EnvConfig, GradingVectorEnv
 from agpnet_taichi.kernels.runtime import Launches, count_launches, init
-from agpnet_taichi.sim.backends.taichi_backend import TaichiBackend, substep_blocks
+from agpnet_taichi.sim.backends.taichi_backend import TaichiBackend, power_blocks
 from agpnet_taichi.sim.observation import world_to_pixel
 
 CONFIG = EnvConfig(max_actions=50)
@@ -41,7 +43,7 @@ def test_a_batch_launches_as_many_kernels_as_one_env():
 @pytest.mark.parametrize("storage", ["ndarray", "fields"])
 def test_a_leg_costs_one_host_call_per_block_of_sub_steps_on_ndarrays(storage, monkeypatch):
     """A leg's K sub-steps (push, which takes the sub-step's rows from the leg's plan on the device, four
-    slip_pair kernels of two sweeps each, and spill) run in blocks (``substep_blocks``: 41 = 32 + 8 + 1),
+    slip_pair kernels of two sweeps each, and spill) run in blocks (``power_blocks``: 41 = 32 + 8 + 1),
     each with the kernel that clears the blade's marks where the block closes the leg: one compute graph each on
     ndarrays, and one launch a kernel on fields; the leg's fixed part is the plan upload, the parcels' flight and
     the settle after it."""
@@ -59,7 +61,7 @@ def test_a_leg_costs_one_host_call_per_block_of_sub_steps_on_ndarrays(storage, m
         counts.append(n[0])
     short, long = substeps[1:]
     assert long - short == round(1.0 / sim.config.cell_size)
-    per_leg = (lambda k: len(substep_blocks(k))) if storage == "ndarray" else (lambda k: 6 * k + len(substep_blocks(k)))
+    per_leg = (lambda k: len(power_blocks(k))) if storage == "ndarray" else (lambda k: 6 * k + len(power_blocks(k)))
     assert counts[1] - counts[0] == per_leg(long) - per_leg(short)
     if storage == "ndarray":
         assert counts[1] <= 30, f"a {long}-sub-step leg took {counts[1]} host calls"
@@ -92,3 +94,25 @@ def test_a_name_with_two_types_is_refused():
     seq = Launches([(_axpy, ("x", "y", "a", "a"))], graph=True)
     with pytest.raises(ValueError, match="argument 'a' is f32 in one kernel and i32 in another"):
         seq.run({"x": ti.ndarray(ti.f32, (1,)), "y": ti.ndarray(ti.f32, (1,)), "a": 1.0})
+
+
+def test_parcels_that_never_rest_run_the_whole_budget_in_launch_sequences_of_powers_of_two(monkeypatch):
+    """On a plane twice as steep as the parcels' friction, a dumped load slides to the site's border and keeps
+    pushing into it: its parcels never rest, so they fly the whole PARTICLE_MAX_TIME (its remainder after the
+    looks, 240 - 220 = 20 launches, as 16 + 4: no sequence of an odd size) and then deposit where they are, every
+    quantum kept."""
+    from agpnet_taichi.sim.backends import taichi_backend
+
+    sim = SoilSim(SimConfig.small_dozer(shape=(32, 32)), num_envs=1, arch="cpu")
+    c = sim.config
+    sim.set_heights(np.tile(2.0 * (np.arange(32) + 0.5) * c.cell_size, (32, 1)))
+    before = sim.total_volume()
+    steps = []
+    run = Launches.run
+    monkeypatch.setattr(Launches, "run", lambda self, values: steps.append(len(self.steps)) or run(self, values))
+    added = sim.drop(1.2, 0.8, 0.0005, height=0.3)
+    budget = math.ceil(taichi_backend.PARTICLE_MAX_TIME / (taichi_backend.PARTICLE_CHECK_STEPS * c.particle_dt))
+    sizes = {k[1] for k in sim._impl._sequences if k[0] == "particles"}
+    assert sizes == {1, 4, 8, 16, 32} and budget == 240
+    assert steps[:12] == [4, 8, 16, 32, 32, 32, 32, 32, 32, 16, 4, 1]  # then the settle's sweeps
+    np.testing.assert_allclose(sim.total_volume() - before, added, rtol=0, atol=1e-12)

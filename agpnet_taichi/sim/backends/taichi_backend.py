@@ -25,8 +25,8 @@ PARTICLE_LAUNCHES_PER_LOOK = (4, 32)
 look after 4, each later one after twice as many as the last, at most 32. A spill's parcels land within the
 first; a dumped load's fly longer and take a few looks, not one per 4 launches."""
 SUBSTEP_BLOCK = 32
-"""The most sub-steps of a leg one launch sequence runs (one compute graph on ndarrays): K sub-steps take one
-block per set bit of K (37 = 32 + 4 + 1), so a leg costs a few host calls, not one per sub-step."""
+"""The most sub-steps of a leg one launch sequence runs (one compute graph on ndarrays): K sub-steps take
+``power_blocks(K)`` (37 = 32 + 4 + 1), so a leg costs a few host calls, not one per sub-step."""
 SUBSTEP_OPENS_ON_CHANGES = True
 """A leg's sub-step after the first opens with a sweep of only the cells that may change: those near the last
 sweep's changes and near what the blade and the parcels changed since (``kernels.slippage.touch``): heights, and
@@ -36,10 +36,11 @@ PARTICLE_MAX_TIME = 60.0
 """Simulated seconds after which parcels still moving are deposited where they are."""
 
 
-def substep_blocks(substeps: int) -> list[int]:
-    """The block sizes that run ``substeps`` sub-steps in order (``SUBSTEP_BLOCK``): 37 -> [32, 4, 1]."""
-    full, rest = divmod(substeps, SUBSTEP_BLOCK)
-    return [SUBSTEP_BLOCK] * full + [1 << bit for bit in reversed(range(rest.bit_length())) if rest >> bit & 1]
+def power_blocks(count: int, largest: int = SUBSTEP_BLOCK) -> list[int]:
+    """The block sizes that run ``count`` steps in order: blocks of ``largest`` (a power of two), then the rest in
+    powers of two, so that a few launch sequences (one per power) serve every count: 37 -> [32, 4, 1]."""
+    full, rest = divmod(count, largest)
+    return [largest] * full + [1 << bit for bit in reversed(range(rest.bit_length())) if rest >> bit & 1]
 
 
 def _extent(window: np.ndarray) -> tuple[int, int]:
@@ -322,11 +323,12 @@ class TaichiBackend:
         names = ("h", "wall", "parts", "quanta", "state", "dt", "reals", "everything", "moving", "stamp", "spans",
                  "mark")
         per_look, most = PARTICLE_LAUNCHES_PER_LOOK
+        values = {**self._args, "everything": 0, "mark": self._sweep_id - 1}
         while done < budget:
             m = min(per_look, budget - done)
             per_look = min(2 * per_look, most)
-            self._launches(("particles", m), lambda: [(self.k.steps, names)] * m).run({**self._args, "everything": 0,
-                                                                                        "mark": self._sweep_id - 1})
+            for size in power_blocks(m, most):  # the budget's remainder too: no sequence of an odd size
+                self._launches(("particles", size), lambda: [(self.k.steps, names)] * size).run(values)
             done += m
             if not self._per_env_i["moving"].to_numpy().any():
                 return
@@ -364,7 +366,7 @@ class TaichiBackend:
         leg = {**self._args, "tables": tables, "windows": windows, "window": self._window_now,
                "prev": self._window_last, "wh": plan.extent[0], "ww": plan.extent[1]}
         first = 0
-        for size in substep_blocks(count):
+        for size in power_blocks(count):
             block = self._launches(("substeps", n, size), lambda: self._substep_steps(n, size))
             values = {**leg, "closes": int(first + size == count)}
             for j in range(size):
