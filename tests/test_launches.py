@@ -112,7 +112,17 @@ def test_parcels_that_never_rest_run_the_whole_budget_in_launch_sequences_of_pow
     monkeypatch.setattr(Launches, "run", lambda self, values: steps.append(len(self.steps)) or run(self, values))
     added = sim.drop(1.2, 0.8, 0.0005, height=0.3)
     budget = math.ceil(taichi_backend.PARTICLE_MAX_TIME / (taichi_backend.PARTICLE_CHECK_STEPS * c.particle_dt))
-    sizes = {k[1] for k in sim._impl._sequences if k[0] == "particles"}
-    assert sizes == {1, 4, 8, 16, 32} and budget == 240
+    assert budget == 240
     assert steps[:12] == [4, 8, 16, 32, 32, 32, 32, 32, 32, 16, 4, 1]  # then the settle's sweeps
     np.testing.assert_allclose(sim.total_volume() - before, added, rtol=0, atol=1e-12)
+
+
+def test_a_second_backend_compiles_no_launch_sequence_again(monkeypatch):
+    """The launch sequences are the process's, not a backend's: a second env of another batch size runs the
+    same legs without compiling a graph (and ``test_an_env_does_not_depend_on_its_batch`` checks the bits)."""
+    _launches(2)
+    compiled = []
+    compile_ = Launches._compile
+    monkeypatch.setattr(Launches, "_compile", lambda self: compiled.append(self) or compile_(self))
+    _launches(3)
+    assert compiled == []

@@ -36,6 +36,12 @@ PARTICLE_MAX_TIME = 60.0
 """Simulated seconds after which parcels still moving are deposited where they are."""
 
 
+_SEQUENCES: dict[tuple, runtime.Launches] = {}
+"""The launch sequences (``TaichiBackend._launches``) by storage, kind and size, shared by every backend of the
+process: a sequence names its arguments and binds no backend's arrays (nor their shapes), and Taichi runs once
+per process (``kernels.runtime.init``), so a second backend compiles no graph again."""
+
+
 def power_blocks(count: int, largest: int = SUBSTEP_BLOCK) -> list[int]:
     """The block sizes that run ``count`` steps in order: blocks of ``largest`` (a power of two), then the rest in
     powers of two, so that a few launch sequences (one per power) serve every count: 37 -> [32, 4, 1]."""
@@ -97,8 +103,6 @@ class TaichiBackend:
         self.wall.from_numpy(np.zeros((b, nrow, ncol), np.uint8))  # fill() would warn of an i32 -> u8 cast
         self.thresholds = config.repose_thresholds()
         self._settle_window = ti.ndarray(ti.i32, (b, 4))
-        self._sequences: dict[tuple, runtime.Launches] = {}
-        """The launch sequences (``_launches``), by kind and size."""
         self._args = self._named_args()
 
     def _constants(self) -> tuple[ti.Ndarray, ti.Ndarray]:
@@ -238,10 +242,12 @@ class TaichiBackend:
 
     # ---- slippage ----------------------------------------------------------------------------------------
     def _launches(self, key: tuple, steps: Callable[[], list]) -> runtime.Launches:
-        """The launch sequence ``key``, built by ``steps`` on first use: a compute graph on ndarrays."""
-        if key not in self._sequences:
-            self._sequences[key] = runtime.Launches(steps(), graph=self.storage == "ndarray")
-        return self._sequences[key]
+        """The launch sequence ``key`` of this storage, built by ``steps`` on its first use in the process: a
+        compute graph on ndarrays, compiled once for every backend (``_SEQUENCES``)."""
+        key = (self.storage, *key)
+        if key not in _SEQUENCES:
+            _SEQUENCES[key] = runtime.Launches(steps(), graph=self.storage == "ndarray")
+        return _SEQUENCES[key]
 
     def _sweep_steps(self, n: int, suffix: str = "") -> list:
         """n Jacobi sweeps in the window named "window": in pairs (one kernel each) and a last single sweep, their
