@@ -111,13 +111,17 @@ class Launches:
             builder.dispatch(kernel, *(args[name][0] for name in names))
         return builder.compile()
 
+    def compile(self) -> None:
+        """Compile the graph now, if it is one and not yet compiled (else ``run`` does on its first call)."""
+        if self.graph and self._compiled is None:
+            self._compiled = self._compile()
+
     def run(self, values: dict) -> None:
         if not self.graph:
             for kernel, names in self.steps:
                 kernel(*(values[name] for name in names))
             return
-        if self._compiled is None:
-            self._compiled = self._compile()
+        self.compile()
         self._compiled.run({name: values[name] for name in self.names})
 
 

@@ -117,12 +117,21 @@ def test_parcels_that_never_rest_run_the_whole_budget_in_launch_sequences_of_pow
     np.testing.assert_allclose(sim.total_volume() - before, added, rtol=0, atol=1e-12)
 
 
-def test_a_second_backend_compiles_no_launch_sequence_again(monkeypatch):
-    """The launch sequences are the process's, not a backend's: a second env of another batch size runs the
-    same legs without compiling a graph (and ``test_an_env_does_not_depend_on_its_batch`` checks the bits)."""
-    _launches(2)
+def test_launch_sequences_compile_with_the_first_backend_and_never_during_a_step(monkeypatch):
+    """The first backend of a process compiles every launch sequence a step uses when it is built, so that no
+    step stalls on a first use; a second one, of another batch size, compiles none (the sequences are the
+    process's; ``test_an_env_does_not_depend_on_its_batch`` checks the bits)."""
+    from agpnet_taichi.sim.backends import taichi_backend
+
+    monkeypatch.setattr(taichi_backend, "_SEQUENCES", {})  # as in a fresh process
     compiled = []
     compile_ = Launches._compile
     monkeypatch.setattr(Launches, "_compile", lambda self: compiled.append(self) or compile_(self))
+    venv = GradingVectorEnv(2, "init", CONFIG, arch="cpu")
+    built = len(compiled)
+    assert built == 13  # 6 sub-step blocks, 6 particle blocks, the settle's chunk
+    venv.reset(seed=0)
+    for _ in range(3):  # pushes of 1 and 2 m, a reset, and a dump in Init
+        venv.step(_push_ahead(venv.core))
     _launches(3)
-    assert compiled == []
+    assert len(compiled) == built

@@ -36,6 +36,9 @@ PARTICLE_MAX_TIME = 60.0
 """Simulated seconds after which parcels still moving are deposited where they are."""
 
 
+_PARTICLE_ARGS = ("h", "wall", "parts", "quanta", "state", "dt", "reals", "everything", "moving", "stamp", "spans",
+                  "mark")
+"""The arguments of a particle step (``kernels.particles.steps``), by name."""
 _SEQUENCES: dict[tuple, runtime.Launches] = {}
 """The launch sequences (``TaichiBackend._launches``) by storage, kind and size, shared by every backend of the
 process: a sequence names its arguments and binds no backend's arrays (nor their shapes), and Taichi runs once
@@ -104,6 +107,7 @@ class TaichiBackend:
         self.thresholds = config.repose_thresholds()
         self._settle_window = ti.ndarray(ti.i32, (b, 4))
         self._args = self._named_args()
+        self._compile_sequences()
 
     def _constants(self) -> tuple[ti.Ndarray, ti.Ndarray]:
         """The blade's and the particles' constants on the device, packed at the offsets ``kernels.types`` names:
@@ -249,6 +253,28 @@ class TaichiBackend:
             _SEQUENCES[key] = runtime.Launches(steps(), graph=self.storage == "ndarray")
         return _SEQUENCES[key]
 
+    def _sweeps(self, n: int) -> runtime.Launches:
+        """n sweeps in the window "window" (``_sweep_steps``)."""
+        return self._launches(("sweeps", n), lambda: self._sweep_steps(n))
+
+    def _particles(self, n: int) -> runtime.Launches:
+        """n launches of PARTICLE_CHECK_STEPS particle steps."""
+        return self._launches(("particles", n), lambda: [(self.k.steps, _PARTICLE_ARGS)] * n)
+
+    def _substeps(self, n: int) -> runtime.Launches:
+        """A block of n sub-steps of a leg (``_substep_steps``)."""
+        sweeps = self.config.slip_sweeps_per_substep
+        return self._launches(("substeps", sweeps, n), lambda: self._substep_steps(sweeps, n))
+
+    def _compile_sequences(self) -> None:
+        """Compile every launch sequence a step uses (each block size of ``power_blocks``, the settle's chunk) now,
+        once per process, so that no step stalls for a second or so when a leg first needs a new block."""
+        for n in (1 << p for p in range(SUBSTEP_BLOCK.bit_length())):
+            self._substeps(n).compile()
+        for n in (1 << p for p in range(PARTICLE_LAUNCHES_PER_LOOK[1].bit_length())):
+            self._particles(n).compile()
+        self._sweeps(SETTLE_CHUNK).compile()
+
     def _sweep_steps(self, n: int, suffix: str = "") -> list:
         """n Jacobi sweeps in the window named "window": in pairs (one kernel each) and a last single sweep, their
         numbers named with ``suffix`` (``_sweep_values``)."""
@@ -302,8 +328,7 @@ class TaichiBackend:
         while done < max_sweeps:
             chunk = min(SETTLE_CHUNK, max_sweeps - done)
             self._counts.fill(0)
-            sweeps = self._launches(("sweeps", chunk), lambda: self._sweep_steps(chunk))
-            sweeps.run({**self._args, "window": self._settle_window, "wh": wh, "ww": ww,
+            self._sweeps(chunk).run({**self._args, "window": self._settle_window, "wh": wh, "ww": ww,
                         **self._sweep_values(chunk, fresh=done == 0)})
             moved = self._counts.to_numpy()[:, :chunk].any(axis=0)
             if not moved.all():
@@ -326,20 +351,17 @@ class TaichiBackend:
         c = self.config
         self._per_env_f["dt"].fill(PARTICLE_CHECK_STEPS * c.particle_dt)
         budget, done = math.ceil(PARTICLE_MAX_TIME / (PARTICLE_CHECK_STEPS * c.particle_dt)), 0
-        names = ("h", "wall", "parts", "quanta", "state", "dt", "reals", "everything", "moving", "stamp", "spans",
-                 "mark")
         per_look, most = PARTICLE_LAUNCHES_PER_LOOK
         values = {**self._args, "everything": 0, "mark": self._sweep_id - 1}
         while done < budget:
             m = min(per_look, budget - done)
             per_look = min(2 * per_look, most)
             for size in power_blocks(m, most):  # the budget's remainder too: no sequence of an odd size
-                self._launches(("particles", size), lambda: [(self.k.steps, names)] * size).run(values)
+                self._particles(size).run(values)
             done += m
             if not self._per_env_i["moving"].to_numpy().any():
                 return
-        self._launches(("particles", 1), lambda: [(self.k.steps, names)]).run({**self._args, "everything": 1,
-                                                                                "mark": self._sweep_id - 1})
+        self._particles(1).run({**values, "everything": 1})
 
     # ---- the blade ---------------------------------------------------------------------------------------
     def _upload(self, plan: LegPlan) -> tuple[ti.Ndarray, ti.Ndarray]:
@@ -373,7 +395,7 @@ class TaichiBackend:
                "prev": self._window_last, "wh": plan.extent[0], "ww": plan.extent[1]}
         first = 0
         for size in power_blocks(count):
-            block = self._launches(("substeps", n, size), lambda: self._substep_steps(n, size))
+            block = self._substeps(size)
             values = {**leg, "closes": int(first + size == count)}
             for j in range(size):
                 # Sub-step k's first sweep visits the cells near the last sweep's changes and near those the
