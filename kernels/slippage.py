@@ -306,6 +306,30 @@ def steep(h: ti.template(), b, i, j, thr_axis, thr_diag):
 
 
 @ti.func
+def start_pass(h: ti.template(), scratch: ti.template(), win: ti.template(), wh, ww, thr_axis, thr_diag,
+               stamp: ti.template(), spans: ti.template(), last_sweep):
+    """A settle's start in place of a sweep of its whole window: each env's window of h copied into scratch (the
+    sweeps' other buffer, which must equal the heights in the window), and every steep cell (``steep``) recorded
+    as a change of sweep ``last_sweep`` (``touch``), one span a row. Only a steep cell has a pair out of repose,
+    so only steep cells change in the sweep that follows, and it visits their neighbourhoods (``_awake_span``):
+    the same sweep as one of the whole window. A rate or share left from before is read only on a pair within
+    repose, where it multiplies zero."""
+    for b, ii in ti.ndrange(h.shape[0], wh):
+        i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
+        i = i0 + ii
+        if i < i1:
+            lo, hi = NO_CHANGE
+            for jj in range(ww):
+                j = j0 + jj
+                if j < j1:
+                    scratch[b, i, j] = h[b, i, j]
+                    if steep(h, b, i, j, thr_axis, thr_diag):
+                        lo, hi = ti.min(lo, j), ti.max(hi, j)
+            if lo <= hi:
+                touch(stamp, spans, b, i, lo, hi, last_sweep)
+
+
+@ti.func
 def _border_row(h: ti.template(), scratch: ti.template(), now: ti.template(), other: ti.template(), b, ii,
                 entered: ti.template(), thr_axis, thr_diag, stamp: ti.template(), spans: ti.template(), last_sweep):
     """``border_pass`` on row ii of window ``now``: its cells outside window ``other``."""
@@ -385,6 +409,11 @@ def build(storage: str) -> SimpleNamespace:
                    sweep_id, sweep_id + 1)
 
     @ti.kernel
+    def settle_start(h: g.i32, scratch: g.i32, win: Windows, wh: ti.i32, ww: ti.i32, thr_axis: ti.i32,
+                     thr_diag: ti.i32, stamp: Stamps, spans: Spans, last_sweep: ti.i32):
+        start_pass(h, scratch, win, wh, ww, thr_axis, thr_diag, stamp, spans, last_sweep)
+
+    @ti.kernel
     def copy_window(src: g.i32, dst: g.i32, win: Windows, wh: ti.i32, ww: ti.i32):
         for b, ii in ti.ndrange(src.shape[0], wh):
             i = win[b, 0] + ii
@@ -408,8 +437,8 @@ def build(storage: str) -> SimpleNamespace:
                 ti.atomic_add(out[b], row)
 
     return SimpleNamespace(
-        slip_rates=slip_rates, slip_apply=slip_apply, slip_pair=slip_pair, copy_window=copy_window,
-        abs_change=abs_change)
+        slip_rates=slip_rates, slip_apply=slip_apply, slip_pair=slip_pair, settle_start=settle_start,
+        copy_window=copy_window, abs_change=abs_change)
 
 
 _ND = build("ndarray")

@@ -129,7 +129,7 @@ def test_launch_sequences_compile_with_the_first_backend_and_never_during_a_step
     monkeypatch.setattr(Launches, "_compile", lambda self: compiled.append(self) or compile_(self))
     venv = GradingVectorEnv(2, "init", CONFIG, arch="cpu")
     built = len(compiled)
-    assert built == 13  # 6 sub-step blocks, 6 particle blocks, the settle's chunk
+    assert built == 14  # 6 sub-step blocks, 6 particle blocks, the settle's first chunk and its later ones
     venv.reset(seed=0)
     for _ in range(3):  # pushes of 1 and 2 m, a reset, and a dump in Init
         venv.step(_push_ahead(venv.core))

@@ -48,6 +48,10 @@ def test_short_sequences_and_odd_counts_equal_the_plain_scheme(sweeps, monkeypat
         sim.set_heights(h)
         for _ in range(3):
             sim.settle(max_sweeps=sweeps)
+        # new heights under the rates, shares and other buffer the last settle left: a settle starts from its
+        # steep cells (slippage.start_pass), not from a sweep of every cell
+        sim.set_heights(np.flipud(sim.heights()) + np.fliplr(h))
+        sim.settle(max_sweeps=sweeps)
         results.append(sim.heights())
     assert np.array_equal(*results)
 

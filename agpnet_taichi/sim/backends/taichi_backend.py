@@ -253,9 +253,12 @@ class TaichiBackend:
             _SEQUENCES[key] = runtime.Launches(steps(), graph=self.storage == "ndarray")
         return _SEQUENCES[key]
 
-    def _sweeps(self, n: int) -> runtime.Launches:
-        """n sweeps in the window "window" (``_sweep_steps``)."""
-        return self._launches(("sweeps", n), lambda: self._sweep_steps(n))
+    def _sweeps(self, n: int, start: bool = False) -> runtime.Launches:
+        """n sweeps in the window "window" (``_sweep_steps``); with ``start``, after a settle's start (copy the
+        window's heights to the other buffer, mark its steep cells: ``kernels.slippage.start_pass``)."""
+        begin = [(self.k.settle_start, ("h", "scratch", "window", "wh", "ww", "thr_axis", "thr_diag", "stamp",
+                                        "spans", "mark"))] if start else []
+        return self._launches(("settle" if start else "sweeps", n), lambda: begin + self._sweep_steps(n))
 
     def _particles(self, n: int) -> runtime.Launches:
         """n launches of PARTICLE_CHECK_STEPS particle steps."""
@@ -273,7 +276,8 @@ class TaichiBackend:
             self._substeps(n).compile()
         for n in (1 << p for p in range(PARTICLE_LAUNCHES_PER_LOOK[1].bit_length())):
             self._particles(n).compile()
-        self._sweeps(SETTLE_CHUNK).compile()
+        for start in (True, False):
+            self._sweeps(SETTLE_CHUNK, start).compile()
 
     def _sweep_steps(self, n: int, suffix: str = "") -> list:
         """n Jacobi sweeps in the window named "window": in pairs (one kernel each) and a last single sweep, their
@@ -328,8 +332,11 @@ class TaichiBackend:
         while done < max_sweeps:
             chunk = min(SETTLE_CHUNK, max_sweeps - done)
             self._counts.fill(0)
-            self._sweeps(chunk).run({**self._args, "window": self._settle_window, "wh": wh, "ww": ww,
-                        **self._sweep_values(chunk, fresh=done == 0)})
+            # The first sweep visits the steep cells' neighbourhoods, not the whole window (start_pass).
+            mark = self._sweep_id - 1
+            self._sweeps(chunk, start=done == 0).run({**self._args, "window": self._settle_window, "wh": wh,
+                                                      "ww": ww, "mark": mark,
+                                                      **self._sweep_values(chunk, fresh=False)})
             moved = self._counts.to_numpy()[:, :chunk].any(axis=0)
             if not moved.all():
                 return done + int(np.argmin(moved))
