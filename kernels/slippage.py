@@ -205,11 +205,17 @@ def _put_height(src: ti.template(), dst: ti.template(), wall: ti.template(), rat
 
 @ti.func
 def rates_pass(src: ti.template(), wall: ti.template(), win: ti.template(), wh, ww, thr_axis, thr_diag,
-               rate: ti.template(), share: ti.template(), stamp: ti.template(), spans: ti.template(), since):
+               rate: ti.template(), share: ti.template(), stamp: ti.template(), spans: ti.template(), since,
+               sweep_id):
     """Pass 1: the rate and the share of every cell of each row's awake span (``_awake_span``) of each env's window.
     The window's first and last rows and each row's first and last cells take the clamped path; the rest of a span
-    is a loop of its own, free of clamps and flags, which LLVM vectorizes."""
+    is a loop of its own, free of clamps and flags, which LLVM vectorizes. The same loop clears the spans that
+    sweep ``sweep_id``'s apply pass records (row ii clears bands ii, ii + wh, ...), which this pass does not read
+    (it reads those of sweep ``since``, the one before): a parallel loop of its own would cost a launch of the
+    thread pool per sweep, more than the clearing."""
     for b, ii in ti.ndrange(src.shape[0], wh):
+        for k in range(ti.max(0, (stamp.shape[1] - ii + wh - 1) // wh)):
+            spans[b, sweep_id & 1, ii + k * wh, 0], spans[b, sweep_id & 1, ii + k * wh, 1] = NO_CHANGE
         i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
         i = i0 + ii
         jend = ti.min(j0 + ww, j1)
@@ -238,9 +244,7 @@ def apply_pass(src: ti.template(), dst: ti.template(), wall: ti.template(), rate
                stamp: ti.template(), spans: ti.template(), since, sweep_id):
     """Pass 2: dst = src + inflows - outflows over each row's awake span (``_awake_span``) of each env's window;
     adds the quanta moved to moved[b, sweep], stamps the bands with a changed cell with ``sweep_id`` and records
-    their first and last changed column in ``spans[b, sweep_id & 1]`` (cleared first)."""
-    for b, band in ti.ndrange(src.shape[0], stamp.shape[1]):
-        spans[b, sweep_id & 1, band, 0], spans[b, sweep_id & 1, band, 1] = NO_CHANGE
+    their first and last changed column in ``spans[b, sweep_id & 1]`` (cleared by ``rates_pass``)."""
     for b, ii in ti.ndrange(src.shape[0], wh):
         i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
         i = i0 + ii
@@ -384,8 +388,8 @@ def build(storage: str) -> SimpleNamespace:
 
     @ti.kernel
     def slip_rates(src: g.i32, wall: g.u8, win: Windows, wh: ti.i32, ww: ti.i32, thr_axis: ti.i32, thr_diag: ti.i32,
-                   rate: g.f32, share: g.i32, stamp: Stamps, spans: Spans, since: ti.i32):
-        rates_pass(src, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, since)
+                   rate: g.f32, share: g.i32, stamp: Stamps, spans: Spans, since: ti.i32, sweep_id: ti.i32):
+        rates_pass(src, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, since, sweep_id)
 
     @ti.kernel
     def slip_apply(src: g.i32, dst: g.i32, wall: g.u8, rate: g.f32, share: g.i32, win: Windows, wh: ti.i32,
@@ -401,10 +405,10 @@ def build(storage: str) -> SimpleNamespace:
         """Two sweeps in one launch, h -> scratch -> h, numbered sweep_id and sweep_id + 1; their transfers are
         counted in moved[b, first (+ 1)]. (More sweeps per kernel would save launches but Taichi's compile time
         grows steeply with kernel size.)"""
-        rates_pass(h, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, since)
+        rates_pass(h, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, since, sweep_id)
         apply_pass(h, scratch, wall, rate, share, win, wh, ww, thr_axis, thr_diag, moved, first, stamp, spans, since,
                    sweep_id)
-        rates_pass(scratch, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, sweep_id)
+        rates_pass(scratch, wall, win, wh, ww, thr_axis, thr_diag, rate, share, stamp, spans, sweep_id, sweep_id + 1)
         apply_pass(scratch, h, wall, rate, share, win, wh, ww, thr_axis, thr_diag, moved, first + 1, stamp, spans,
                    sweep_id, sweep_id + 1)
 

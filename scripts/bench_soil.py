@@ -292,9 +292,10 @@ class NumpySlip:
 # ---------------------------------------------------------------------------------------------------------
 @ti.kernel
 def fl_rates(src: ti.template(), wall: ti.template(), win: ti.template(), wh: ti.i32, ww: ti.i32, ta: ti.i32,
-             td: ti.i32, rate: ti.template(), share: ti.template(), stamp: Stamps, spans: Spans, since: ti.i32):
+             td: ti.i32, rate: ti.template(), share: ti.template(), stamp: Stamps, spans: Spans, since: ti.i32,
+             sweep_id: ti.i32):
     """``slip_rates`` on fields."""
-    slip_k.rates_pass(src, wall, win, wh, ww, ta, td, rate, share, stamp, spans, since)
+    slip_k.rates_pass(src, wall, win, wh, ww, ta, td, rate, share, stamp, spans, since, sweep_id)
 
 
 @ti.kernel
@@ -307,7 +308,7 @@ def fl_apply(src: ti.template(), dst: ti.template(), wall: ti.template(), rate: 
 
 @ti.kernel
 def nd_empty_rates(src: Heights, wall: Mask, win: Windows, wh: ti.i32, ww: ti.i32, ta: ti.i32, td: ti.i32,
-                   rate: Rates, share: Heights, stamp: Stamps, spans: Spans, since: ti.i32):
+                   rate: Rates, share: Heights, stamp: Stamps, spans: Spans, since: ti.i32, sweep_id: ti.i32):
     """The arguments of ``slip_rates`` and no work: the launch cost."""
 
 
@@ -405,7 +406,7 @@ class TaichiSlip:
         else:
             for s in range(n):
                 self.rates(self.a, self.wall, self.window, wh, ww, ta, td, self.rate, self.share, self.stamp,
-                           self.spans, ALL_AWAKE)
+                           self.spans, ALL_AWAKE, s)
                 self.apply(self.a, self.b, self.wall, self.rate, self.share, self.window, wh, ww, ta, td,
                            self.counts, s % 32, self.stamp, self.spans, ALL_AWAKE, s)
                 self.a, self.b = self.b, self.a

@@ -288,7 +288,7 @@ class TaichiBackend:
         if n % 2:
             since = f"since_last{suffix}"
             steps += [(self.k.slip_rates, ("h", "wall", "window", "wh", "ww", "thr_axis", "thr_diag", "rate", "share",
-                                           "stamp", "spans", since)),
+                                           "stamp", "spans", since, f"sweep_last{suffix}")),
                       (self.k.slip_apply, (*grids, "slot_last", "stamp", "spans", since, f"sweep_last{suffix}")),
                       (self.k.copy_window, ("scratch", "h", "window", "wh", "ww"))]
         return steps
