@@ -413,6 +413,11 @@ def build(storage: str) -> SimpleNamespace:
                    sweep_id, sweep_id + 1)
 
     @ti.kernel
+    def clear_counts(moved: Counts):
+        for b, k in ti.ndrange(moved.shape[0], moved.shape[1]):
+            moved[b, k] = 0
+
+    @ti.kernel
     def settle_start(h: g.i32, scratch: g.i32, win: Windows, wh: ti.i32, ww: ti.i32, thr_axis: ti.i32,
                      thr_diag: ti.i32, stamp: Stamps, spans: Spans, last_sweep: ti.i32):
         start_pass(h, scratch, win, wh, ww, thr_axis, thr_diag, stamp, spans, last_sweep)
@@ -441,7 +446,7 @@ def build(storage: str) -> SimpleNamespace:
                 ti.atomic_add(out[b], row)
 
     return SimpleNamespace(
-        slip_rates=slip_rates, slip_apply=slip_apply, slip_pair=slip_pair, settle_start=settle_start,
+        slip_rates=slip_rates, slip_apply=slip_apply, slip_pair=slip_pair, clear_counts=clear_counts, settle_start=settle_start,
         copy_window=copy_window, abs_change=abs_change)
 
 

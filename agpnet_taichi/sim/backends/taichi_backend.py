@@ -254,10 +254,13 @@ class TaichiBackend:
         return _SEQUENCES[key]
 
     def _sweeps(self, n: int, start: bool = False) -> runtime.Launches:
-        """n sweeps in the window "window" (``_sweep_steps``); with ``start``, after a settle's start (copy the
-        window's heights to the other buffer, mark its steep cells: ``kernels.slippage.start_pass``)."""
-        begin = [(self.k.settle_start, ("h", "scratch", "window", "wh", "ww", "thr_axis", "thr_diag", "stamp",
-                                        "spans", "mark"))] if start else []
+        """A settle's chunk: the transfer counts cleared, then n sweeps in the window "window" (``_sweep_steps``);
+        with ``start``, after a settle's start (copy the window's heights to the other buffer, mark its steep cells:
+        ``kernels.slippage.start_pass``)."""
+        begin = [(self.k.clear_counts, ("counts",))]
+        if start:
+            begin.append((self.k.settle_start, ("h", "scratch", "window", "wh", "ww", "thr_axis", "thr_diag",
+                                                "stamp", "spans", "mark")))
         return self._launches(("settle" if start else "sweeps", n), lambda: begin + self._sweep_steps(n))
 
     def _particles(self, n: int) -> runtime.Launches:
@@ -331,7 +334,6 @@ class TaichiBackend:
         self._reserve(max_sweeps)
         while done < max_sweeps:
             chunk = min(SETTLE_CHUNK, max_sweeps - done)
-            self._counts.fill(0)
             # The first sweep visits the steep cells' neighbourhoods, not the whole window (start_pass).
             mark = self._sweep_id - 1
             self._sweeps(chunk, start=done == 0).run({**self._args, "window": self._settle_window, "wh": wh,
