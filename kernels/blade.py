@@ -316,8 +316,8 @@ def build(storage: str) -> SimpleNamespace:
     @ti.kernel
     def push(h: g.i32, scratch: g.i32, target: g.i32, wall: g.u8, tables: PlanTables, windows: PlanWindows, k: ti.i32,
              blade: Table, win: Windows, prev: Windows, region: Windows, old_region: Windows, wh: ti.i32,
-             reals: Reals, ints: Ints, floor_q: PerEnvI, cells: ParticleInts, hull_x: ParticleInts, hull_y: Counts, stamp: Stamps, spans: Spans,
-             last_sweep: ti.i32):
+             reals: Reals, ints: Ints, floor_q: PerEnvI, cells: ParticleInts, hull_x: ParticleInts, hull_y: Counts,
+             stamp: Stamps, spans: Spans, last_sweep: ti.i32):
         """A sub-step's first half: sub-step k's blade rows and windows taken from the leg's plan (on the device:
         the slippage and ``spill`` read them from ``blade``, ``win`` and ``region``; the last sub-step's window
         and region go to ``prev`` and ``old_region``), the blade region, the edge height, the marks, the cut, and

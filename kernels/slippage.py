@@ -319,18 +319,25 @@ def start_pass(h: ti.template(), scratch: ti.template(), win: ti.template(), wh,
     the same sweep as one of the whole window. A rate or share left from before is read only on a pair within
     repose, where it multiplies zero."""
     for b, ii in ti.ndrange(h.shape[0], wh):
-        i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
-        i = i0 + ii
-        if i < i1:
-            lo, hi = NO_CHANGE
-            for jj in range(ww):
-                j = j0 + jj
-                if j < j1:
-                    scratch[b, i, j] = h[b, i, j]
-                    if steep(h, b, i, j, thr_axis, thr_diag):
-                        lo, hi = ti.min(lo, j), ti.max(hi, j)
+        i, j0 = win[b, 0] + ii, win[b, 2]
+        if i < win[b, 1]:
+            lo, hi = _steep_span(h, scratch, b, i, j0, ti.min(j0 + ww, win[b, 3]), True, thr_axis, thr_diag,
+                                 NO_CHANGE[0], NO_CHANGE[1])
             if lo <= hi:
                 touch(stamp, spans, b, i, lo, hi, last_sweep)
+
+
+@ti.func
+def _steep_span(h: ti.template(), scratch: ti.template(), b, i, ja, je, copy: ti.template(), thr_axis, thr_diag, lo,
+                hi):
+    """Columns [ja, je) of row i of env b: their heights copied into ``scratch`` where ``copy``, and (lo, hi)
+    widened to the steep ones among them (``steep``)."""
+    for j in range(ja, je):
+        if ti.static(copy):
+            scratch[b, i, j] = h[b, i, j]
+        if steep(h, b, i, j, thr_axis, thr_diag):
+            lo, hi = ti.min(lo, j), ti.max(hi, j)
+    return lo, hi
 
 
 @ti.func
@@ -347,11 +354,7 @@ def _border_row(h: ti.template(), scratch: ti.template(), now: ti.template(), ot
         for part in range(2):  # [j0, j1) less [q0, q1): the columns before q0, and after q1
             ja = ti.select(part == 0, j0, ti.max(j0, q1))
             je = ti.select(part == 0, ti.min(j1, q0), j1)
-            for j in range(ja, je):
-                if ti.static(entered):
-                    scratch[b, i, j] = h[b, i, j]
-                if steep(h, b, i, j, thr_axis, thr_diag):
-                    lo, hi = ti.min(lo, j), ti.max(hi, j)
+            lo, hi = _steep_span(h, scratch, b, i, ja, je, entered, thr_axis, thr_diag, lo, hi)
         if lo <= hi:
             touch(stamp, spans, b, i, lo, hi, last_sweep)
 
@@ -414,6 +417,7 @@ def build(storage: str) -> SimpleNamespace:
 
     @ti.kernel
     def clear_counts(moved: Counts):
+        """moved = 0: a settle's chunk counts its sweeps' transfers afresh."""
         for b, k in ti.ndrange(moved.shape[0], moved.shape[1]):
             moved[b, k] = 0
 
@@ -446,8 +450,8 @@ def build(storage: str) -> SimpleNamespace:
                 ti.atomic_add(out[b], row)
 
     return SimpleNamespace(
-        slip_rates=slip_rates, slip_apply=slip_apply, slip_pair=slip_pair, clear_counts=clear_counts, settle_start=settle_start,
-        copy_window=copy_window, abs_change=abs_change)
+        slip_rates=slip_rates, slip_apply=slip_apply, slip_pair=slip_pair, clear_counts=clear_counts,
+        settle_start=settle_start, copy_window=copy_window, abs_change=abs_change)
 
 
 _ND = build("ndarray")

@@ -52,6 +52,11 @@ def power_blocks(count: int, largest: int = SUBSTEP_BLOCK) -> list[int]:
     return [largest] * full + [1 << bit for bit in reversed(range(rest.bit_length())) if rest >> bit & 1]
 
 
+def _powers(largest: int) -> list[int]:
+    """Every block size ``power_blocks`` gives with blocks of at most ``largest``: 1, 2, 4, ..., largest."""
+    return [1 << p for p in range(largest.bit_length())]
+
+
 def _extent(window: np.ndarray) -> tuple[int, int]:
     """The common loop extent of per-env windows (B, 4)."""
     return int((window[:, 1] - window[:, 0]).max()), int((window[:, 3] - window[:, 2]).max())
@@ -275,9 +280,9 @@ class TaichiBackend:
     def _compile_sequences(self) -> None:
         """Compile every launch sequence a step uses (each block size of ``power_blocks``, the settle's chunk) now,
         once per process, so that no step stalls for a second or so when a leg first needs a new block."""
-        for n in (1 << p for p in range(SUBSTEP_BLOCK.bit_length())):
+        for n in _powers(SUBSTEP_BLOCK):
             self._substeps(n).compile()
-        for n in (1 << p for p in range(PARTICLE_LAUNCHES_PER_LOOK[1].bit_length())):
+        for n in _powers(PARTICLE_LAUNCHES_PER_LOOK[1]):
             self._particles(n).compile()
         for start in (True, False):
             self._sweeps(SETTLE_CHUNK, start).compile()
@@ -427,7 +432,8 @@ class TaichiBackend:
         walls), n slippage sweeps in its window, then the load's spill and the parcels' flight; the blade's last
         marks cleared if the block "closes" the leg."""
         push = ("h", "scratch", "target", "wall", "tables", "windows", "k", "blade", "window", "prev", "region",
-                "old_region", "wh", "reals", "ints", "floor", "line_cells", "hull_x", "hull_y", "stamp", "spans", "mark_before")
+                "old_region", "wh", "reals", "ints", "floor", "line_cells", "hull_x", "hull_y", "stamp", "spans",
+                "mark_before")
         spill = ("h", "target", "wall", "blade", "region", "wh", "reals", "ints", "parts", "quanta", "state", "cursor",
                  "floor", "dt", "elapsed", "spilled", "moving", "stamp", "spans", "mark_after")
 
