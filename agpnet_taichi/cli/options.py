@@ -75,6 +75,14 @@ def evaluation_flags(parser, scenarios, episodes: int, per: str, seeds_note: str
                         help=f"evaluation episode k is reset with this + k (default {SEED_EVAL}{seeds_note})")
 
 
+def one_or_tuple(values):
+    """A nargs="+" flag's list as a TrainConfig field takes it: one value as itself, several as a tuple (anything
+    else, e.g. None, as it is)."""
+    if isinstance(values, list):
+        return values[0] if len(values) == 1 else tuple(values)
+    return values
+
+
 def positive_int(text: str) -> int:
     value = int(text)
     if value < 1:

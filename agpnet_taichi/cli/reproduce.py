@@ -6,8 +6,8 @@ from ..env.scenarios import SCENARIOS
 from ..kernels import STORAGES
 from ..kernels.runtime import ARCHS
 from ..sim import BACKENDS
-from .options import (PAPER, check_ray, config_flags, evaluation_flags, noise, noise_flags, noise_level, positive_int,
-                      ray_flags)
+from .options import (PAPER, check_ray, config_flags, evaluation_flags, noise, noise_flags, noise_level,
+                      one_or_tuple, positive_int, ray_flags)
 
 
 def run(args) -> int:
@@ -34,8 +34,7 @@ def run(args) -> int:
     options = {f: getattr(args, f) for f in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "backend",
                                              "storage", "arch", "seed", "max_actions", "policy_net", "value_net",
                                              "lambda_sigma", "outside_mask", "bc_coef")}
-    # nargs="+": one scenario as itself, several as a tuple (TrainConfig.scenario)
-    options["scenario"] = args.scenario_train[0] if len(args.scenario_train) == 1 else tuple(args.scenario_train)
+    options["scenario"] = one_or_tuple(args.scenario_train)
     common = dict(scenarios=args.scenario, episodes=args.episodes, seed_eval=args.seed_eval,
                   dataset_episodes=args.dataset_episodes, bc_steps=args.bc_steps, rl_steps=args.rl_steps,
                   options=options, warm_start=args.warm_start, noise=noise(args), warm_lr=args.warm_lr)

@@ -6,7 +6,7 @@ import dataclasses
 from pathlib import Path
 
 from ..ray_cluster import connect
-from .options import config_flags, noise, noise_flags, positive_int
+from .options import config_flags, noise, noise_flags, one_or_tuple, positive_int
 
 
 def run(args) -> int:
@@ -14,9 +14,8 @@ def run(args) -> int:
     from ..policies.train import TrainConfig, check_config, train
 
     fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name != "noise"}
-    for name in ("dataset", "scenario"):  # nargs="+": one value as itself, several as a tuple
-        if isinstance(fields[name], list):
-            fields[name] = fields[name][0] if len(fields[name]) == 1 else tuple(fields[name])
+    for name in ("dataset", "scenario"):
+        fields[name] = one_or_tuple(fields[name])
     config = TrainConfig(**fields, noise=noise(args))
     try:
         prepared = check_config(config, args.resume)
