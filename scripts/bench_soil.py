@@ -623,10 +623,12 @@ LEG_VARIANTS = {"taichi": ("taichi", "ndarray"), "taichi-fields": ("taichi", "fi
 def run_leg(variant: str, n: int, b: int, reps: int) -> float:
     """Best wall time of the leg over ``reps`` repetitions, after a short warm-up leg that compiles."""
     from agpnet_taichi import SoilSim
+    from agpnet_taichi.kernels import runtime
 
     cfg, centers, start, end, _ = leg_setup(n)
     backend, storage = LEG_VARIANTS[variant]
-    sim = SoilSim(cfg, num_envs=b, backend=backend, arch="cpu", storage=storage)
+    sim = SoilSim(cfg, num_envs=b, backend=backend, arch=runtime.current_arch() or "cpu",
+                  storage=storage)  # main's runtime.init chose the arch
     sim.set_heights(np.full(cfg.shape, 0.1))
     sim.deposit_piles(centers, np.eye(2) * 0.25**2, np.full(len(centers), 0.15))
     state = sim.get_state()
@@ -762,6 +764,8 @@ def parse_args(argv):
     p.add_argument("--sizes", type=_parse_ints, default=None, help="grid sizes n (n x n cells), e.g. 128,300,600")
     p.add_argument("--envs", type=_parse_ints, default=None, help="batch sizes B, e.g. 1,16,64")
     p.add_argument("--reps", type=int, default=None, help="repetitions per measurement (best is reported)")
+    p.add_argument("--arch", default="cpu", help="Taichi's architecture: cpu, cuda, vulkan, metal or auto (numpy "
+                   "and numba stay on the CPU)")
     p.add_argument("--cpu-threads", type=int, default=None, help="ti.init(cpu_max_num_threads=...) and numba threads")
     p.add_argument("--threads", type=_parse_ints, default=None,
                    help="rerun the slippage in child processes with each CPU thread count, e.g. 1,2")
@@ -790,9 +794,9 @@ def main(argv=None) -> int:
 
     from agpnet_taichi.kernels import runtime
 
-    runtime.init("cpu", args.cpu_threads)
-    log(f"# machine: {machine_line()}; cpu threads: {args.cpu_threads or 'default'}; "
-        f"load average at start: {os.getloadavg()[0]:.2f}")
+    runtime.init(args.arch, args.cpu_threads)
+    log(f"# machine: {machine_line()}; Taichi on {runtime.current_arch()}; cpu threads: "
+        f"{args.cpu_threads or 'default'}; load average at start: {os.getloadavg()[0]:.2f}")
     t_start = time.perf_counter()
     results: dict = {"machine": machine_line(), "argv": sys.argv[1:], "load_average_start": os.getloadavg()}
     if not args.no_slip:

@@ -2,6 +2,7 @@
 
     python scripts/bench_train.py                                   # small scale, light and taichi (ndarray, cpu)
     python scripts/bench_train.py --algos rl,rl+res --updates 4 --scales small,paper
+    python scripts/bench_train.py --algos rl --backends taichi --updates 3 --torch-threads 2 --workers 2
 
 Each RL algorithm (rl, rl+bc, rl+cl, rl+res, ...) runs through ``policies.train.train`` (the same learner, run
 folder and hooks as ``agpnet train``) twice in one process per backend: once on the real simulator and once on
@@ -10,7 +11,9 @@ ends at once. The null env is put in through ``train_ppo``'s ``wrap_env`` hook (
 ``policies.ppo.train_ppo``; nothing is edited): it replaces whatever env PPO would step, so for +res it also
 stands in for the residual wrapper (the expert's peeked step and SnP's planning). SPS = env steps / s over the
 timed PPO updates (the first ``--warmup`` updates are not timed: Taichi compiles its kernels there);
-sim share = 1 - SPS_real / SPS_null is the part of a training step spent in the environment.
+sim share = 1 - SPS_real / SPS_null is the part of a training step spent in the environment. With ``--workers N``
+the real run collects its rollouts in N Ray actors on a local cluster (``agpnet train --workers N``), shut down
+before the null run, which stays local.
 
 BC (bc, bc+cl) has no env: it is timed as gradient steps on a small dataset built in a temp dir with
 ``rollout.run_episodes`` (SnP) + ``dataset.write_dataset`` on the light backend, and reported as samples/s
@@ -129,14 +132,17 @@ def build_dataset(folder: Path, config: EnvConfig, episodes: int, actions: int) 
 def run_rl(algo, backend, config, dataset, args, folder, null: bool) -> dict:
     cfg = TrainConfig(algo=algo, out=str(folder), total_steps=(args.warmup + args.updates) * args.num_envs
                       * args.num_steps, scenario="random", dataset=str(dataset) if "bc" in algo else None,
-                      backend=backend, storage=args.storage, arch="cpu", num_envs=args.num_envs,
+                      backend=backend, storage=args.storage, arch=args.arch, num_envs=args.num_envs,
                       num_steps=args.num_steps, num_minibatches=args.num_minibatches,
                       update_epochs=args.update_epochs, max_actions=config.max_actions,
-                      checkpoint_every=10**9)
+                      checkpoint_every=10**9, workers=None if null else args.workers)
     _MODE["null"], _MODE["times"] = null, []
     t0 = time.perf_counter()
     train(cfg)
     wall = time.perf_counter() - t0
+    if cfg.workers is not None:  # the local cluster's daemons would share the cores with the null run
+        import ray
+        ray.shutdown()
     times = _MODE["times"]
     timed = times[-1] - times[args.warmup - 1] if args.warmup else times[-1]
     steps = args.updates * args.num_envs * args.num_steps
@@ -157,7 +163,8 @@ def run_bc(algo, config, dataset, args, folder) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algos", default="bc,rl,rl+bc,rl+cl,rl+res", help=f"comma list of {ALGOS}")
-    ap.add_argument("--backends", default="light,taichi", help="light, taichi (arch cpu)")
+    ap.add_argument("--backends", default="light,taichi", help="light, taichi (on --arch)")
+    ap.add_argument("--arch", default="cpu", help="Taichi's architecture: cpu, cuda, vulkan, metal or auto")
     ap.add_argument("--storage", default="ndarray", choices=("ndarray", "fields"),
                     help="the Taichi backend's storage (default ndarray, the train default)")
     ap.add_argument("--scales", default="small", help="small (EnvConfig()), paper (600^2 site, as bench_env.py)")
@@ -172,6 +179,9 @@ def main(argv=None) -> int:
     ap.add_argument("--dataset-episodes", type=int, default=2)
     ap.add_argument("--dataset-actions", type=int, default=16, help="max actions per dataset episode")
     ap.add_argument("--torch-threads", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=None,
+                    help="the real run collects its rollouts in this many Ray actors of one CPU each (agpnet train "
+                         "--workers, a local cluster); the null run stays local: it measures the learner alone")
     ap.add_argument("--json", default=None, help="write the results here")
     args = ap.parse_args(argv)
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
