@@ -11,6 +11,7 @@ from types import SimpleNamespace
 
 import taichi as ti
 
+from . import runtime
 from .particles import advance_pass, alloc_slot, deposit_pass, emit
 from .slippage import NO_CHANGE, border_pass, fill_pass, steep, touch
 from .types import (BLADE, BLADE_COLUMNS, COL_ACTIVE, COL_ADVANCE, COL_CX, COL_CY, COL_FX, COL_FY, COL_REF_X, COL_REF_Y,
@@ -45,6 +46,7 @@ def edge_floor_pass(h: ti.template(), blade: ti.template(), dx, max_cut_q, floor
     """The lowest cutting-edge height the tracks allow: the ground under the reference point less the
     machine's cut depth."""
     nrow, ncol = h.shape[1], h.shape[2]
+    ti.loop_config(serialize=runtime.serial)
     for b in range(h.shape[0]):
         i = ti.math.clamp(ti.cast(ti.floor(blade[b, COL_REF_Y] / dx), ti.i32), 0, nrow - 1)
         j = ti.math.clamp(ti.cast(ti.floor(blade[b, COL_REF_X] / dx), ti.i32), 0, ncol - 1)
@@ -58,6 +60,7 @@ def region_pass(blade: ti.template(), win: ti.template(), region: ti.template(),
     v in [-WALL_DEPTH dx, max(front_length, FRONT_DEPTH dx)], |u| <= max(load_half_width, half_width + dx / 2),
     which holds every cell the blade marks, cuts, loads or spills from. The passes that look for those cells visit
     the region, about half the window (which also holds the slippage's margin), in the window's order."""
+    ti.loop_config(serialize=runtime.serial)
     for b in range(blade.shape[0]):
         behind, ahead = WALL_DEPTH * dx, ti.max(front_length, FRONT_DEPTH * dx)
         side = ti.max(load_half_width, half_width + 0.5 * dx)
@@ -80,6 +83,7 @@ def unmark_pass(h: ti.template(), wall: ti.template(), old: ti.template(), regio
     """Clear the marks of the last sub-step's blade region ``old`` outside this one's, each cleared mark of a
     steep cell (``slippage.steep``) a change of sweep ``last_sweep`` for the slippage (``slippage.touch``): the
     mask is zero outside the blade region."""
+    ti.loop_config(serialize=runtime.serial)
     for b, ii in ti.ndrange(wall.shape[0], wh):
         i = old[b, 0] + ii
         if i < old[b, 1]:
@@ -104,6 +108,7 @@ def cut_pass(h: ti.template(), target: ti.template(), wall: ti.template(), blade
     ``unmark_pass`` clears the marks left outside its region, and the leg's ``unmark`` the last, so the mask is
     zero elsewhere."""
     nrow, ncol = h.shape[1], h.shape[2]
+    ti.loop_config(serialize=runtime.serial)
     for b, ii in ti.ndrange(h.shape[0], wh):
         i = region[b, 0] + ii
         if i < region[b, 1]:
@@ -154,6 +159,7 @@ def load_and_spill_pass(h: ti.template(), target: ti.template(), blade: ti.templ
     speed and the sub-step's duration; soil leaves the load as particles: sideways past the blade's ends, and over
     the top where the front strip stands above the blade; each cell that loses soil is a change of sweep
     ``last_sweep`` for the slippage."""
+    ti.loop_config(serialize=runtime.serial)
     for b in range(h.shape[0]):
         dt[b] = 0.0
         if blade[b, COL_ACTIVE] > 0:
@@ -229,6 +235,7 @@ def carry_forward_pass(h: ti.template(), wall: ti.template(), blade: ti.template
     cell is stored as i << 16 | j (no integer division per cell; sites are under 2**15 cells a side). Each cell
     that changes is a change of sweep ``last_sweep`` for the slippage."""
     nrow, ncol = h.shape[1], h.shape[2]
+    ti.loop_config(serialize=runtime.serial)
     for b in range(h.shape[0]):
         if blade[b, COL_ACTIVE] > 0:
             cx, cy, fx, fy = blade[b, COL_CX], blade[b, COL_CY], blade[b, COL_FX], blade[b, COL_FY]
@@ -326,6 +333,7 @@ def build(storage: str) -> SimpleNamespace:
         dx, half_width, load_half_width = reals[R_DX], reals[R_HALF_WIDTH], reals[R_LOAD_HALF_WIDTH]
         front_length, max_cut_q = reals[R_LOAD_LENGTH], ints[I_MAX_CUT_Q]
         thr_axis, thr_diag = ints[I_THR_AXIS], ints[I_THR_DIAG]
+        ti.loop_config(serialize=runtime.serial)
         for b, c in ti.ndrange(blade.shape[0], BLADE_COLUMNS):
             blade[b, c] = tables[k, b, c]
             if c < 4:
@@ -355,6 +363,7 @@ def build(storage: str) -> SimpleNamespace:
         empty_speed, loaded_speed, spill_speed = reals[R_EMPTY_SPEED], reals[R_LOADED_SPEED], reals[R_SPILL_SPEED]
         particle_dt, gravity, friction = reals[R_PARTICLE_DT], reals[R_GRAVITY], reals[R_FRICTION]
         blade_q, thr_axis = ints[I_BLADE_Q], ints[I_THR_AXIS]
+        ti.loop_config(serialize=runtime.serial)
         for b in range(moving.shape[0]):
             moving[b] = 0
         load_and_spill_pass(h, target, blade, region, dx, q, half_width, load_half_width, blade_q, front_length,

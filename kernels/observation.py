@@ -14,6 +14,7 @@ from types import SimpleNamespace
 
 import taichi as ti
 
+from . import runtime
 from .types import GRIDS, PerEnvI
 
 Frames = ti.types.ndarray(dtype=ti.i64, ndim=2)
@@ -34,6 +35,7 @@ def build(storage: str) -> SimpleNamespace:
         quanta; channel 0 = sum(clipped dH) / dh_scale (dh_scale = clip * block^2), channel 1 = outside
         samples / out_scale (out_scale = block^2)."""
         nrow, ncol = h.shape[1], h.shape[2]
+        ti.loop_config(serialize=runtime.serial)
         for k, pr, pc in ti.ndrange(out.shape[0], out.shape[2], out.shape[3]):
             b = envs[k]
             ox, oy = frame[k, 0], frame[k, 1]

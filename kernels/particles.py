@@ -12,6 +12,7 @@ from types import SimpleNamespace
 
 import taichi as ti
 
+from . import runtime
 from .slippage import touch
 from .types import (BLADE, FREE, GRIDS, MOVING, R_DX, R_FRICTION, R_GRAVITY, R_PARTICLE_DT, R_QUANTUM, RESTING,
                     ParticleInts, Particles, PerEnvF, PerEnvI, Reals, Spans, Stamps, Table, Totals)
@@ -118,6 +119,7 @@ def advance_pass(h: ti.template(), wall: ti.template(), parts: ti.template(), qu
     """Move every parcel of env b by dt[b] seconds (in steps of at most dt_max); mark those at rest RESTING."""
     nrow, ncol = h.shape[1], h.shape[2]
     xmax, ymax = ncol * dx * (1 - 1e-6), nrow * dx * (1 - 1e-6)
+    ti.loop_config(serialize=runtime.serial)
     for b, c in ti.ndrange(parts.shape[0], -(-parts.shape[1] // SLOT_BLOCK)):
         k0, k1 = _slots(state, c)
         for k in range(k0, k1):
@@ -130,6 +132,7 @@ def deposit_pass(h: ti.template(), parts: ti.template(), quanta: ti.template(), 
     """Deposit RESTING parcels (all parcels if ``everything``) into the cell below, each a change of sweep
     ``last_sweep`` for the slippage (``slippage.touch``); count those still moving."""
     nrow, ncol = h.shape[1], h.shape[2]
+    ti.loop_config(serialize=runtime.serial)
     for b, c in ti.ndrange(parts.shape[0], -(-parts.shape[1] // SLOT_BLOCK)):
         k0, k1 = _slots(state, c)
         still = 0
@@ -160,6 +163,7 @@ def build(storage: str) -> SimpleNamespace:
         ``reals`` (``types.Reals``)."""
         dt_max, dx, q = reals[R_PARTICLE_DT], reals[R_DX], reals[R_QUANTUM]
         gravity, friction = reals[R_GRAVITY], reals[R_FRICTION]
+        ti.loop_config(serialize=runtime.serial)
         for b in range(moving.shape[0]):
             moving[b] = 0
         advance_pass(h, wall, parts, quanta, state, dt, dt_max, dx, q, gravity, friction)
@@ -173,6 +177,7 @@ steps = build("ndarray").steps
 
 @ti.kernel
 def carried(quanta: ParticleInts, out: Totals):
+    ti.loop_config(serialize=runtime.serial)
     for b, k in ti.ndrange(quanta.shape[0], quanta.shape[1]):
         ti.atomic_add(out[b], ti.cast(quanta[b, k], ti.i64))
 
@@ -182,6 +187,7 @@ def spawn(parts: Particles, quanta: ParticleInts, state: ParticleInts, cursor: P
           new: Table, new_env: ParticleInts, new_quanta: ParticleInts, taken: Totals):
     """Add parcels ``new[k] = (x, y, z, vx, vy, vz)`` carrying ``new_quanta[0, k]`` quanta to env
     ``new_env[0, k]``; ``taken[b]`` receives the quanta that found a slot (a full env refuses the rest)."""
+    ti.loop_config(serialize=runtime.serial)
     for b in range(parts.shape[0]):
         for k in range(new.shape[0]):
             if new_env[0, k] == b:

@@ -6,6 +6,7 @@ from types import SimpleNamespace
 
 import taichi as ti
 
+from . import runtime
 from .types import GRIDS, Heights, PerEnvI, Table, Totals
 
 
@@ -16,6 +17,7 @@ def build(storage: str) -> SimpleNamespace:
 
     @ti.kernel
     def sum_quanta(h: g.i32, out: Totals):
+        ti.loop_config(serialize=runtime.serial)
         for b, i in ti.ndrange(h.shape[0], h.shape[1]):
             row = ti.i64(0)
             for j in range(h.shape[2]):
@@ -25,6 +27,7 @@ def build(storage: str) -> SimpleNamespace:
     @ti.kernel
     def sum_above(h: g.i32, target: g.i32, offset: ti.i32, total: Totals, cells: Totals):
         """Quanta above the target raised by ``offset`` quanta, and the number of cells above it."""
+        ti.loop_config(serialize=runtime.serial)
         for b, i in ti.ndrange(h.shape[0], h.shape[1]):
             row = ti.i64(0)
             count = ti.i64(0)
@@ -41,6 +44,7 @@ def build(storage: str) -> SimpleNamespace:
         """Largest |dh| / distance (in quanta per cell) to any of the 8 neighbours; out is (B, 1)."""
         nrow, ncol = h.shape[1], h.shape[2]
         inv_diag = 1.0 / ti.sqrt(2.0)
+        ti.loop_config(serialize=runtime.serial)
         for b, i in ti.ndrange(h.shape[0], nrow):
             best = 0.0
             for j in range(ncol):
@@ -59,6 +63,7 @@ def build(storage: str) -> SimpleNamespace:
     def add_stamps(h: g.i32, stamps: Heights, place: ti.types.ndarray(dtype=ti.i32, ndim=2)):
         """Add stamp k (an integer patch) to env place[k, 0] at rows from place[k, 1], columns from place[k, 2];
         patch cells past place[k, 3] rows or place[k, 4] columns are padding."""
+        ti.loop_config(serialize=runtime.serial)
         for k, ii, jj in ti.ndrange(stamps.shape[0], stamps.shape[1], stamps.shape[2]):
             if ii < place[k, 3] and jj < place[k, 4]:
                 ti.atomic_add(h[place[k, 0], place[k, 1] + ii, place[k, 2] + jj], stamps[k, ii, jj])
@@ -66,6 +71,7 @@ def build(storage: str) -> SimpleNamespace:
     @ti.kernel
     def put_envs(dst: g.i32, src: Heights, envs: PerEnvI):
         """dst[envs[k]] = src[k]: the grids of some environments in one upload, the others untouched."""
+        ti.loop_config(serialize=runtime.serial)
         for k, i, j in ti.ndrange(src.shape[0], src.shape[1], src.shape[2]):
             dst[envs[k], i, j] = src[k, i, j]
 

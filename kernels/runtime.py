@@ -20,6 +20,13 @@ ARCHS = ("auto", "cpu", "cuda", "vulkan", "metal")
 _GPU_ORDER = ("cuda", "vulkan", "metal")
 _TI_ARCH = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan, "metal": ti.metal}
 _state: dict = {"arch": None, "threads": None}
+serial = False
+"""Whether the kernels' top-level loops run serially: every one of them is preceded by
+``ti.loop_config(serialize=runtime.serial)``, read when the kernel compiles, after ``init`` set it. True on the
+CPU with one thread, where the thread pool cannot share a loop yet still dispatches it (about 20 us a parallel
+loop here, against a few us for a serial one, and a sub-step runs some 30 loops). The results are the same bits
+either way, as for any thread count: no kernel's result depends on the order of a loop's iterations
+(tests/test_mass_determinism.py compares a run on one thread with one on two)."""
 
 
 def _supported(name: str) -> bool:
@@ -50,7 +57,8 @@ def init(arch: str = "auto", cpu_threads: int | None = None) -> str:
 
     Taichi is process-global: the first call decides. A later call asking for another architecture keeps the
     first one and warns. ``cpu_threads`` (or the environment variable AGPNET_CPU_THREADS) bounds the CPU
-    threads; results are bit-identical for any thread count.
+    threads; results are bit-identical for any thread count. On the CPU with one thread the kernels' loops run
+    serially (``serial``).
     """
     chosen = resolve_arch(arch)
     if cpu_threads is None and os.environ.get("AGPNET_CPU_THREADS"):
@@ -68,6 +76,8 @@ def init(arch: str = "auto", cpu_threads: int | None = None) -> str:
         options["cpu_max_num_threads"] = cpu_threads
     ti.init(**options)
     _state["arch"], _state["threads"] = chosen, cpu_threads
+    global serial
+    serial = chosen == "cpu" and (cpu_threads or os.cpu_count() or 1) == 1
     return chosen
 
 

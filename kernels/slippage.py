@@ -38,6 +38,7 @@ from types import SimpleNamespace
 
 import taichi as ti
 
+from . import runtime
 from .types import BLADE, GRIDS, Counts, Spans, Stamps, Totals, Windows
 
 
@@ -213,6 +214,7 @@ def rates_pass(src: ti.template(), wall: ti.template(), win: ti.template(), wh, 
     sweep ``sweep_id``'s apply pass records (row ii clears bands ii, ii + wh, ...), which this pass does not read
     (it reads those of sweep ``since``, the one before): a parallel loop of its own would cost a launch of the
     thread pool per sweep, more than the clearing."""
+    ti.loop_config(serialize=runtime.serial)
     for b, ii in ti.ndrange(src.shape[0], wh):
         for k in range(ti.max(0, (stamp.shape[1] - ii + wh - 1) // wh)):
             spans[b, sweep_id & 1, ii + k * wh, 0], spans[b, sweep_id & 1, ii + k * wh, 1] = NO_CHANGE
@@ -245,6 +247,7 @@ def apply_pass(src: ti.template(), dst: ti.template(), wall: ti.template(), rate
     """Pass 2: dst = src + inflows - outflows over each row's awake span (``_awake_span``) of each env's window;
     adds the quanta moved to moved[b, sweep], stamps the bands with a changed cell with ``sweep_id`` and records
     their first and last changed column in ``spans[b, sweep_id & 1]`` (cleared by ``rates_pass``)."""
+    ti.loop_config(serialize=runtime.serial)
     for b, ii in ti.ndrange(src.shape[0], wh):
         i0, i1, j0, j1 = win[b, 0], win[b, 1], win[b, 2], win[b, 3]
         i = i0 + ii
@@ -318,6 +321,7 @@ def start_pass(h: ti.template(), scratch: ti.template(), win: ti.template(), wh,
     so only steep cells change in the sweep that follows, and it visits their neighbourhoods (``_awake_span``):
     the same sweep as one of the whole window. A rate or share left from before is read only on a pair within
     repose, where it multiplies zero."""
+    ti.loop_config(serialize=runtime.serial)
     for b, ii in ti.ndrange(h.shape[0], wh):
         i, j0 = win[b, 0] + ii, win[b, 2]
         if i < win[b, 1]:
@@ -367,6 +371,7 @@ def border_pass(h: ti.template(), scratch: ti.template(), win: ti.template(), pr
     cell is steep (``steep``). A cell that entered gets its height in ``scratch`` too: the sweeps keep their other
     buffer equal to the heights only inside the window, and a sweep reads it wherever the sweep before did not
     write it."""
+    ti.loop_config(serialize=runtime.serial)
     for b, ii in ti.ndrange(h.shape[0], wh):
         if active:
             _border_row(h, scratch, win, prev, b, ii, True, thr_axis, thr_diag, stamp, spans, last_sweep)
@@ -376,6 +381,7 @@ def border_pass(h: ti.template(), scratch: ti.template(), win: ti.template(), pr
 @ti.func
 def fill_pass(mask: ti.template(), win: ti.template(), wh, value):
     """mask = value over each env's window (the rows within the extent ``wh``)."""
+    ti.loop_config(serialize=runtime.serial)
     for b, ii in ti.ndrange(mask.shape[0], wh):
         i = win[b, 0] + ii
         j0, j1 = win[b, 2], win[b, 3]  # locals: a u8 store may alias the window's array for the compiler
@@ -418,6 +424,7 @@ def build(storage: str) -> SimpleNamespace:
     @ti.kernel
     def clear_counts(moved: Counts):
         """moved = 0: a settle's chunk counts its sweeps' transfers afresh."""
+        ti.loop_config(serialize=runtime.serial)
         for b, k in ti.ndrange(moved.shape[0], moved.shape[1]):
             moved[b, k] = 0
 
@@ -428,6 +435,7 @@ def build(storage: str) -> SimpleNamespace:
 
     @ti.kernel
     def copy_window(src: g.i32, dst: g.i32, win: Windows, wh: ti.i32, ww: ti.i32):
+        ti.loop_config(serialize=runtime.serial)
         for b, ii in ti.ndrange(src.shape[0], wh):
             i = win[b, 0] + ii
             if i < win[b, 1]:
@@ -439,6 +447,7 @@ def build(storage: str) -> SimpleNamespace:
     @ti.kernel
     def abs_change(a: g.i32, b_: g.i32, win: Windows, wh: ti.i32, ww: ti.i32, out: Totals):
         """Sum of |a - b| over each env's window (twice the volume that changed place)."""
+        ti.loop_config(serialize=runtime.serial)
         for b, ii in ti.ndrange(a.shape[0], wh):
             i = win[b, 0] + ii
             if i < win[b, 1]:

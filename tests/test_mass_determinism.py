@@ -79,21 +79,25 @@ SCRIPT = textwrap.dedent("""
     sim.settle(300)
     state = sim.get_state()
     digest = hashlib.sha256(sim.heights().tobytes() + state["particles"].tobytes()).hexdigest()
-    print("DIGEST", digest)
+    from agpnet_taichi.kernels import runtime
+    print("DIGEST", digest, runtime.serial)
 """)
 
 
-def _digest(threads: int) -> str:
+def _digest(threads: int) -> tuple[str, str]:
+    """(digest, whether the kernels' loops ran serially) of SCRIPT run on ``threads`` CPU threads."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ, AGPNET_CPU_THREADS=str(threads))
     out = subprocess.run([sys.executable, "-c", SCRIPT], cwd=root, env=env, capture_output=True, text=True,
                          timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
-    return next(line.split()[1] for line in out.stdout.splitlines() if line.startswith("DIGEST"))
+    return next(tuple(line.split()[1:]) for line in out.stdout.splitlines() if line.startswith("DIGEST"))
 
 
 def test_bit_identical_across_runs_and_thread_counts():
-    one, two, again = _digest(1), _digest(2), _digest(2)
+    """One thread runs the kernels' loops serially (``runtime.serial``), two in the thread pool: the same bits."""
+    (one, serial_one), (two, serial_two), (again, _) = _digest(1), _digest(2), _digest(2)
+    assert (serial_one, serial_two) == ("True", "False")
     assert one == two == again
 
 
