@@ -77,8 +77,13 @@ def init(arch: str = "auto", cpu_threads: int | None = None) -> str:
     ti.init(**options)
     _state["arch"], _state["threads"] = chosen, cpu_threads
     global serial
-    serial = chosen == "cpu" and (cpu_threads or os.cpu_count() or 1) == 1
+    serial = serial_loops(chosen, cpu_threads)
     return chosen
+
+
+def serial_loops(arch: str, cpu_threads: int | None) -> bool:
+    """``serial``'s rule: Taichi on the CPU with one thread (``cpu_threads``, or this machine's cores if None)."""
+    return arch == "cpu" and (cpu_threads or os.cpu_count() or 1) == 1
 
 
 def current_arch() -> str | None:

@@ -1,6 +1,7 @@
 """The facade's contract: shapes and units, exact piles, both backends, architectures, and bad input."""
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -138,6 +139,15 @@ def test_arch_selection():
         runtime.resolve_arch("gpu")
     assert SoilSim(CFG, arch="cpu").arch == runtime.current_arch()
     assert SoilSim(CFG, backend="light").arch == "numpy"
+
+
+def test_loops_run_serially_on_one_cpu_thread_only():
+    assert runtime.serial_loops("cpu", 1)
+    assert not runtime.serial_loops("cpu", 2)
+    assert not runtime.serial_loops("cuda", 1)  # a serial loop on a GPU would run on one of its threads
+    assert runtime.serial_loops("cpu", None) == (os.cpu_count() == 1)
+    SoilSim(CFG, arch="cpu")  # Taichi is initialized; the flag the kernels read follows the rule
+    assert runtime.serial == runtime.serial_loops(runtime.current_arch(), runtime._state["threads"])
 
 
 # ---- bad input: a clear ValueError naming the parameter, and the state unchanged ----------------------
