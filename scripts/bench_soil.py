@@ -627,8 +627,7 @@ def run_leg(variant: str, n: int, b: int, reps: int) -> float:
 
     cfg, centers, start, end, _ = leg_setup(n)
     backend, storage = LEG_VARIANTS[variant]
-    sim = SoilSim(cfg, num_envs=b, backend=backend, arch=runtime.current_arch() or "cpu",
-                  storage=storage)  # main's runtime.init chose the arch
+    sim = SoilSim(cfg, num_envs=b, backend=backend, arch=runtime.current_arch(), storage=storage)  # main's init
     sim.set_heights(np.full(cfg.shape, 0.1))
     sim.deposit_piles(centers, np.eye(2) * 0.25**2, np.full(len(centers), 0.15))
     state = sim.get_state()

@@ -45,6 +45,7 @@ from agpnet_taichi.env import EnvConfig  # noqa: E402
 from agpnet_taichi.sim.observation import ObservationConfig  # noqa: E402
 from agpnet_taichi.env.scenarios import ScenarioConfig  # noqa: E402
 from agpnet_taichi.policies.train import ALGOS, TrainConfig, is_rl, train  # noqa: E402
+from agpnet_taichi.ray_cluster import require_ray  # noqa: E402
 
 
 class NullVectorEnv:
@@ -141,8 +142,7 @@ def run_rl(algo, backend, config, dataset, args, folder, null: bool) -> dict:
     train(cfg)
     wall = time.perf_counter() - t0
     if cfg.workers is not None:  # the local cluster's daemons would share the cores with the null run
-        import ray
-        ray.shutdown()
+        require_ray().shutdown()
     times = _MODE["times"]
     timed = times[-1] - times[args.warmup - 1] if args.warmup else times[-1]
     steps = args.updates * args.num_envs * args.num_steps
